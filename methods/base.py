@@ -1,0 +1,96 @@
+"""The one method interface every method of the suite implements.
+
+Data flow: the runner calls ``Method.train(task, budget, seed, on_checkpoint=..., workdir=...)``; the method
+trains and calls ``on_checkpoint(step, policy, extras)`` at every evaluation interval, so that the runner,
+not the method, evaluates (same routine, same episodes, nominal delta for every method). ``train`` returns
+the final :class:`Policy`.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+Obs = Mapping[str, np.ndarray]
+
+
+class Policy(abc.ABC):
+    """A trained policy: acts on one observation (or a batch with a leading axis), saves, loads, exports."""
+
+    @abc.abstractmethod
+    def act(self, obs: Obs, deterministic: bool = True) -> np.ndarray:
+        """Action(s) in [-1, 1]^4 for a Dict observation; batched when obs arrays carry a leading axis."""
+
+    @abc.abstractmethod
+    def save(self, path: str | Path) -> Path:
+        """Save to ``path`` (a file); returns the path written."""
+
+    @classmethod
+    @abc.abstractmethod
+    def load(cls, path: str | Path) -> Policy:
+        """Load a policy saved by :meth:`save`."""
+
+    @abc.abstractmethod
+    def export_torchscript(self, path: str | Path) -> Path:
+        """Write the deterministic actor with its observation normaliser as TorchScript.
+
+        The scripted module maps ``(observation, desired_goal)`` float32 tensors of shape ``(N, d)`` to
+        actions ``(N, 4)``, so a trained policy can drive an arm outside Python.
+        """
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How long a method trains, in environment steps."""
+
+    total_steps: int
+    """Environment steps in all (summed over vectorised sub-envs)."""
+    eval_interval: int
+    """Environment steps between two calls of ``on_checkpoint``."""
+    stage_steps: Mapping[str, int] = field(default_factory=dict)
+    """Per-stage step budgets for curriculum methods (e.g. ``{"A1": ..., "A2": ..., "T": ...}``);
+    empty means ``total_steps`` is split by the method's own default shares."""
+
+    def __post_init__(self) -> None:
+        if self.total_steps <= 0:
+            raise ValueError(f"budget total_steps must be positive, got {self.total_steps}")
+        if self.eval_interval <= 0:
+            raise ValueError(f"budget eval_interval must be positive, got {self.eval_interval}")
+        for stage, steps in self.stage_steps.items():
+            if steps <= 0:
+                raise ValueError(f"budget for stage {stage!r} must be positive, got {steps}")
+
+
+CheckpointFn = Callable[[int, Policy, Mapping[str, Any]], "Mapping[str, float] | None"]
+"""``on_checkpoint(step, policy, extras) -> metrics``. ``extras`` carry ``stage`` (the task being trained)
+and ``delta`` (its current threshold). The runner evaluates and returns its metrics, e.g.
+``{"success": 0.1, "success_stage": 0.93}`` (success at the nominal delta on the evaluation task and on the
+current stage); a curriculum method ends a stage early when ``success_stage`` reaches its threshold."""
+
+
+class Method(abc.ABC):
+    """A trainable method. Subclasses set ``name``, ``description`` and ``Config`` (a frozen dataclass)."""
+
+    name: ClassVar[str]
+    description: ClassVar[str]
+    Config: ClassVar[type]
+
+    def __init__(self, config: Any | None = None) -> None:
+        self.config = config if config is not None else self.Config()
+
+    @abc.abstractmethod
+    def train(
+        self,
+        task: str,
+        budget: Budget,
+        seed: int,
+        *,
+        on_checkpoint: CheckpointFn | None = None,
+        workdir: str | Path | None = None,
+    ) -> Policy:
+        """Train on ``task`` (an env id or a two-cube task name) within ``budget``; return the policy."""
