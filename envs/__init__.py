@@ -1,0 +1,95 @@
+"""The two-cube task family (T, A1, A2): gymnasium ids, a factory and a rendering helper.
+
+Importing this package registers ``TwoCube-{T,A1,A2}-v0`` and gymnasium-robotics' own envs. When
+``MUJOCO_GL`` is unset it picks a headless OpenGL backend (EGL, else OSMesa) before MuJoCo is imported.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import os
+
+if "MUJOCO_GL" not in os.environ:
+    _backend = "egl" if ctypes.util.find_library("EGL") else "osmesa"
+    os.environ["MUJOCO_GL"] = _backend
+    os.environ.setdefault("PYOPENGL_PLATFORM", _backend)
+
+from collections.abc import Callable  # noqa: E402
+from typing import Any  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+import gymnasium_robotics  # noqa: E402
+import numpy as np  # noqa: E402
+
+from envs.two_cube import (  # noqa: E402
+    NOMINAL_DELTA,
+    OBS_CUBE1_POS,
+    OBS_CUBE2_POS,
+    OBS_DIM,
+    OBS_GRIP_POS,
+    TASKS,
+    TwoCubeEnv,
+    sparse_reward,
+    success,
+)
+
+MAX_EPISODE_STEPS = 150
+ENV_IDS = tuple(f"TwoCube-{task}-v0" for task in ("T", "A1", "A2"))
+
+gym.register_envs(gymnasium_robotics)
+for _task, _env_id in zip(("T", "A1", "A2"), ENV_IDS, strict=True):
+    if _env_id not in gym.registry:
+        gym.register(
+            id=_env_id,
+            entry_point="envs.two_cube:TwoCubeEnv",
+            kwargs={"task": _task},
+            max_episode_steps=MAX_EPISODE_STEPS,
+        )
+
+__all__ = [
+    "ENV_IDS",
+    "MAX_EPISODE_STEPS",
+    "NOMINAL_DELTA",
+    "OBS_CUBE1_POS",
+    "OBS_CUBE2_POS",
+    "OBS_DIM",
+    "OBS_GRIP_POS",
+    "TASKS",
+    "TwoCubeEnv",
+    "make_env",
+    "render_frames",
+    "sparse_reward",
+    "success",
+]
+
+
+def make_env(task_or_env_id: str, **kwargs: Any) -> gym.Env:
+    """Make an env from a task name (``"A1"``, ``"A2"``, ``"T"``) or any registered gymnasium id.
+
+    :param task_or_env_id: a task of the family, or an id such as ``"TwoCube-T-v0"`` or ``"FetchPush-v4"``.
+    :param kwargs: passed to :func:`gymnasium.make` (e.g. ``delta``, ``render_mode``).
+    """
+    env_id = f"TwoCube-{task_or_env_id}-v0" if task_or_env_id in TASKS else task_or_env_id
+    return gym.make(env_id, **kwargs)
+
+
+def render_frames(
+    env: gym.Env, policy_fn: Callable[[Any], np.ndarray], seed: int, every: int = 10
+) -> list[np.ndarray]:
+    """Run one episode and return an RGB frame every ``every`` steps (first and last included).
+
+    :param env: an env made with ``render_mode="rgb_array"``.
+    :param policy_fn: maps an observation to an action.
+    :param seed: reset seed of the episode.
+    :param every: steps between frames.
+    """
+    obs, _ = env.reset(seed=seed)
+    frames = [np.asarray(env.render())]
+    step, done = 0, False
+    while not done:
+        obs, _, terminated, truncated, _ = env.step(policy_fn(obs))
+        step += 1
+        done = terminated or truncated
+        if done or step % every == 0:
+            frames.append(np.asarray(env.render()))
+    return frames

@@ -1,0 +1,274 @@
+"""The two-cube Fetch task family of TATD-HER: ``T``, ``A1`` and ``A2`` with a success threshold ``delta``.
+
+Cube 1 (red) always goes to a target on the table. Cube 2 (green) goes to a second table target (``A2``), to a
+target in the air (``T``) or is ignored by the reward (``A1``, where its target is simply its start position).
+The reward is the paper's sparse eq. (5) for ``A1`` and eq. (6) for ``A2`` and ``T``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium_robotics
+import mujoco
+import numpy as np
+from gymnasium.utils import EzPickle
+from gymnasium_robotics.envs.fetch.fetch_env import MujocoFetchEnv
+from gymnasium_robotics.utils.mujoco_utils import MujocoModelNames
+from gymnasium_robotics.utils.rotations import mat2euler
+
+TASKS = ("A1", "A2", "T")
+NOMINAL_DELTA = 0.005
+
+OBS_GRIP_POS = slice(0, 3)
+OBS_CUBE1_POS = slice(3, 6)
+OBS_CUBE2_POS = slice(6, 9)
+OBS_CUBE1_REL_POS = slice(9, 12)
+OBS_CUBE2_REL_POS = slice(12, 15)
+OBS_GRIPPER_STATE = slice(15, 17)
+OBS_DIM = 40
+
+MODEL_XML = Path(__file__).parent / "assets" / "two_cube.xml"
+FETCH_ASSETS = Path(gymnasium_robotics.__file__).parent / "envs" / "assets" / "fetch"
+
+OBJ_RANGE = 0.15
+"""Cubes and table targets are drawn uniformly within this many metres (x and y) of the gripper's start."""
+AIR_HEIGHT = (0.05, 0.30)
+"""Range of an air target's height above the resting cube centre (m), as reachable as FetchPickAndPlace's."""
+MIN_SEPARATION = 0.08
+"""Least distance (m) between any two of the cubes and targets at reset: no overlap, and no cube starts
+within 5 cm of its target."""
+
+_ROT_CTRL = np.array([1.0, 0.0, 1.0, 0.0])
+_INITIAL_QPOS = {
+    "robot0:slide0": 0.405,
+    "robot0:slide1": 0.48,
+    "robot0:slide2": 0.0,
+    "object0:joint": [1.25, 0.53, 0.4, 1.0, 0.0, 0.0, 0.0],
+    "object1:joint": [1.25, 0.97, 0.4, 1.0, 0.0, 0.0, 0.0],
+}
+
+
+def check_task(task: str) -> str:
+    """Return ``task`` if it names a task of the family.
+
+    :raises ValueError: for any other name.
+    """
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}: expected one of {TASKS}")
+    return task
+
+
+def check_delta(delta: float) -> float:
+    """Return ``delta`` as a float if it is a usable success threshold (finite, > 0, metres).
+
+    :raises ValueError: otherwise.
+    """
+    value = float(delta)
+    if not np.isfinite(value) or value <= 0.0:
+        raise ValueError(f"difficulty delta must be a finite threshold > 0 (metres), got {delta!r}")
+    return value
+
+
+def cube_distances(achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+    """Distances of cube 1 and cube 2 to their targets, shape ``(..., 2)``, over any leading batch shape."""
+    diff = np.asarray(achieved_goal, dtype=np.float64) - np.asarray(desired_goal, dtype=np.float64)
+    return np.linalg.norm(diff.reshape(*diff.shape[:-1], 2, 3), axis=-1)
+
+
+def success(achieved_goal: np.ndarray, desired_goal: np.ndarray, task: str, delta: float) -> np.ndarray:
+    """Whether each cube the task requires is closer than ``delta`` to its target (bool over the batch shape).
+
+    :param achieved_goal: cube positions, shape ``(..., 6)``.
+    :param desired_goal: target positions, shape ``(..., 6)``.
+    :param task: ``"A1"`` counts cube 1 only; ``"A2"`` and ``"T"`` count both cubes.
+    :param delta: success threshold in metres.
+    """
+    dist = cube_distances(achieved_goal, desired_goal)
+    if check_task(task) == "A1":
+        return dist[..., 0] < check_delta(delta)
+    return np.all(dist < check_delta(delta), axis=-1)
+
+
+def sparse_reward(achieved_goal: np.ndarray, desired_goal: np.ndarray, task: str, delta: float) -> np.ndarray:
+    """The paper's sparse reward, eq. (5) for ``A1`` and eq. (6) for ``A2``/``T``: 0 on success, else -1.
+
+    Pure, so replay batches can be relabelled without an env. Returns float32 over the batch shape.
+    """
+    return success(achieved_goal, desired_goal, task, delta).astype(np.float32) - np.float32(1.0)
+
+
+class TwoCubeEnv(MujocoFetchEnv, EzPickle):
+    """Fetch arm (mocap control, 20 substeps, 4-D action) with two 5 cm cubes and two targets.
+
+    :param task: ``"T"``, ``"A1"`` or ``"A2"``; settable later with :meth:`set_task`.
+    :param delta: success threshold in metres; settable later with :meth:`set_difficulty`.
+    :param kwargs: passed to the Fetch base (``render_mode``, ``width``, ``height``...).
+    """
+
+    def __init__(self, task: str = "T", delta: float = NOMINAL_DELTA, **kwargs: Any) -> None:
+        self.task = check_task(task)
+        self.delta = check_delta(delta)
+        MujocoFetchEnv.__init__(
+            self,
+            model_path=str(MODEL_XML),
+            has_object=True,
+            block_gripper=False,
+            n_substeps=20,
+            gripper_extra_height=0.2,
+            target_in_the_air=task == "T",
+            target_offset=0.0,
+            obj_range=OBJ_RANGE,
+            target_range=OBJ_RANGE,
+            distance_threshold=self.delta,
+            initial_qpos=_INITIAL_QPOS,
+            reward_type="sparse",
+            **kwargs,
+        )
+        EzPickle.__init__(self, task=task, delta=delta, **kwargs)
+
+    # Task and difficulty
+    # ----------------------------
+
+    def set_task(self, name: str) -> None:
+        """Switch the task: the reward changes at once, the way targets are drawn from the next reset."""
+        self.task = check_task(name)
+        self.target_in_the_air = name == "T"
+
+    def set_difficulty(self, delta: float) -> None:
+        """Set the success threshold ``delta`` (metres) used by the reward and ``info["is_success"]``."""
+        self.delta = check_delta(delta)
+        self.distance_threshold = self.delta
+
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
+        """Sparse reward under the current task and ``delta``, vectorised over any leading batch shape."""
+        return sparse_reward(achieved_goal, desired_goal, self.task, self.delta)
+
+    def _is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        return success(achieved_goal, desired_goal, self.task, self.delta).astype(np.float32)
+
+    # Simulation
+    # ----------------------------
+
+    def _initialize_simulation(self) -> None:
+        xml = Path(self.fullpath).read_text().replace("{fetch_dir}", str(FETCH_ASSETS))
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        self._model_names = MujocoModelNames(self.model)
+        self.model.vis.global_.offwidth = self.width
+        self.model.vis.global_.offheight = self.height
+        self._cache_ids()
+        self._env_setup(initial_qpos=self.initial_qpos)
+        self.initial_time = self.data.time
+        self.initial_qpos = np.copy(self.data.qpos)
+        self.initial_qvel = np.copy(self.data.qvel)
+
+    def _cache_ids(self) -> None:
+        """Look up every id and address a step needs once, instead of by name on every step."""
+        m, names = self.model, self._model_names
+        self._grip_site = names.site_name2id["robot0:grip"]
+        self._cube_sites = [names.site_name2id["object0"], names.site_name2id["object1"]]
+        self._target_sites = [names.site_name2id["target0"], names.site_name2id["target1"]]
+        self._grip_body = names.body_name2id["robot0:gripper_link"]
+        fingers = [names.joint_name2id[f"robot0:{s}_gripper_finger_joint"] for s in ("r", "l")]
+        self._finger_qpos = m.jnt_qposadr[fingers]
+        self._finger_qvel = m.jnt_dofadr[fingers]
+        self._actuator_qpos = m.jnt_qposadr[m.actuator_trnid[:, 0]]
+        cubes = [names.joint_name2id["object0:joint"], names.joint_name2id["object1:joint"]]
+        self._cube_qpos = m.jnt_qposadr[cubes]
+        self._jac = np.zeros((3, 2, 3, m.nv))
+        self._dt = self.n_substeps * m.opt.timestep
+
+    def _reset_sim(self) -> bool:
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.time = self.initial_time
+        self.data.qpos[:] = self.initial_qpos
+        self.data.qvel[:] = self.initial_qvel
+        cubes, self.goal = self._sample_layout()
+        for adr, pos in zip(self._cube_qpos, cubes, strict=True):
+            self.data.qpos[adr : adr + 2] = pos[:2]
+        mujoco.mj_forward(self.model, self.data)
+        return True
+
+    def _sample_layout(self) -> tuple[np.ndarray, np.ndarray]:
+        """Draw cube start positions ``(2, 3)`` and targets ``(6,)`` from ``np_random``, by rejection.
+
+        Every draw uses the same random numbers whatever the task, so a seed gives one cube layout for all.
+        """
+        centre = self.initial_gripper_xpos[:2]
+        while True:
+            xy = centre + self.np_random.uniform(-OBJ_RANGE, OBJ_RANGE, size=(4, 2))
+            air = self.np_random.uniform(*AIR_HEIGHT)
+            points = np.column_stack([xy, np.full(4, self.height_offset)])
+            cube1, cube2, target1, target2 = points
+            if self.task == "T":
+                target2[2] += air
+            elif self.task == "A1":
+                target2[:] = cube2
+                points = points[:3]
+            gaps = np.linalg.norm(points[:, None] - points[None], axis=-1)
+            if np.all(gaps[np.triu_indices(len(points), 1)] >= MIN_SEPARATION):
+                return np.stack([cube1, cube2]), np.concatenate([target1, target2])
+
+    def _sample_goal(self) -> np.ndarray:
+        # The targets are drawn with the cubes in _reset_sim (they must keep clear of each other).
+        return self.goal.copy()
+
+    def _set_action(self, action: np.ndarray) -> None:
+        # As the Fetch base does, with cached ids: the fingers' position actuators track the current opening
+        # plus the command; the mocap moves to the gripper plus 5 cm times the command, at a fixed rotation.
+        self.data.ctrl[:] = self.data.qpos[self._actuator_qpos] + action[3]
+        self.data.mocap_pos[0] = self.data.xpos[self._grip_body] + 0.05 * action[:3]
+        self.data.mocap_quat[0] = self.data.xquat[self._grip_body] + _ROT_CTRL
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, float]]:
+        """One control step (20 substeps). Non-finite or misshapen actions raise ``ValueError``."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be finite, got {action}")
+        self._set_action(np.clip(action, -1.0, 1.0))
+        mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+        if self.render_mode == "human":
+            self.render()
+        obs = self._get_obs()
+        dist = cube_distances(obs["achieved_goal"], self.goal)
+        info = {
+            "is_success": float(success(obs["achieved_goal"], self.goal, self.task, self.delta)),
+            "is_success_nominal": float(success(obs["achieved_goal"], self.goal, self.task, NOMINAL_DELTA)),
+            "dist_cube1": float(dist[0]),
+            "dist_cube2": float(dist[1]),
+        }
+        reward = float(self.compute_reward(obs["achieved_goal"], self.goal, info))
+        return obs, reward, False, False, info
+
+    def _get_obs(self) -> dict[str, np.ndarray]:
+        d = self.data
+        grip_pos = d.site_xpos[self._grip_site]
+        cube_pos = d.site_xpos[self._cube_sites]
+        for jac, site in zip(self._jac, [self._grip_site, *self._cube_sites], strict=True):
+            mujoco.mj_jacSite(self.model, d, jac[0], jac[1], site)
+        vel = (self._jac @ d.qvel) * self._dt  # (site, [linear, angular], xyz), as the Fetch base computes
+        grip_velp = vel[0, 0]
+        obs = np.concatenate(
+            [
+                grip_pos,
+                cube_pos.ravel(),
+                (cube_pos - grip_pos).ravel(),
+                d.qpos[self._finger_qpos],
+                mat2euler(d.site_xmat[self._cube_sites].reshape(2, 3, 3)).ravel(),
+                (vel[1:, 0] - grip_velp).ravel(),
+                vel[1:, 1].ravel(),
+                grip_velp,
+                d.qvel[self._finger_qvel] * self._dt,
+            ]
+        )
+        return {"observation": obs, "achieved_goal": cube_pos.ravel(), "desired_goal": self.goal.copy()}
+
+    def _render_callback(self) -> None:
+        for site, target in zip(self._target_sites, self.goal.reshape(2, 3), strict=True):
+            self.model.site_pos[site] = target
+        self.model.site_rgba[self._target_sites[1], 3] = 0.0 if self.task == "A1" else 1.0
+        mujoco.mj_forward(self.model, self.data)
