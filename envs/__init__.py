@@ -14,14 +14,14 @@ if "MUJOCO_GL" not in os.environ:
     os.environ["MUJOCO_GL"] = _backend
     os.environ.setdefault("PYOPENGL_PLATFORM", _backend)
 
-from collections.abc import Callable  # noqa: E402
-from typing import Any  # noqa: E402
+from collections.abc import Callable
+from typing import Any
 
-import gymnasium as gym  # noqa: E402
-import gymnasium_robotics  # noqa: E402
-import numpy as np  # noqa: E402
+import gymnasium as gym
+import gymnasium_robotics
+import numpy as np
 
-from envs.two_cube import (  # noqa: E402
+from envs.two_cube import (
     NOMINAL_DELTA,
     OBS_CUBE1_POS,
     OBS_CUBE2_POS,

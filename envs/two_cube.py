@@ -159,7 +159,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self.model.vis.global_.offwidth = self.width
         self.model.vis.global_.offheight = self.height
         self._cache_ids()
-        self._env_setup(initial_qpos=self.initial_qpos)
+        self._env_setup(initial_qpos=_INITIAL_QPOS)
         self.initial_time = self.data.time
         self.initial_qpos = np.copy(self.data.qpos)
         self.initial_qvel = np.copy(self.data.qvel)
