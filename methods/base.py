@@ -80,8 +80,11 @@ class Method(abc.ABC):
     description: ClassVar[str]
     Config: ClassVar[type]
 
+    tensorboard_log: str | None = None
+    """Folder for SB3's TensorBoard logs (needs the ``tensorboard`` package); ``None``: no logs."""
+
     def __init__(self, config: Any | None = None) -> None:
-        self.config = config if config is not None else self.Config()
+        self.config = config if config is not None else self.Config(**getattr(self, "defaults", {}))
 
     @abc.abstractmethod
     def train(

@@ -1,9 +1,131 @@
-"""Subcommands of ``tatd`` owned by this package."""
+"""``tatd methods`` and ``tatd train``: list the methods; train one on its own (a quick per-method run)."""
 
 from __future__ import annotations
 
 import argparse
+import csv
+import json
+import platform
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
 
 
 def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
-    """Add this package's subcommands (and ``tatd bench`` targets) to the parser."""
+    """Add ``methods`` and ``train`` to ``tatd``."""
+    p = sub.add_parser("methods", help="list the registered methods")
+    p.set_defaults(func=list_methods)
+
+    p = sub.add_parser("train", help="train one method on its own and print its evaluated success")
+    p.add_argument("method")
+    p.add_argument("--steps", type=int, required=True, help="environment steps in all")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task", default="T", help="two-cube task (A1, A2, T) the method is trained for")
+    p.add_argument("--env", default=None, help="train and evaluate on this gymnasium id instead (e.g. FetchPush-v4)")
+    p.add_argument("--eval-task", default=None, help="task evaluated at each checkpoint (default: --task)")
+    p.add_argument("--eval-interval", type=int, default=10_000)
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a setting; VALUE is a TOML literal (e.g. n_envs=8, stages=['A1'])")
+    p.add_argument("--out", type=Path, default=None, help="folder for evals.csv, run.json and policy.pt")
+    p.set_defaults(func=train)
+
+
+def list_methods(args: argparse.Namespace) -> int:
+    from methods import REGISTRY
+
+    for name, cls in REGISTRY.items():
+        print(f"{name:18s} {cls.description}")
+    return 0
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["n_envs=8", "stages=['A1']"]`` -> ``{"n_envs": 8, "stages": ["A1"]}`` via TOML (no eval)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key.strip()] = value  # a bare string
+    return out
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from tqdm import tqdm
+
+    from methods import make_method
+    from methods.base import Budget, Policy
+    from protocols.evaluation import Evaluator
+
+    overrides = parse_overrides(args.set)
+    method = make_method(args.method, overrides)
+    task = args.env or args.task
+    eval_env = args.env or args.eval_task or args.task
+    stage_eval: dict[str, Evaluator] = {}
+    evaluator = Evaluator(eval_env)
+    start = time.time()
+    rows: list[dict[str, Any]] = []
+    out: Path | None = args.out
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        meta = {"method": args.method, "task": task, "seed": args.seed, "steps": args.steps,
+                "config": dataclasses.asdict(method.config), "command": " ".join(sys.argv),
+                "commit": git_commit(), "machine": f"{platform.processor() or platform.machine()}, "
+                f"{__import__('os').cpu_count()} cores", "python": platform.python_version()}
+        (out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
+    bar = tqdm(total=args.steps, desc=args.method, unit="step", dynamic_ncols=True)
+
+    def on_checkpoint(step: int, policy: Policy, extras: Any) -> dict[str, float]:
+        metrics = {"success": evaluator(policy, args.eval_episodes, seed=1_000_000)["success"]}
+        stage = extras.get("stage")
+        if stage and stage != eval_env and not args.env:
+            ev = stage_eval.setdefault(stage, Evaluator(stage))
+            metrics["success_stage"] = ev(policy, args.eval_episodes, seed=1_000_000, task=stage)["success"]
+        else:
+            metrics["success_stage"] = metrics["success"]
+        row = {"step": step, "minutes": round((time.time() - start) / 60, 3), **metrics, "seed": args.seed,
+               **{k: v for k, v in extras.items()}}
+        rows.append(row)
+        bar.update(step - bar.n)
+        bar.set_postfix(success=f"{metrics['success']:.2f}", stage=stage, delta=extras.get("delta"))
+        if out is not None:
+            write_csv(out / "evals.csv", rows)
+        return metrics
+
+    policy = method.train(task, Budget(args.steps, args.eval_interval), args.seed,
+                          on_checkpoint=on_checkpoint, workdir=out)
+    bar.close()
+    if out is not None:
+        policy.save(out / "policy.pt")
+    final = rows[-1]["success"] if rows else float("nan")
+    print(f"{args.method} on {eval_env}: success {final:.3f} at the nominal threshold after {args.steps} steps "
+          f"({(time.time() - start) / 60:.1f} min, {args.eval_episodes} episodes)")
+    return 0
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Write rows atomically (all keys seen, in first-seen order)."""
+    keys: list[str] = []
+    for row in rows:
+        keys += [k for k in row if k not in keys]
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(path)

@@ -1,0 +1,188 @@
+"""The DDPG+HER core: SB3's ``DDPG`` with the details where HER (Andrychowicz et al. 2017; baselines' her,
+Plappert et al. 2018) differs, each switchable for measurement.
+
+Kept from SB3: the algorithm class, its ``learn`` loop (collect ``train_freq`` steps, then ``train``), the
+policy classes and the HER buffer. Overridden hooks only: ``_sample_action`` (HER's exploration) and
+``train`` (normaliser update, target clipping, action L2, per-cycle polyak, optional demo BC loss with
+the Q-filter of Nair et al. 2018, separate actor and critic learning rates).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from stable_baselines3 import DDPG
+from stable_baselines3.common.utils import polyak_update
+
+from methods.buffer import CurriculumHerBuffer
+from methods.network import RunningMeanStd, extractors
+
+
+class HerDDPG(DDPG):
+    """DDPG with HER's training details.
+
+    :param actor_lr: actor learning rate (SB3's single ``learning_rate`` is ignored).
+    :param critic_lr: critic learning rate.
+    :param action_l2: L2 penalty on the actor's (tanh-bounded) action, added to the actor loss.
+    :param clip_target: clip critic targets to ``[-1/(1-gamma), 0]`` (sparse rewards in {-1, 0}).
+    :param random_eps: probability of a uniformly random action per step and sub-env.
+    :param polyak_per_cycle: update the targets once after all gradient steps of a cycle (HER) instead of
+        after every gradient step (SB3).
+    :param norm_eps: floor of the normaliser's std; ``norm_clip``: clip of normalised inputs.
+    :param demo_buffer: optional buffer of demonstrations; ``demo_batch`` of each batch come from it.
+    :param bc_lambda1: weight of the Q term of the actor loss when demos are used (Nair et al.: 1e-3).
+    :param bc_lambda2: weight of the behaviour-cloning term (Nair et al.: 1/128).
+    :param q_filter: apply the BC loss only where ``Q(s, a_demo) > Q(s, pi(s))``.
+    """
+
+    replay_buffer: CurriculumHerBuffer
+
+    def __init__(
+        self,
+        *args: Any,
+        actor_lr: float = 1e-3,
+        critic_lr: float = 1e-3,
+        action_l2: float = 1.0,
+        clip_target: bool = True,
+        random_eps: float = 0.3,
+        polyak_per_cycle: bool = True,
+        norm_eps: float = 0.01,
+        demo_buffer: CurriculumHerBuffer | None = None,
+        demo_batch: int = 0,
+        bc_lambda1: float = 1e-3,
+        bc_lambda2: float = 1.0 / 128,
+        q_filter: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        self.actor_lr = actor_lr
+        self.critic_lr = critic_lr
+        self.action_l2 = action_l2
+        self.clip_target = clip_target
+        self.random_eps = random_eps
+        self.polyak_per_cycle = polyak_per_cycle
+        self.norm_eps = norm_eps
+        self.demo_buffer = demo_buffer
+        self.demo_batch = demo_batch
+        self.bc_lambda1 = bc_lambda1
+        self.bc_lambda2 = bc_lambda2
+        self.q_filter = q_filter
+        super().__init__(*args, **kwargs)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        for group in self.actor.optimizer.param_groups:
+            group["lr"] = self.actor_lr
+        for group in self.critic.optimizer.param_groups:
+            group["lr"] = self.critic_lr
+        spaces = self.observation_space.spaces  # type: ignore[attr-defined]
+        self.obs_rms = RunningMeanStd(int(np.prod(spaces["observation"].shape)), self.norm_eps)
+        self.goal_rms = RunningMeanStd(int(np.prod(spaces["desired_goal"].shape)), self.norm_eps)
+        self._norm_pos = 0
+        self.last_train_stats: dict[str, float] = {}
+
+    # -- exploration ----------------------------------------------------------------------------------
+    def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:
+        """SB3's action (policy + Gaussian noise), replaced by a uniform random action w.p. ``random_eps``."""
+        action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
+        if self.random_eps > 0:
+            rand = np.random.uniform(-1.0, 1.0, size=buffer_action.shape).astype(buffer_action.dtype)
+            pick = np.random.uniform(size=(n_envs, 1)) < self.random_eps
+            buffer_action = np.where(pick, rand, buffer_action)
+            action = self.policy.unscale_action(buffer_action)
+        return action, buffer_action
+
+    # -- normaliser -----------------------------------------------------------------------------------
+    def update_normalizer(self) -> None:
+        """Add the transitions stored since the last call to the running statistics, then write the
+        statistics into every normaliser of the policy (online and target networks)."""
+        buf = self.replay_buffer
+        end = buf.pos if not buf.full or self._norm_pos < buf.pos else buf.pos + buf.buffer_size
+        idx = np.arange(self._norm_pos, end) % buf.buffer_size
+        self._norm_pos = buf.pos
+        if len(idx) == 0:
+            return
+        self.obs_rms.update(buf.observations["observation"][idx])
+        self.goal_rms.update(buf.observations["desired_goal"][idx])
+        self.goal_rms.update(buf.observations["achieved_goal"][idx])
+        for ext in extractors(self.policy):
+            ext.set_stats(self.obs_rms, self.goal_rms)
+
+    # -- one cycle of gradient steps ------------------------------------------------------------------
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        self.update_normalizer()
+        self.policy.set_training_mode(True)
+        clip_lo = -1.0 / (1.0 - self.gamma)
+        critic_losses, actor_losses, q_means, bc_fracs = [], [], [], []
+        for _ in range(gradient_steps):
+            self._n_updates += 1
+            data = self.replay_buffer.sample(batch_size - self.demo_batch)
+            obs, next_obs, actions, rewards, dones = (
+                data.observations,
+                data.next_observations,
+                data.actions,
+                data.rewards,
+                data.dones,
+            )
+            if self.demo_buffer is not None and self.demo_batch > 0:
+                demo = self.demo_buffer.sample(self.demo_batch)
+                obs = {k: th.cat([obs[k], demo.observations[k]]) for k in obs}
+                next_obs = {k: th.cat([next_obs[k], demo.next_observations[k]]) for k in next_obs}
+                actions = th.cat([actions, demo.actions])
+                rewards = th.cat([rewards, demo.rewards])
+                dones = th.cat([dones, demo.dones])
+
+            with th.no_grad():
+                next_q = self.critic_target(next_obs, self.actor_target(next_obs))[0]
+                target = rewards + (1 - dones) * self.gamma * next_q
+                if self.clip_target:
+                    target = target.clamp(clip_lo, 0.0)
+            q = self.critic(obs, actions)[0]
+            critic_loss = F.mse_loss(q, target)
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
+
+            pi = self.actor(obs)
+            q_pi = self.critic.q1_forward(obs, pi)
+            actor_loss = -q_pi.mean() + self.action_l2 * pi.pow(2).mean()
+            if self.demo_buffer is not None and self.demo_batch > 0:
+                n = self.demo_batch
+                mask = self.q_filter_mask(q[-n:], q_pi[-n:]) if self.q_filter else th.ones_like(q[-n:])
+                bc = (mask * (pi[-n:] - actions[-n:]).pow(2)).sum()
+                actor_loss = self.bc_lambda1 * actor_loss + self.bc_lambda2 * bc
+                bc_fracs.append(float(mask.mean()))
+            self.actor.optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor.optimizer.step()
+            if not self.polyak_per_cycle:
+                self._polyak()
+            critic_losses.append(critic_loss.item())
+            actor_losses.append(actor_loss.item())
+            q_means.append(q.mean().item())
+        if self.polyak_per_cycle:
+            self._polyak()
+        self.last_train_stats = {
+            "critic_loss": float(np.mean(critic_losses)),
+            "actor_loss": float(np.mean(actor_losses)),
+            "q_mean": float(np.mean(q_means)),
+        }
+        if bc_fracs:
+            self.last_train_stats["q_filter_pass"] = float(np.mean(bc_fracs))
+        for key, value in self.last_train_stats.items():
+            self.logger.record(f"train/{key}", value)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    @staticmethod
+    def q_filter_mask(q_demo: th.Tensor, q_pi: th.Tensor) -> th.Tensor:
+        """Nair et al.'s Q-filter: 1 where the demo action is better than the policy's, ``Q(s,a_d) > Q(s,pi(s))``."""
+        return (q_demo > q_pi).float().detach()
+
+    def _polyak(self) -> None:
+        polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+        polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "demo_buffer"]

@@ -1,0 +1,143 @@
+"""TATD's curriculum (the paper's Algorithm 1 and eq. 1) and the callbacks that wire training to the runner.
+
+Task and delta change on every sub-env at once, through ``env_method`` (SB3's recommended curriculum
+pattern), and only at cycle boundaries, so no episode mixes two tasks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from methods.base import CheckpointFn
+from methods.policy import SB3Policy
+
+
+def delta_schedule(i: int, anneal_iters: int, d0: float, dn: float) -> float:
+    """Eq. (1): ``D_ki = (D_kn - D_k0) / I_k * i + D_k0`` for ``i <= I_k``, else ``D_kn``."""
+    if anneal_iters <= 0 or i >= anneal_iters:
+        return dn
+    return (dn - d0) / anneal_iters * i + d0
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the curriculum: a task trained for at most ``steps`` env steps."""
+
+    task: str
+    steps: int
+    anneal_cycles: int
+
+
+class Curriculum:
+    """Stages ``A_1 .. A_N, T`` with delta annealed inside each (eq. 1); a stage ends at its budget, or
+    when the runner's evaluation of the stage at the nominal delta reaches ``converge_threshold``.
+    The last stage never ends early."""
+
+    def __init__(
+        self, stages: Sequence[Stage], d0: float, dn: float, converge_threshold: float | None
+    ) -> None:
+        if not stages:
+            raise ValueError("a curriculum needs at least one stage")
+        self.stages = list(stages)
+        self.d0, self.dn = d0, dn
+        self.converge_threshold = converge_threshold
+        self.k = 0
+        self.cycle = 0
+        self.stage_start = 0
+        self.converged = False
+
+    @property
+    def stage(self) -> Stage:
+        return self.stages[self.k]
+
+    @property
+    def delta(self) -> float:
+        return delta_schedule(self.cycle, self.stage.anneal_cycles, self.d0, self.dn)
+
+    def observe(self, metrics: Mapping[str, float] | None) -> None:
+        """Take the runner's evaluation of the current stage."""
+        thr = self.converge_threshold
+        if thr is not None and metrics and metrics.get("success_stage", 0.0) >= thr:
+            self.converged = True
+
+    def end_cycle(self, num_timesteps: int) -> bool:
+        """Advance one iteration; move to the next stage when this one is done. Returns True on a switch."""
+        self.cycle += 1
+        last = self.k == len(self.stages) - 1
+        over = num_timesteps - self.stage_start >= self.stage.steps
+        if not last and (over or self.converged):
+            self.k += 1
+            self.cycle = 0
+            self.stage_start = num_timesteps
+            self.converged = False
+            return True
+        return False
+
+
+class TrainingCallback(BaseCallback):
+    """Applies the curriculum at cycle ends and hands the policy to the runner every ``eval_interval``."""
+
+    def __init__(
+        self,
+        eval_interval: int,
+        on_checkpoint: CheckpointFn | None,
+        curriculum: Curriculum | None = None,
+        task: str = "T",
+    ) -> None:
+        super().__init__()
+        self.eval_interval = eval_interval
+        self.on_checkpoint = on_checkpoint
+        self.curriculum = curriculum
+        self.task = task
+        self.next_eval = eval_interval
+        self.last_eval_step = -1
+        self.history: list[dict[str, Any]] = []
+
+    def _apply(self) -> None:
+        if self.curriculum is not None:
+            self.training_env.env_method("set_task", self.curriculum.stage.task)
+            self.training_env.env_method("set_difficulty", self.curriculum.delta)
+
+    def _on_training_start(self) -> None:
+        self._apply()
+
+    def extras(self) -> dict[str, Any]:
+        model: Any = self.model
+        out: dict[str, Any] = {
+            "stage": self.curriculum.stage.task if self.curriculum else self.task,
+            "delta": self.curriculum.delta if self.curriculum else None,
+        }
+        if len(model.ep_success_buffer):
+            out["train_success"] = float(np.mean(model.ep_success_buffer))
+        out.update(getattr(model, "last_train_stats", {}))
+        return out
+
+    def checkpoint(self) -> None:
+        step = self.num_timesteps
+        extras = self.extras()
+        metrics = self.on_checkpoint(step, SB3Policy(self.model.policy), extras) if self.on_checkpoint else None
+        self.history.append({"step": step, **extras, **(metrics or {})})
+        if self.curriculum is not None:
+            self.curriculum.observe(metrics)
+        self.last_eval_step = step
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self.next_eval:
+            self.checkpoint()
+            while self.next_eval <= self.num_timesteps:
+                self.next_eval += self.eval_interval
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.curriculum is not None:
+            self.curriculum.end_cycle(self.num_timesteps)
+            self._apply()
+
+    def _on_training_end(self) -> None:
+        if self.last_eval_step != self.num_timesteps:
+            self.checkpoint()

@@ -1,0 +1,240 @@
+"""The methods built on the DDPG+HER core: TATD-HER, HER, DDPG, reward shaping, demo-overcoming and the
+TATD ablations. They differ only in their :class:`HerConfig` (and, for two, a reward term or a demo
+buffer), so a fix to the core reaches all of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+import envs
+from methods.base import Budget, CheckpointFn, Method, Policy
+from methods.buffer import CurriculumHerBuffer, ShapingFn
+from methods.core import HerDDPG
+from methods.curriculum import Curriculum, Stage, TrainingCallback
+from methods.network import policy_kwargs
+from methods.policy import SB3Policy
+
+
+@dataclass(frozen=True)
+class HerConfig:
+    """Settings of the DDPG+HER core (defaults: HER, baselines ``her/experiment/config.py``)."""
+
+    n_envs: int = 2
+    """W: vectorised envs = emulated HER workers; each collects ``episodes_per_env`` episodes per cycle."""
+    episodes_per_env: int = 2
+    """Episodes per env per training cycle (HER: 2 rollouts per worker)."""
+    gradient_steps: int = 40
+    """Gradient steps per cycle (HER: 40)."""
+    batch_per_env: int = 256
+    """Batch size per emulated worker; the batch is ``batch_per_env * n_envs`` (HER: 256 per worker)."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity in transitions (HER: 1e6)."""
+    gamma: float = 0.0
+    """Discount; 0 means HER's ``1 - 1/H`` from the env's horizon H."""
+    tau: float = 0.05
+    """Polyak step of the target networks (HER: polyak 0.95)."""
+    polyak_per_cycle: bool = True
+    """Update the targets once per cycle, after its gradient steps (HER), not after every step (SB3)."""
+    actor_lr: float = 1e-3
+    """Actor learning rate (HER: 1e-3; the paper: 3e-4)."""
+    critic_lr: float = 1e-3
+    """Critic learning rate (HER: 1e-3; the paper: 1e-4)."""
+    action_l2: float = 1.0
+    """L2 penalty on the actor's actions (HER: 1.0)."""
+    clip_target: bool = True
+    """Clip critic targets to [-1/(1-gamma), 0] (HER)."""
+    random_eps: float = 0.3
+    """Probability of a uniformly random exploration action (HER: 0.3)."""
+    noise_eps: float = 0.2
+    """Std of the Gaussian exploration noise on the policy's action (HER: 0.2)."""
+    her_k: int = 4
+    """'future' relabelling ratio k (HER: 4, i.e. 80% of a batch relabelled); 0 disables HER."""
+    norm_eps: float = 0.01
+    """Floor of the normaliser's std (HER: 0.01)."""
+    norm_clip: float = 5.0
+    """Clip of normalised inputs (HER: 5)."""
+    torch_threads: int = 1
+    """Torch threads per trial (trials are packed one per core)."""
+    shaping_scale: float = 0.0
+    """Scale of the potential-based shaping term (0: sparse reward only)."""
+    demos: int = 0
+    """Demonstration episodes from the scripted demonstrator (0: no demo buffer)."""
+    demo_batch: int = 128
+    """Demo transitions per batch when demos are used (Nair et al.: 128 of 1024)."""
+    bc_lambda1: float = 1e-3
+    """Weight of the Q term of the actor loss with demos (Nair et al.: 1e-3)."""
+    bc_lambda2: float = 1.0 / 128
+    """Weight of the behaviour-cloning loss (Nair et al.: 1/128)."""
+    q_filter: bool = True
+    """Apply the BC loss only where Q(s, a_demo) > Q(s, pi(s)) (Nair et al.)."""
+    stages: tuple[str, ...] = ("T",)
+    """Curriculum stages in order; the last one is the task trained until the budget ends."""
+    delta_start: float = 0.005
+    """D_k0 of eq. (1): the threshold at the start of each stage (0.005 = no annealing)."""
+    delta_end: float = 0.005
+    """D_kn of eq. (1): the nominal threshold each stage anneals to (0.5 cm)."""
+    anneal_fraction: float = 0.5
+    """I_k as a fraction of each stage's budget, in cycles (the paper does not give I_k)."""
+    stage_shares: tuple[float, ...] = ()
+    """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
+    converge_threshold: float = 0.9
+    """A stage ends early once the runner's success on it at the nominal delta reaches this."""
+
+
+def _check(config: HerConfig) -> None:
+    if config.n_envs < 1 or config.episodes_per_env < 1 or config.gradient_steps < 1:
+        raise ValueError("n_envs, episodes_per_env and gradient_steps must be >= 1")
+    for task in config.stages:
+        if task not in envs.TASKS:
+            raise ValueError(f"unknown curriculum stage {task!r}; expected one of {envs.TASKS}")
+    if config.stage_shares and len(config.stage_shares) != len(config.stages):
+        raise ValueError("stage_shares must have one entry per stage")
+    if not 0 < config.delta_end <= config.delta_start:
+        raise ValueError("need 0 < delta_end <= delta_start")
+
+
+def staged_potential(gamma: float, scale: float) -> ShapingFn:
+    """Potential-based shaping F = gamma * Phi(s') - Phi(s) (Ng et al. 1999) for task T, with
+    Phi = -scale * (|c1 - g1| + |c2 - g2| + |gripper - next cube|), the next cube being cube 1 until it
+    is within 5 cm of its target. Policy-invariant for any Phi."""
+
+    def phi(o: np.ndarray, g: np.ndarray) -> np.ndarray:
+        grip, c1, c2 = o[:, envs.OBS_GRIP_POS], o[:, envs.OBS_CUBE1_POS], o[:, envs.OBS_CUBE2_POS]
+        d1 = np.linalg.norm(c1 - g[:, 0:3], axis=-1)
+        d2 = np.linalg.norm(c2 - g[:, 3:6], axis=-1)
+        reach = np.where(d1 > 0.05, np.linalg.norm(grip - c1, axis=-1), np.linalg.norm(grip - c2, axis=-1))
+        return -scale * (d1 + d2 + reach)
+
+    def shaping(o: np.ndarray, o2: np.ndarray, g: np.ndarray) -> np.ndarray:
+        return (gamma * phi(o2, g) - phi(o, g)).astype(np.float32)
+
+    return shaping
+
+
+def horizon(vec_env: VecEnv) -> int:
+    spec = vec_env.get_attr("spec", indices=[0])[0]
+    return int(spec.max_episode_steps) if spec and spec.max_episode_steps else envs.MAX_EPISODE_STEPS
+
+
+class HerFamilyMethod(Method):
+    """A method on the DDPG+HER core; subclasses set ``name``, ``description`` and ``defaults``."""
+
+    Config: ClassVar[type] = HerConfig
+    defaults: ClassVar[Mapping[str, Any]] = {}
+    config: HerConfig
+
+    def stages(self, task: str) -> tuple[str, ...]:
+        """Curriculum stages for a run on ``task``: the configured ones on two-cube tasks, else the task."""
+        return self.config.stages if task in envs.TASKS or task in envs.ENV_IDS else (task,)
+
+    def build(self, task: str, budget: Budget, seed: int, workdir: Path | None) -> tuple[HerDDPG, Curriculum | None]:
+        cfg = self.config
+        _check(cfg)
+        th.set_num_threads(cfg.torch_threads)
+        stages = self.stages(task)
+        two_cube = stages[-1] in envs.TASKS
+        env_id = f"TwoCube-{stages[0]}-v0" if two_cube else stages[0]
+        vec_env = make_vec_env(envs.make_env, n_envs=cfg.n_envs, seed=seed, vec_env_cls=DummyVecEnv,
+                               env_kwargs={"task_or_env_id": env_id})
+        H = horizon(vec_env)
+        gamma = cfg.gamma or 1.0 - 1.0 / H
+        cycle_steps = cfg.episodes_per_env * H * cfg.n_envs
+        reward_env = vec_env.envs[0].unwrapped  # type: ignore[attr-defined]
+        buffer_kwargs: dict[str, Any] = {
+            "n_sampled_goal": cfg.her_k,
+            "goal_selection_strategy": "future",
+            "compute_reward": lambda ag, g: reward_env.compute_reward(ag, g, None),
+            "shaping": staged_potential(gamma, cfg.shaping_scale) if cfg.shaping_scale > 0 else None,
+        }
+        demo_buffer = self.demo_buffer(vec_env, stages[-1], seed, buffer_kwargs) if cfg.demos > 0 else None
+        model = HerDDPG(
+            "MultiInputPolicy",
+            vec_env,
+            buffer_size=cfg.buffer_size,
+            learning_starts=0,
+            batch_size=cfg.batch_per_env * cfg.n_envs,
+            tau=cfg.tau,
+            gamma=gamma,
+            train_freq=(cfg.episodes_per_env * H, "step"),
+            gradient_steps=cfg.gradient_steps,
+            action_noise=NormalActionNoise(np.zeros(4), cfg.noise_eps * np.ones(4)),
+            replay_buffer_class=CurriculumHerBuffer,
+            replay_buffer_kwargs=buffer_kwargs,
+            policy_kwargs={**policy_kwargs(), "features_extractor_kwargs": {"clip": cfg.norm_clip}},
+            actor_lr=cfg.actor_lr,
+            critic_lr=cfg.critic_lr,
+            action_l2=cfg.action_l2,
+            clip_target=cfg.clip_target,
+            random_eps=cfg.random_eps,
+            polyak_per_cycle=cfg.polyak_per_cycle,
+            norm_eps=cfg.norm_eps,
+            demo_buffer=demo_buffer,
+            demo_batch=cfg.demo_batch if demo_buffer is not None else 0,
+            bc_lambda1=cfg.bc_lambda1,
+            bc_lambda2=cfg.bc_lambda2,
+            q_filter=cfg.q_filter,
+            tensorboard_log=self.tensorboard_log,
+            seed=seed,
+            device="cpu",
+        )
+        curriculum = None
+        if two_cube:
+            steps = self.stage_budgets(stages, budget)
+            curriculum = Curriculum(
+                [Stage(t, s, int(cfg.anneal_fraction * s / cycle_steps)) for t, s in zip(stages, steps, strict=True)],
+                cfg.delta_start,
+                cfg.delta_end,
+                cfg.converge_threshold,
+            )
+        return model, curriculum
+
+    def stage_budgets(self, stages: tuple[str, ...], budget: Budget) -> list[int]:
+        if budget.stage_steps:
+            missing = [s for s in stages if s not in budget.stage_steps]
+            if missing:
+                raise ValueError(f"budget has no steps for stage(s) {missing} of method {self.name}")
+            return [budget.stage_steps[s] for s in stages]
+        shares = np.asarray(self.config.stage_shares or [1.0] * len(stages), dtype=float)
+        return [int(budget.total_steps * s / shares.sum()) for s in shares]
+
+    def demo_buffer(self, vec_env: VecEnv, task: str, seed: int, kwargs: dict[str, Any]) -> CurriculumHerBuffer:
+        from envs.demo import collect_demos
+
+        demos = collect_demos(task, self.config.demos, seed=10_000 + seed)
+        buffer = CurriculumHerBuffer(
+            buffer_size=demos["actions"].shape[0] * demos["actions"].shape[1] + 1,
+            observation_space=vec_env.observation_space,
+            action_space=vec_env.action_space,
+            env=vec_env,
+            device="cpu",
+            n_envs=1,
+            **kwargs,
+        )
+        for e in range(demos["actions"].shape[0]):
+            buffer.add_episode({k: demos[k][e] for k in ("obs", "achieved_goal", "desired_goal", "actions", "rewards")})
+        return buffer
+
+    def train(
+        self,
+        task: str,
+        budget: Budget,
+        seed: int,
+        *,
+        on_checkpoint: CheckpointFn | None = None,
+        workdir: str | Path | None = None,
+    ) -> Policy:
+        model, curriculum = self.build(task, budget, seed, Path(workdir) if workdir is not None else None)
+        callback = TrainingCallback(budget.eval_interval, on_checkpoint, curriculum, task=task)
+        model.learn(total_timesteps=budget.total_steps, callback=callback)
+        self.history = callback.history
+        return SB3Policy(model.policy)

@@ -1,0 +1,126 @@
+"""PPO (Schulman et al. 2017) on the sparse reward of T: SB3's PPO on the shared network and normaliser."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch as th
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+import envs
+from methods.base import Budget, CheckpointFn, Method, Policy
+from methods.curriculum import TrainingCallback
+from methods.her_family import horizon
+from methods.network import RunningMeanStd, extractors, policy_kwargs
+from methods.policy import SB3Policy
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Settings of PPO (SB3's defaults where not stated)."""
+
+    n_envs: int = 8
+    """Vectorised envs."""
+    episodes_per_env: int = 2
+    """Episodes per env per rollout (n_steps = episodes_per_env * H)."""
+    batch_size: int = 256
+    """Minibatch size."""
+    n_epochs: int = 10
+    """Epochs per rollout."""
+    learning_rate: float = 3e-4
+    """Adam learning rate."""
+    gamma: float = 0.0
+    """Discount; 0 means ``1 - 1/H``."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip_range: float = 0.2
+    """PPO clip range."""
+    ent_coef: float = 0.0
+    """Entropy bonus."""
+    norm_eps: float = 0.01
+    """Floor of the normaliser's std (the same normaliser as the DDPG core)."""
+    torch_threads: int = 1
+    """Torch threads per trial."""
+
+
+class NormalizerCallback(BaseCallback):
+    """HER's normaliser for PPO: statistics of the steps of a rollout apply from the next rollout on, so
+    the log-probabilities of a rollout and its update see the same inputs."""
+
+    def __init__(self, eps: float) -> None:
+        super().__init__()
+        self.eps = eps
+        self.pending: list[dict[str, np.ndarray]] = []
+
+    def _on_training_start(self) -> None:
+        space = self.model.observation_space
+        self.obs_rms = RunningMeanStd(int(np.prod(space["observation"].shape)), self.eps)  # type: ignore[index]
+        self.goal_rms = RunningMeanStd(int(np.prod(space["desired_goal"].shape)), self.eps)  # type: ignore[index]
+
+    def _on_step(self) -> bool:
+        self.pending.append(self.locals["new_obs"])
+        return True
+
+    def _on_rollout_start(self) -> None:
+        if not self.pending:
+            return
+        for obs in self.pending:
+            self.obs_rms.update(obs["observation"])
+            self.goal_rms.update(obs["desired_goal"])
+            self.goal_rms.update(obs["achieved_goal"])
+        self.pending.clear()
+        for ext in extractors(self.model.policy):
+            ext.set_stats(self.obs_rms, self.goal_rms)
+
+
+class PPOMethod(Method):
+    """SB3 PPO directly on T at the nominal delta, sparse reward."""
+
+    name: ClassVar[str] = "ppo"
+    description: ClassVar[str] = "PPO (SB3) on T with the sparse reward, shared network and normaliser"
+    Config: ClassVar[type] = PPOConfig
+    defaults: ClassVar[Mapping[str, Any]] = {}
+    config: PPOConfig
+
+    def train(
+        self,
+        task: str,
+        budget: Budget,
+        seed: int,
+        *,
+        on_checkpoint: CheckpointFn | None = None,
+        workdir: str | Path | None = None,
+    ) -> Policy:
+        cfg = self.config
+        th.set_num_threads(cfg.torch_threads)
+        env_id = f"TwoCube-{task}-v0" if task in envs.TASKS else task
+        vec_env = make_vec_env(envs.make_env, n_envs=cfg.n_envs, seed=seed, vec_env_cls=DummyVecEnv,
+                               env_kwargs={"task_or_env_id": env_id})
+        H = horizon(vec_env)
+        model = PPO(
+            "MultiInputPolicy",
+            vec_env,
+            learning_rate=cfg.learning_rate,
+            n_steps=cfg.episodes_per_env * H,
+            batch_size=cfg.batch_size,
+            n_epochs=cfg.n_epochs,
+            gamma=cfg.gamma or 1.0 - 1.0 / H,
+            gae_lambda=cfg.gae_lambda,
+            clip_range=cfg.clip_range,
+            ent_coef=cfg.ent_coef,
+            policy_kwargs=policy_kwargs(on_policy=True),
+            tensorboard_log=self.tensorboard_log,
+            seed=seed,
+            device="cpu",
+        )
+        training = TrainingCallback(budget.eval_interval, on_checkpoint, None, task=task)
+        model.learn(budget.total_steps, callback=CallbackList([NormalizerCallback(cfg.norm_eps), training]))
+        self.history = training.history
+        return SB3Policy(model.policy)
