@@ -25,16 +25,28 @@ _METHODS: list[type[Method]] = [
     _her_method("her", "HER (DDPG + 'future' relabelling, k=4) directly on T at 0.5 cm", {}),
     _her_method("ddpg", "DDPG on T at 0.5 cm, the same core without relabelling", {"her_k": 0}),
     PPOMethod,
-    _her_method("reward_shaping", "DDPG+HER on T with potential-based staged-distance shaping (Ng et al. 1999)",
-                {"shaping_scale": 10.0}),
-    _her_method("overcoming", "Nair et al. 2018: DDPG+HER + 100 scripted demos, BC loss with Q-filter",
-                {"demos": 100, "batch_per_env": 512}),
+    _her_method(
+        "reward_shaping",
+        "DDPG+HER on T with potential-based staged-distance shaping (Ng et al. 1999)",
+        {"shaping_scale": 10.0},
+    ),
+    _her_method(
+        "overcoming",
+        "Nair et al. 2018: DDPG+HER + 100 scripted demos, BC loss with Q-filter",
+        {"demos": 100, "batch_per_env": 512},
+    ),
     _her_method("tatd_her_no_tatd", "Ablation: TATD-HER's settings, no curriculum (T at 0.5 cm throughout)", _PAPER_LR),
     _her_method("tatd_her_no_her", "Ablation: TATD-HER's curriculum without HER relabelling", {**_TATD, "her_k": 0}),
-    _her_method("tatd_her_no_ta", "Ablation (beyond the paper): delta annealing on T only, no auxiliary tasks",
-                {**_TATD, "stages": ("T",)}),
-    _her_method("tatd_her_no_td", "Ablation (beyond the paper): A1 -> A2 -> T at a fixed 0.5 cm",
-                {**_TATD, "delta_start": 0.005}),
+    _her_method(
+        "tatd_her_no_ta",
+        "Ablation (beyond the paper): delta annealing on T only, no auxiliary tasks",
+        {**_TATD, "stages": ("T",)},
+    ),
+    _her_method(
+        "tatd_her_no_td",
+        "Ablation (beyond the paper): A1 -> A2 -> T at a fixed 0.5 cm",
+        {**_TATD, "delta_start": 0.005},
+    ),
 ]
 REGISTRY: dict[str, type[Method]] = {m.name: m for m in _METHODS}
 PAPER_ORDER: tuple[str, ...] = tuple(REGISTRY)
@@ -82,4 +94,13 @@ def make_method(name: str, overrides: Mapping[str, Any] | None = None) -> Method
     return REGISTRY[name](resolve_config(name, overrides)) if name in REGISTRY else resolve_config(name)
 
 
-__all__ = ["PAPER_ORDER", "REGISTRY", "Budget", "HerConfig", "Method", "Policy", "make_method", "resolve_config"]
+__all__ = [
+    "PAPER_ORDER",
+    "REGISTRY",
+    "Budget",
+    "HerConfig",
+    "Method",
+    "Policy",
+    "make_method",
+    "resolve_config",
+]

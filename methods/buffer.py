@@ -13,7 +13,6 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import torch as th
 from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 
@@ -100,5 +99,3 @@ class CurriculumHerBuffer(HerReplayBuffer):
                 np.array([last]),
                 [{"TimeLimit.truncated": last}],
             )
-
-

@@ -28,8 +28,13 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     p.add_argument("--eval-task", default=None, help="task evaluated at each checkpoint (default: --task)")
     p.add_argument("--eval-interval", type=int, default=10_000)
     p.add_argument("--eval-episodes", type=int, default=50)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a setting; VALUE is a TOML literal (e.g. n_envs=8, stages=['A1'])")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a setting; VALUE is a TOML literal (e.g. n_envs=8, stages=['A1'])",
+    )
     p.add_argument("--out", type=Path, default=None, help="folder for evals.csv, run.json and policy.pt")
     p.set_defaults(func=train)
 
@@ -83,10 +88,17 @@ def train(args: argparse.Namespace) -> int:
     out: Path | None = args.out
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        meta = {"method": args.method, "task": task, "seed": args.seed, "steps": args.steps,
-                "config": dataclasses.asdict(method.config), "command": " ".join(sys.argv),
-                "commit": git_commit(), "machine": f"{platform.processor() or platform.machine()}, "
-                f"{__import__('os').cpu_count()} cores", "python": platform.python_version()}
+        meta = {
+            "method": args.method,
+            "task": task,
+            "seed": args.seed,
+            "steps": args.steps,
+            "config": dataclasses.asdict(method.config),
+            "command": " ".join(sys.argv),
+            "commit": git_commit(),
+            "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
+            "python": platform.python_version(),
+        }
         (out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
     bar = tqdm(total=args.steps, desc=args.method, unit="step", dynamic_ncols=True)
 
@@ -98,8 +110,13 @@ def train(args: argparse.Namespace) -> int:
             metrics["success_stage"] = ev(policy, args.eval_episodes, seed=1_000_000, task=stage)["success"]
         else:
             metrics["success_stage"] = metrics["success"]
-        row = {"step": step, "minutes": round((time.time() - start) / 60, 3), **metrics, "seed": args.seed,
-               **{k: v for k, v in extras.items()}}
+        row = {
+            "step": step,
+            "minutes": round((time.time() - start) / 60, 3),
+            **metrics,
+            "seed": args.seed,
+            **{k: v for k, v in extras.items()},
+        }
         rows.append(row)
         bar.update(step - bar.n)
         bar.set_postfix(success=f"{metrics['success']:.2f}", stage=stage, delta=extras.get("delta"))
@@ -107,14 +124,17 @@ def train(args: argparse.Namespace) -> int:
             write_csv(out / "evals.csv", rows)
         return metrics
 
-    policy = method.train(task, Budget(args.steps, args.eval_interval), args.seed,
-                          on_checkpoint=on_checkpoint, workdir=out)
+    policy = method.train(
+        task, Budget(args.steps, args.eval_interval), args.seed, on_checkpoint=on_checkpoint, workdir=out
+    )
     bar.close()
     if out is not None:
         policy.save(out / "policy.pt")
     final = rows[-1]["success"] if rows else float("nan")
-    print(f"{args.method} on {eval_env}: success {final:.3f} at the nominal threshold after {args.steps} steps "
-          f"({(time.time() - start) / 60:.1f} min, {args.eval_episodes} episodes)")
+    print(
+        f"{args.method} on {eval_env}: success {final:.3f} at the nominal threshold after {args.steps} steps "
+        f"({(time.time() - start) / 60:.1f} min, {args.eval_episodes} episodes)"
+    )
     return 0
 
 

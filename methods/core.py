@@ -146,12 +146,11 @@ class HerDDPG(DDPG):
             self.critic.optimizer.step()
 
             pi = self.actor(obs)
-            q_pi = self.critic.q1_forward(obs, pi)
+            q_pi = self.critic.q1_forward(obs, pi)  # type: ignore[arg-type]
             actor_loss = -q_pi.mean() + self.action_l2 * pi.pow(2).mean()
             if self.demo_buffer is not None and self.demo_batch > 0:
                 n = self.demo_batch
-                mask = self.q_filter_mask(q[-n:], q_pi[-n:]) if self.q_filter else th.ones_like(q[-n:])
-                bc = (mask * (pi[-n:] - actions[-n:]).pow(2)).sum()
+                bc, mask = self.bc_loss(pi[-n:], actions[-n:], q[-n:], q_pi[-n:])
                 actor_loss = self.bc_lambda1 * actor_loss + self.bc_lambda2 * bc
                 bc_fracs.append(float(mask.mean()))
             self.actor.optimizer.zero_grad()
@@ -175,10 +174,14 @@ class HerDDPG(DDPG):
             self.logger.record(f"train/{key}", value)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
-    @staticmethod
-    def q_filter_mask(q_demo: th.Tensor, q_pi: th.Tensor) -> th.Tensor:
-        """Nair et al.'s Q-filter: 1 where the demo action is better than the policy's, ``Q(s,a_d) > Q(s,pi(s))``."""
-        return (q_demo > q_pi).float().detach()
+    def bc_loss(
+        self, pi_demo: th.Tensor, a_demo: th.Tensor, q_demo: th.Tensor, q_pi_demo: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Nair et al.'s behaviour cloning ``sum ||pi(s) - a_demo||^2`` over the demo samples the Q-filter
+        keeps, those with ``Q(s, a_demo) > Q(s, pi(s))`` (all of them when ``q_filter`` is off).
+        Returns the loss and the 0/1 mask of kept samples."""
+        mask = (q_demo > q_pi_demo).float().detach() if self.q_filter else th.ones_like(q_demo)
+        return (mask * (pi_demo - a_demo).pow(2)).sum(), mask
 
     def _polyak(self) -> None:
         polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)

@@ -38,9 +38,7 @@ class Curriculum:
     when the runner's evaluation of the stage at the nominal delta reaches ``converge_threshold``.
     The last stage never ends early."""
 
-    def __init__(
-        self, stages: Sequence[Stage], d0: float, dn: float, converge_threshold: float | None
-    ) -> None:
+    def __init__(self, stages: Sequence[Stage], d0: float, dn: float, converge_threshold: float | None) -> None:
         if not stages:
             raise ValueError("a curriculum needs at least one stage")
         self.stages = list(stages)

@@ -144,8 +144,13 @@ class HerFamilyMethod(Method):
         stages = self.stages(task)
         two_cube = stages[-1] in envs.TASKS
         env_id = f"TwoCube-{stages[0]}-v0" if two_cube else stages[0]
-        vec_env = make_vec_env(envs.make_env, n_envs=cfg.n_envs, seed=seed, vec_env_cls=DummyVecEnv,
-                               env_kwargs={"task_or_env_id": env_id})
+        vec_env = make_vec_env(
+            envs.make_env,
+            n_envs=cfg.n_envs,
+            seed=seed,
+            vec_env_cls=DummyVecEnv,
+            env_kwargs={"task_or_env_id": env_id},
+        )
         H = horizon(vec_env)
         gamma = cfg.gamma or 1.0 - 1.0 / H
         cycle_steps = cfg.episodes_per_env * H * cfg.n_envs
@@ -236,5 +241,5 @@ class HerFamilyMethod(Method):
         model, curriculum = self.build(task, budget, seed, Path(workdir) if workdir is not None else None)
         callback = TrainingCallback(budget.eval_interval, on_checkpoint, curriculum, task=task)
         model.learn(total_timesteps=budget.total_steps, callback=callback)
-        self.history = callback.history
+        self.model, self.history = model, callback.history
         return SB3Policy(model.policy)

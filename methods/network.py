@@ -59,10 +59,14 @@ class NormalizedGoalExtractor(BaseFeaturesExtractor):
     """
 
     def __init__(self, observation_space: gym.spaces.Dict, clip: float = 5.0) -> None:
-        obs_dim = int(np.prod(observation_space["observation"].shape))
-        goal_dim = int(np.prod(observation_space["desired_goal"].shape))
+        obs_dim = int(np.prod(observation_space["observation"].shape or ()))
+        goal_dim = int(np.prod(observation_space["desired_goal"].shape or ()))
         super().__init__(observation_space, features_dim=obs_dim + goal_dim)
         self.clip = clip
+        self.obs_mean: th.Tensor
+        self.obs_std: th.Tensor
+        self.goal_mean: th.Tensor
+        self.goal_std: th.Tensor
         self.register_buffer("obs_mean", th.zeros(obs_dim))
         self.register_buffer("obs_std", th.ones(obs_dim))
         self.register_buffer("goal_mean", th.zeros(goal_dim))
@@ -82,7 +86,7 @@ class NormalizedGoalExtractor(BaseFeaturesExtractor):
         g = ((desired_goal - self.goal_mean) / self.goal_std).clamp(-self.clip, self.clip)
         return th.cat([o, g], dim=-1)
 
-    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         return self.normalize(observations["observation"].float(), observations["desired_goal"].float())
 
 

@@ -29,7 +29,9 @@ class _Exported(nn.Module):
         if isinstance(self.policy, TD3Policy):
             return self.policy.actor(obs)
         assert isinstance(self.policy, ActorCriticPolicy)
-        latent = self.policy.mlp_extractor.forward_actor(self.policy.extract_features(obs))
+        features = self.policy.extract_features(obs)
+        assert isinstance(features, th.Tensor)
+        latent = self.policy.mlp_extractor.forward_actor(features)
         return self.policy.action_net(latent).clamp(-1.0, 1.0)
 
 

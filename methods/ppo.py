@@ -101,8 +101,13 @@ class PPOMethod(Method):
         cfg = self.config
         th.set_num_threads(cfg.torch_threads)
         env_id = f"TwoCube-{task}-v0" if task in envs.TASKS else task
-        vec_env = make_vec_env(envs.make_env, n_envs=cfg.n_envs, seed=seed, vec_env_cls=DummyVecEnv,
-                               env_kwargs={"task_or_env_id": env_id})
+        vec_env = make_vec_env(
+            envs.make_env,
+            n_envs=cfg.n_envs,
+            seed=seed,
+            vec_env_cls=DummyVecEnv,
+            env_kwargs={"task_or_env_id": env_id},
+        )
         H = horizon(vec_env)
         model = PPO(
             "MultiInputPolicy",
@@ -122,5 +127,5 @@ class PPOMethod(Method):
         )
         training = TrainingCallback(budget.eval_interval, on_checkpoint, None, task=task)
         model.learn(budget.total_steps, callback=CallbackList([NormalizerCallback(cfg.norm_eps), training]))
-        self.history = training.history
+        self.model, self.history = model, training.history
         return SB3Policy(model.policy)

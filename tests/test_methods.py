@@ -1,0 +1,195 @@
+"""Every method trains through the one interface; the core's details behave as HER's do."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+
+import envs
+import methods
+from methods.base import Budget
+from methods.buffer import CurriculumHerBuffer
+from methods.curriculum import Curriculum, Stage, delta_schedule
+from methods.policy import SB3Policy
+
+TINY_HER = {
+    "n_envs": 1,
+    "episodes_per_env": 1,
+    "gradient_steps": 2,
+    "batch_per_env": 32,
+    "buffer_size": 2_000,
+}
+TINY: dict[str, dict] = {name: dict(TINY_HER) for name in methods.REGISTRY}
+TINY["ppo"] = {"n_envs": 1, "episodes_per_env": 1, "batch_size": 50, "n_epochs": 1}
+TINY["overcoming"] = {**TINY_HER, "demos": 2, "demo_batch": 8}
+BUDGET = Budget(total_steps=300, eval_interval=150)
+
+
+def _train(name: str, seed: int = 0, budget: Budget = BUDGET) -> tuple[methods.Method, SB3Policy, list]:
+    method = methods.make_method(name, TINY[name])
+    calls: list = []
+    policy = method.train("T", budget, seed, on_checkpoint=lambda s, p, e: calls.append((s, dict(e))))
+    assert isinstance(policy, SB3Policy)
+    return method, policy, calls
+
+
+def _obs(seed: int = 3) -> dict[str, np.ndarray]:
+    obs, _ = envs.make_env("T").reset(seed=seed)
+    return obs
+
+
+@pytest.mark.parametrize("name", list(methods.REGISTRY))
+def test_every_method_trains_a_step_and_acts_in_bounds(name: str) -> None:
+    method, policy, calls = _train(name)
+    assert method.model._n_updates >= 1  # type: ignore[attr-defined]
+    assert [s for s, _ in calls] == [150, 300]  # the runner is handed the policy at each interval
+    assert all("stage" in e and "delta" in e for _, e in calls)
+    action = policy.act(_obs())
+    assert action.shape == (4,) and np.all(np.abs(action) <= 1.0)
+    batch = {k: np.stack([v, v]) for k, v in _obs().items()}
+    assert policy.act(batch).shape == (2, 4)
+
+
+@pytest.mark.parametrize("name", ["her", "ppo"])
+def test_same_seed_same_first_updates(name: str) -> None:
+    params = [_train(name, seed=7)[1].policy.parameters_to_vector() for _ in range(2)]
+    np.testing.assert_array_equal(params[0], params[1])
+    other = _train(name, seed=8)[1].policy.parameters_to_vector()
+    assert not np.array_equal(params[0], other)
+
+
+@pytest.mark.parametrize("name", ["tatd_her", "ppo"])
+def test_save_load_and_torchscript_give_the_same_actions(name: str, tmp_path: Path) -> None:
+    _, policy, _ = _train(name)
+    loaded = SB3Policy.load(policy.save(tmp_path / "policy.pt"))
+    obs = {k: np.stack([v, v * 1.01]) for k, v in _obs().items()}
+    np.testing.assert_allclose(policy.act(obs), loaded.act(obs), atol=1e-6)
+    scripted = th.jit.load(str(policy.export_torchscript(tmp_path / "actor.ts")))
+    with th.no_grad():
+        out = scripted(
+            th.as_tensor(obs["observation"], dtype=th.float32),
+            th.as_tensor(obs["desired_goal"], dtype=th.float32),
+        )
+    np.testing.assert_allclose(out.numpy(), policy.act(obs), atol=1e-5)
+
+
+def test_normaliser_stats_reach_every_network() -> None:
+    method, policy, _ = _train("her")
+    exts = list(methods.network.extractors(policy.policy))
+    assert len(exts) == 2  # online (actor = critic's) and target
+    model = method.model  # type: ignore[attr-defined]
+    np.testing.assert_allclose(exts[0].obs_mean.numpy(), model.obs_rms.mean, rtol=1e-5, atol=1e-6)
+    for ext in exts[1:]:
+        assert th.equal(ext.obs_std, exts[0].obs_std) and th.equal(ext.goal_mean, exts[0].goal_mean)
+    assert float(exts[0].obs_std.min()) >= 0.01 - 1e-7  # HER's floor
+
+
+def test_delta_schedule_matches_eq_1() -> None:
+    assert delta_schedule(0, 100, 0.05, 0.005) == pytest.approx(0.05)
+    assert delta_schedule(50, 100, 0.05, 0.005) == pytest.approx(0.0275)
+    assert delta_schedule(100, 100, 0.05, 0.005) == pytest.approx(0.005)
+    assert delta_schedule(1000, 100, 0.05, 0.005) == pytest.approx(0.005)
+
+
+def test_curriculum_ends_a_stage_at_its_budget_or_when_converged() -> None:
+    cur = Curriculum([Stage("A1", 1000, 4), Stage("A2", 1000, 4), Stage("T", 1000, 4)], 0.05, 0.005, 0.9)
+    deltas = []
+    for step in range(100, 1100, 100):
+        deltas.append(cur.delta)
+        cur.end_cycle(step)
+    assert deltas[:5] == pytest.approx([0.05, 0.03875, 0.0275, 0.01625, 0.005])
+    assert cur.stage.task == "A2" and cur.delta == pytest.approx(0.05)  # budget of A1 spent at 1000
+    cur.observe({"success_stage": 0.5})
+    assert not cur.end_cycle(1100)
+    cur.observe({"success_stage": 0.95})
+    assert cur.end_cycle(1200) and cur.stage.task == "T"
+    cur.observe({"success_stage": 1.0})
+    assert not cur.end_cycle(5000) and cur.stage.task == "T"  # the last stage never ends early
+
+
+def test_tatd_her_walks_its_stages_and_logs_them() -> None:
+    method = methods.make_method("tatd_her", TINY["tatd_her"])
+    calls: list = []
+    method.train(
+        "T",
+        Budget(900, 150, {"A1": 300, "A2": 300, "T": 300}),
+        0,
+        on_checkpoint=lambda s, p, e: calls.append(e),
+    )
+    assert [e["stage"] for e in calls] == ["A1", "A1", "A2", "A2", "T", "T"]
+    assert calls[0]["delta"] > calls[1]["delta"] >= 0.005 or calls[0]["delta"] == pytest.approx(0.005)
+    tasks = method.model.env.get_attr("task")  # type: ignore[attr-defined]
+    assert tasks == ["T"]
+
+
+def test_changing_delta_or_task_changes_stored_rewards() -> None:
+    env = envs.make_env("T")
+    base = env.unwrapped
+    buf = CurriculumHerBuffer(
+        100,
+        env.observation_space,
+        env.action_space,
+        env=None,
+        n_sampled_goal=0,  # type: ignore[arg-type]
+        compute_reward=lambda ag, g: base.compute_reward(ag, g, None),
+    )
+    obs, _ = env.reset(seed=0)
+    ep = {
+        "obs": np.repeat(obs["observation"][None], 11, 0),
+        "actions": np.zeros((10, 4)),
+        "rewards": -np.ones(10),
+    }
+    goal = obs["desired_goal"].copy()
+    ag = goal + np.array([0.02, 0, 0, 0.02, 0, 0])  # both cubes 2 cm from their targets
+    ep["achieved_goal"] = np.repeat(ag[None], 11, 0)
+    ep["desired_goal"] = np.repeat(goal[None], 11, 0)
+    buf.add_episode(ep)
+    base.set_difficulty(0.05)
+    assert np.all(buf.sample(16).rewards.numpy() == 0)
+    base.set_difficulty(0.005)
+    assert np.all(buf.sample(16).rewards.numpy() == -1)
+    ag2 = goal + np.array([0.002, 0, 0, 0.2, 0, 0])  # cube 1 placed, cube 2 far away
+    buf2 = CurriculumHerBuffer(
+        100,
+        env.observation_space,
+        env.action_space,
+        env=None,
+        n_sampled_goal=0,  # type: ignore[arg-type]
+        compute_reward=buf.compute_reward,
+    )
+    buf2.add_episode({**ep, "achieved_goal": np.repeat(ag2[None], 11, 0)})
+    assert np.all(buf2.sample(8).rewards.numpy() == -1)
+    base.set_task("A1")
+    assert np.all(buf2.sample(8).rewards.numpy() == 0)
+
+
+def test_q_filter_keeps_exactly_the_better_demo_samples() -> None:
+    method = methods.make_method("overcoming", TINY["overcoming"])
+    model, _ = method.build("T", BUDGET, seed=0, workdir=None)  # type: ignore[attr-defined]
+    demo = model.demo_buffer.sample(64)
+    obs, a_demo = demo.observations, demo.actions
+    with th.no_grad():
+        pi = model.actor(obs)
+        a_demo = th.where(th.arange(64)[:, None] % 2 == 0, pi, a_demo)  # half the rows: demo == policy
+        q_demo = model.critic(obs, a_demo)[0]
+        q_pi = model.critic.q1_forward(obs, pi)
+    loss, mask = model.bc_loss(pi, a_demo, q_demo, q_pi)
+    expected = (q_demo > q_pi).float()
+    assert th.equal(mask, expected)
+    assert mask[::2].sum() == 0  # a demo action equal to the policy's is never "better"
+    want = sum(float(((pi[i] - a_demo[i]) ** 2).sum()) for i in range(64) if expected[i])
+    assert float(loss) == pytest.approx(want, rel=1e-5)
+
+
+def test_unknown_method_or_setting_is_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        methods.make_method("nope")
+    with pytest.raises(ValueError, match=r"unknown setting.*n_env"):
+        methods.make_method("her", {"n_env": 3})
+    with pytest.raises(ValueError, match="'her_k' must be an integer"):
+        methods.make_method("her", {"her_k": "four"})
+    with pytest.raises(ValueError, match="unknown curriculum stage"):
+        methods.make_method("tatd_her", {"stages": ["A1", "B"]}).train("T", BUDGET, 0)
