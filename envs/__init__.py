@@ -73,9 +73,7 @@ def make_env(task_or_env_id: str, **kwargs: Any) -> gym.Env:
     return gym.make(env_id, **kwargs)
 
 
-def render_frames(
-    env: gym.Env, policy_fn: Callable[[Any], np.ndarray], seed: int, every: int = 10
-) -> list[np.ndarray]:
+def render_frames(env: gym.Env, policy_fn: Callable[[Any], np.ndarray], seed: int, every: int = 10) -> list[np.ndarray]:
     """Run one episode and return an RGB frame every ``every`` steps (first and last included).
 
     :param env: an env made with ``render_mode="rgb_array"``.
