@@ -189,6 +189,8 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         for adr, pos in zip(self._cube_qpos, cubes, strict=True):
             self.data.qpos[adr : adr + 2] = pos[:2]
         mujoco.mj_forward(self.model, self.data)
+        if self.task == "A1":  # cube 2's target is where it starts, exactly
+            self.goal[3:] = self.data.site_xpos[self._cube_sites[1]]
         return True
 
     def _sample_layout(self) -> tuple[np.ndarray, np.ndarray]:
