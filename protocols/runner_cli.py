@@ -1,9 +1,148 @@
-"""Subcommands of ``tatd`` owned by this package."""
+"""Subcommands of ``tatd`` owned by this package: ``tatd run`` and ``tatd status``."""
 
 from __future__ import annotations
 
 import argparse
+import os
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+METHODS_MODULE_ENV = "TATD_METHODS_MODULE"
+"""Environment variable naming the module with ``REGISTRY``/``make_method`` (default ``methods``; tests
+point it at their fake methods)."""
 
 
 def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
     """Add this package's subcommands (and ``tatd bench`` targets) to the parser."""
+    run = sub.add_parser("run", help="run a protocol's trials (methods x seeds) into a results store")
+    run.add_argument("protocol", help="protocol file, or the name of a shipped one (smoke, quick, paper)")
+    run.add_argument("--methods", type=_names, help="comma-separated subset of the protocol's methods")
+    run.add_argument("--seeds", type=_ints, help="comma-separated seeds instead of the protocol's")
+    run.add_argument("--threads", type=int, default=1, help="torch threads per trial (default 1)")
+    run.add_argument("--workers", type=int, help="trials at once (default: cores / threads)")
+    run.add_argument("--backend", choices=("local", "ray"), default="local")
+    run.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
+    run.add_argument("--out", type=Path, help="results folder (default results/PROTOCOL_NAME)")
+    run.add_argument("--tensorboard", action="store_true", help="ask methods for TensorBoard logs")
+    run.add_argument("--dry-run", action="store_true", help="validate, list trials and cost, run nothing")
+    run.set_defaults(func=cmd_run)
+
+    status = sub.add_parser("status", help="what a results store holds: done, running, failed")
+    status.add_argument("results", type=Path, help="results folder, e.g. results/quick")
+    status.set_defaults(func=cmd_status)
+
+
+def _names(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("expected comma-separated method names")
+    return names
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def git_commit(root: Path) -> str:
+    """``HEAD`` of the repository at ``root`` (``+dirty`` when the tree has changes), or ``unknown``."""
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``tatd run``: validate everything first (nothing is written on bad input), then run."""
+    from protocols import cost, runner
+    from protocols.spec import load_protocol, registry_checker
+    from protocols.trials import expand
+
+    module = os.environ.get(METHODS_MODULE_ENV, "methods")
+    protocol = load_protocol(args.protocol, registry_checker(module))
+    trials = expand(protocol, args.methods, args.seeds, module)
+    if args.threads <= 0:
+        raise ValueError(f"--threads: must be positive, got {args.threads}")
+    cores = os.cpu_count() or 1
+    workers = args.workers if args.workers is not None else max(1, cores // args.threads)
+    if workers <= 0:
+        raise ValueError(f"--workers: must be positive, got {workers}")
+    out: Path = args.out or Path("results") / protocol.name
+    todo, done = runner.pending(trials, out)
+    estimate = cost.estimate(todo, protocol.steps_per_second)
+    print(
+        f"protocol {protocol.name} ({protocol.path}): {len(trials)} trials, {len(done)} already done, "
+        f"{len(todo)} to run with {workers} workers x {args.threads} threads ({args.backend}) -> {out}"
+    )
+    print(estimate.line(cores if args.backend == "local" else len(todo)))
+    if args.dry_run:
+        for trial in trials:
+            print(f"  {trial.id}  {trial.method:<18} seed {trial.seed}  {trial.total_steps} steps")
+        return 0
+    provenance: dict[str, Any] = {
+        "protocol_file": str(Path(protocol.path).resolve()),
+        "command": shlex.join(["tatd", *sys.argv[1:]]) if sys.argv[0].endswith("tatd") else shlex.join(sys.argv),
+        "git_commit": git_commit(Path(__file__).resolve().parent.parent),
+        "backend": args.backend,
+    }
+    options = runner.RunOptions(
+        out=out,
+        workers=workers,
+        threads=args.threads,
+        backend=args.backend,
+        address=args.address,
+        methods_module=module,
+        tensorboard=args.tensorboard,
+        provenance=provenance,
+    )
+    try:
+        summary = runner.run(trials, options)
+    except KeyboardInterrupt:
+        print("interrupted: finished trials are kept; rerun the same command to go on", file=sys.stderr)
+        return 130
+    for line in summary.lines():
+        print(line)
+    print(f"status: tatd status {out}    report: tatd report {out}")
+    return 0 if summary.ok else 1
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    """``tatd status``: one line per trial folder, then counts."""
+    from protocols import store
+
+    root: Path = args.results
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such results folder")
+    states = store.scan(root)
+    if not states:
+        print(f"{root}: no trials yet")
+        return 0
+    print(f"{'method':<20} {'seed':>4}  {'status':<11} {'step':>9} {'success':>7}  {'wall':>8}  id")
+    for s in states:
+        total = s.record.get("settings", {}).get("budget", {}).get("total_steps", "?")
+        success = "" if s.last_success is None else f"{s.last_success:.3f}"
+        wall = s.record.get("wall_time_s")
+        wall_text = "" if wall is None else f"{float(wall):.0f}s"
+        print(
+            f"{s.method:<20} {s.seed:>4}  {s.status:<11} {f'{s.last_step}/{total}':>9} {success:>7}  "
+            f"{wall_text:>8}  {s.record.get('id', '')}"
+        )
+        if s.status == "failed":
+            print(f"{'':<27}{s.record.get('error', '')}")
+    counts = {k: sum(s.status == k for s in states) for k in store.STATUSES}
+    print(", ".join(f"{n} {k}" for k, n in counts.items() if n))
+    return 0

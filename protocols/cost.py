@@ -1,0 +1,51 @@
+"""Cost model of a protocol, printed before a run starts: CPU-hours from stated throughput assumptions."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from protocols.trials import Trial
+
+EVAL_STEPS_PER_SECOND = 1000.0
+"""Assumed environment steps per second of evaluation (deterministic actor, no updates) on one core."""
+
+EPISODE_STEPS = 150
+"""Assumed evaluation episode length (the paper's H = 150 for the two-cube task)."""
+
+
+@dataclass(frozen=True)
+class Cost:
+    """Estimated cost of running some trials."""
+
+    trials: int
+    """Number of trials."""
+    train_steps: int
+    """Environment steps of training, all trials together."""
+    eval_steps: int
+    """Environment steps of evaluation, all trials together (twice per checkpoint: task and stage)."""
+    cpu_hours: float
+    """Estimated CPU-hours (one core per trial)."""
+    steps_per_second: float
+    """The training-throughput assumption used."""
+
+    def wall_hours(self, cores: int) -> float:
+        """Wall-clock hours on ``cores`` cores running one single-threaded trial each."""
+        return self.cpu_hours / max(1, min(cores, self.trials)) if self.trials else 0.0
+
+    def line(self, cores: int) -> str:
+        """One line for people."""
+        return (
+            f"estimated cost: {self.trials} trials, {self.cpu_hours:.2f} CPU-hours "
+            f"(about {self.wall_hours(cores):.2f} h on {cores} cores), assuming {self.steps_per_second:g} "
+            f"training env steps/s per trial on one core and {EVAL_STEPS_PER_SECOND:g} evaluation steps/s "
+            f"with {EPISODE_STEPS}-step episodes (measure yours with `tatd bench train`)"
+        )
+
+
+def estimate(trials: list[Trial], steps_per_second: float) -> Cost:
+    """Cost of ``trials`` when training runs at ``steps_per_second`` per trial per core."""
+    train = sum(t.total_steps for t in trials)
+    evals = sum(2 * math.ceil(t.total_steps / t.eval_interval) * t.eval_episodes * EPISODE_STEPS for t in trials)
+    seconds = train / steps_per_second + evals / EVAL_STEPS_PER_SECOND
+    return Cost(len(trials), train, evals, seconds / 3600.0, steps_per_second)

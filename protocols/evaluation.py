@@ -1,0 +1,182 @@
+"""THE evaluation routine of the suite: every method is scored by this code, on the same seeded episodes.
+
+Success of an episode is ``info["is_success_nominal"]`` at its last step (the two-cube envs report success
+at the nominal 0.5 cm there whatever their training difficulty), falling back to ``info["is_success"]`` for
+envs without it (gymnasium-robotics' Fetch tasks), as HER's own evaluation counts it. The policy acts
+deterministically on a batch of env copies stepped in lockstep; episode ``i`` is reset with ``seed + i``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from methods.base import Policy
+
+EnvFactory = Callable[[str], gym.Env]
+"""``factory(env_id_or_task) -> env``."""
+
+NOMINAL_KEY = "is_success_nominal"
+"""Info key of success at the nominal threshold (0.5 cm) in the two-cube envs."""
+
+BATCH = 10
+"""Env copies stepped together (episodes are evaluated in groups of this size)."""
+
+
+def make_env(env_id: str) -> gym.Env:
+    """An env for a two-cube task name or id (via ``envs.make_env``) or any registered gymnasium id."""
+    try:
+        import envs
+
+        factory: EnvFactory | None = getattr(envs, "make_env", None)
+    except ImportError:
+        factory = None
+    if factory is not None:
+        try:
+            return factory(env_id)
+        except (KeyError, ValueError, gym.error.Error):
+            if env_id not in gym.envs.registry:
+                raise
+    if env_id not in gym.envs.registry:
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    return gym.make(env_id)
+
+
+def configure(env: gym.Env, task: str | None, delta: float | None) -> None:
+    """Set the task and difficulty of a two-cube env; envs without ``set_difficulty`` keep their own."""
+    base = env.unwrapped
+    if task is not None and hasattr(base, "set_task"):
+        base.set_task(task)
+    if delta is not None and hasattr(base, "set_difficulty"):
+        base.set_difficulty(delta)
+
+
+class Evaluator:
+    """Holds env copies of one env id so that repeated evaluations (one per checkpoint) reuse them."""
+
+    def __init__(self, env_id: str, batch: int = BATCH, factory: EnvFactory = make_env) -> None:
+        self.env_id = env_id
+        """Env id or two-cube task name the copies were made for."""
+        self.factory = factory
+        """Makes one env copy."""
+        self.batch = batch
+        """How many copies step together."""
+        self.envs: list[gym.Env] = []
+        """The copies made so far."""
+
+    def _copies(self, n: int) -> list[gym.Env]:
+        while len(self.envs) < n:
+            self.envs.append(self.factory(self.env_id))
+        return self.envs[:n]
+
+    def __call__(
+        self,
+        policy: Policy,
+        episodes: int,
+        seed: int,
+        *,
+        task: str | None = None,
+        delta: float = 0.005,
+        success_key: str = NOMINAL_KEY,
+    ) -> dict[str, float]:
+        """Evaluate ``policy`` on ``episodes`` episodes seeded ``seed + i``; see :func:`evaluate`."""
+        if episodes <= 0:
+            raise ValueError(f"episodes must be positive, got {episodes}")
+        successes: list[float] = []
+        returns: list[float] = []
+        lengths: list[int] = []
+        for start in range(0, episodes, self.batch):
+            group = self._copies(min(self.batch, episodes - start))
+            for env in group:
+                configure(env, task, delta)
+            seeds = [seed + start + i for i in range(len(group))]
+            ok, ret, length = _run_group(policy, group, seeds, success_key)
+            successes += ok
+            returns += ret
+            lengths += length
+        return {
+            "success": float(np.mean(successes)),
+            "mean_return": float(np.mean(returns)),
+            "mean_length": float(np.mean(lengths)),
+            "episodes": float(episodes),
+        }
+
+    def close(self) -> None:
+        """Close every copy."""
+        for env in self.envs:
+            env.close()
+        self.envs = []
+
+
+def evaluate(
+    policy: Policy,
+    env_id: str,
+    episodes: int,
+    seed: int,
+    *,
+    task: str | None = None,
+    delta: float = 0.005,
+    success_key: str = NOMINAL_KEY,
+) -> dict[str, float]:
+    """Success rate and mean return of ``policy`` acting deterministically.
+
+    :param policy: acts on a batch of observations (leading axis).
+    :param env_id: a two-cube id or task name (``"T"``, ``"TwoCube-A1-v0"``) or a gymnasium id.
+    :param episodes: number of episodes; episode ``i`` is reset with seed ``seed + i``.
+    :param task: two-cube task to set (``set_task``) before the episodes; ``None`` keeps the env's.
+    :param delta: difficulty (threshold, metres) to set with ``set_difficulty`` where the env has it.
+    :param success_key: info key counted as success (``is_success`` for success at ``delta`` rather than
+        at the nominal threshold); envs without it fall back to ``is_success``.
+    :return: ``success`` (fraction of episodes successful at their last step), ``mean_return``,
+        ``mean_length`` and ``episodes``.
+    """
+    evaluator = Evaluator(env_id)
+    try:
+        return evaluator(policy, episodes, seed, task=task, delta=delta, success_key=success_key)
+    finally:
+        evaluator.close()
+
+
+def episode_success(info: Mapping[str, Any], key: str = NOMINAL_KEY) -> bool:
+    """``info[key]`` (``is_success_nominal`` by default) when the env reports it, else ``is_success``."""
+    value = info.get(key, info.get("is_success", 0.0))
+    return bool(np.asarray(value).item())
+
+
+def _stack(observations: list[Any]) -> Any:
+    first = observations[0]
+    if isinstance(first, Mapping):
+        return {key: np.stack([np.asarray(o[key]) for o in observations]) for key in first}
+    return np.stack([np.asarray(o) for o in observations])
+
+
+def _run_group(
+    policy: Policy, group: list[gym.Env], seeds: list[int], success_key: str
+) -> tuple[list[float], list[float], list[int]]:
+    """Run one episode in each env of ``group`` in lockstep; finished envs repeat their last observation."""
+    observations = [env.reset(seed=s)[0] for env, s in zip(group, seeds, strict=True)]
+    n = len(group)
+    done = [False] * n
+    success = [0.0] * n
+    total = [0.0] * n
+    length = [0] * n
+    while not all(done):
+        actions = np.asarray(policy.act(_stack(observations), deterministic=True))
+        if actions.ndim == 1:
+            actions = actions[None]
+        for i, env in enumerate(group):
+            if done[i]:
+                continue
+            obs, reward, terminated, truncated, info = env.step(actions[i])
+            observations[i] = obs
+            total[i] += float(reward)
+            length[i] += 1
+            if terminated or truncated:
+                done[i] = True
+                success[i] = float(episode_success(info, success_key))
+    return success, total, length

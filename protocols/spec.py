@@ -1,0 +1,329 @@
+"""Protocol files: TOML in, validated frozen dataclasses out (no ``eval``, no free-form strings run as code).
+
+A protocol says which methods (with setting overrides) run on which seeds, with which budget, and how the
+runner evaluates them. Schema (every key but ``name``, ``seeds``, ``[budget]`` and ``[methods]`` has a
+default)::
+
+    name = "quick"
+    description = "every method, one seed"
+    task = "T"                                # what every method is trained for
+    seeds = [0]
+
+    [budget]
+    total_steps = 200_000                     # environment steps per trial, the same for every method
+    stage_steps = { A1 = 50_000, A2 = 50_000, T = 100_000 }   # curriculum methods; must sum to total
+
+    [eval]
+    interval = 10_000                         # environment steps between two evaluations
+    episodes = 20
+    task = "T"
+    delta = 0.005                             # metres: 0.5 cm, the paper's nominal threshold
+    seed = 10_000                             # episodes are seeded seed, seed+1, ... for every method
+
+    [cost]
+    steps_per_second = 150.0                  # assumed training throughput of one trial on one core
+
+    [methods.tatd_her]                        # one table per method, in the figure's order
+    [methods.her]
+    n_sampled_goal = 4                        # overrides of the method's Config
+
+Every problem is reported as one line ``FILE: KEY: PROBLEM`` by :class:`ProtocolError`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+NOMINAL_DELTA = 0.005
+"""The paper's nominal success threshold (0.5 cm), used when a protocol does not set ``eval.delta``."""
+
+SHIPPED_DIR = Path(__file__).resolve().parent
+"""Where the shipped protocols (smoke, quick, paper) live; ``tatd run quick`` finds ``quick.toml`` here."""
+
+
+class ProtocolError(ValueError):
+    """A protocol problem, rendered as one line naming the file, the key and the problem."""
+
+    def __init__(self, path: str | Path, key: str, problem: str) -> None:
+        super().__init__(f"{path}: {key}: {problem}")
+        self.path = str(path)
+        self.key = key
+        self.problem = problem
+
+
+@dataclass(frozen=True)
+class BudgetSpec:
+    """How long every trial trains."""
+
+    total_steps: int
+    """Environment steps per trial, the same for every method."""
+    stage_steps: Mapping[str, int] = field(default_factory=lambda: MappingProxyType({}))
+    """Per-stage steps for curriculum methods (``A1``, ``A2``, ``T``); sums to ``total_steps`` when set."""
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """How the runner evaluates every trial at each checkpoint."""
+
+    interval: int
+    """Environment steps between two evaluations (``Budget.eval_interval``)."""
+    episodes: int = 20
+    """Evaluation episodes per checkpoint."""
+    task: str = "T"
+    """Task (or env id) the reported success is measured on."""
+    delta: float = NOMINAL_DELTA
+    """Success threshold in metres for the reported success."""
+    seed: int = 10_000
+    """Episode ``i`` of every evaluation is reset with seed ``seed + i``: every method sees the same ones."""
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One method of a protocol."""
+
+    name: str
+    """Registry name (``methods.REGISTRY``)."""
+    overrides: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    """Settings that replace the method's ``Config`` defaults."""
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """A validated protocol file."""
+
+    name: str
+    """Protocol name; the default results folder is ``results/<name>``."""
+    path: str
+    """The file it was read from."""
+    methods: tuple[MethodSpec, ...]
+    """Methods in the order the report shows them."""
+    seeds: tuple[int, ...]
+    """Training seeds; every method runs every seed."""
+    budget: BudgetSpec
+    """Training budget of every trial."""
+    eval: EvalSpec
+    """Evaluation settings of every trial."""
+    task: str = "T"
+    """What every method is trained for."""
+    description: str = ""
+    """One line for people."""
+    steps_per_second: float = 150.0
+    """Cost-model assumption: environment steps per second of one trial on one core (with its updates)."""
+
+    def method(self, name: str) -> MethodSpec:
+        """The method called ``name``."""
+        for spec in self.methods:
+            if spec.name == name:
+                return spec
+        raise KeyError(name)
+
+
+_TOP_KEYS = {"name", "description", "task", "seeds", "budget", "eval", "cost", "methods"}
+_BUDGET_KEYS = {"total_steps", "stage_steps"}
+_EVAL_KEYS = {"interval", "episodes", "task", "delta", "seed"}
+_COST_KEYS = {"steps_per_second"}
+
+MethodChecker = Callable[[str, Mapping[str, Any]], None]
+"""``check(name, overrides)`` raises ``ValueError`` (or ``KeyError``) for an unknown method or setting."""
+
+
+def registry_checker(module_name: str = "methods") -> MethodChecker:
+    """A checker that builds each method with ``module.make_method(name, overrides)``."""
+
+    def check(name: str, overrides: Mapping[str, Any]) -> None:
+        module = importlib.import_module(module_name)
+        registry = getattr(module, "REGISTRY", None)
+        if registry is None:
+            raise ValueError(f"{module_name}.REGISTRY does not exist yet: no method can run")
+        if name not in registry:
+            raise ValueError(f"unknown method {name!r}; known: {', '.join(registry)}")
+        module.make_method(name, overrides)
+
+    return check
+
+
+def resolve_path(path_or_name: str | Path) -> Path:
+    """A protocol file: an existing path, or the name of a shipped protocol (``quick`` -> quick.toml)."""
+    path = Path(path_or_name)
+    if path.exists():
+        return path
+    shipped = SHIPPED_DIR / f"{path.name.removesuffix('.toml')}.toml"
+    if path.parent == Path(".") and shipped.exists():
+        return shipped
+    raise FileNotFoundError(f"{path}: no such protocol file (shipped: smoke, quick, paper)")
+
+
+def load_protocol(path_or_name: str | Path, check_method: MethodChecker | None = None) -> Protocol:
+    """Read and validate a protocol file; ``check_method`` validates method names and overrides.
+
+    :raises ProtocolError: for every problem, naming the file and the key.
+    """
+    path = resolve_path(path_or_name)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ProtocolError(path, "(file)", f"not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ProtocolError(path, "(file)", f"not UTF-8 text: {exc}") from None
+    return parse_protocol(raw, path, check_method)
+
+
+def parse_protocol(raw: Mapping[str, Any], path: str | Path, check_method: MethodChecker | None = None) -> Protocol:
+    """Validate a parsed TOML document (see the module docstring for the schema)."""
+    _no_unknown(raw, _TOP_KEYS, "", path)
+    name = _get(raw, "name", str, path, "")
+    if not name or "/" in name or name.startswith("."):
+        raise ProtocolError(path, "name", f"must be a plain non-empty name, got {name!r}")
+    description = _get(raw, "description", str, path, "", default="")
+    task = _get(raw, "task", str, path, "", default="T")
+
+    seeds_raw = raw.get("seeds")
+    if seeds_raw is None:
+        raise ProtocolError(path, "seeds", "missing (a list of integers)")
+    if not isinstance(seeds_raw, list) or not all(_is_int(s) for s in seeds_raw):
+        raise ProtocolError(path, "seeds", f"must be a list of integers, got {seeds_raw!r}")
+    seeds = tuple(int(s) for s in seeds_raw)
+    check_seeds(seeds, path, "seeds")
+
+    budget = _parse_budget(_table(raw, "budget", path, required=True), path)
+    evaluation = _parse_eval(_table(raw, "eval", path, required=False), budget.total_steps, path)
+    cost_raw = _table(raw, "cost", path, required=False)
+    _no_unknown(cost_raw, _COST_KEYS, "cost.", path)
+    sps = _get(cost_raw, "steps_per_second", float, path, "cost.", default=150.0)
+    if not sps > 0:
+        raise ProtocolError(path, "cost.steps_per_second", f"must be positive, got {sps}")
+    methods = _parse_methods(_table(raw, "methods", path, required=True), path, check_method)
+
+    return Protocol(
+        name=name,
+        path=str(path),
+        methods=methods,
+        seeds=seeds,
+        budget=budget,
+        eval=evaluation,
+        task=task,
+        description=description,
+        steps_per_second=float(sps),
+    )
+
+
+def _parse_budget(raw: Mapping[str, Any], path: str | Path) -> BudgetSpec:
+    _no_unknown(raw, _BUDGET_KEYS, "budget.", path)
+    total = _positive_int(raw, "total_steps", path, "budget.")
+    stages_raw = _table(raw, "stage_steps", path, required=False, prefix="budget.")
+    stages = {stage: _positive_int(stages_raw, stage, path, "budget.stage_steps.") for stage in stages_raw}
+    if stages and sum(stages.values()) != total:
+        raise ProtocolError(
+            path,
+            "budget.stage_steps",
+            f"sums to {sum(stages.values())} but budget.total_steps is {total} "
+            "(every method must get the same number of environment steps)",
+        )
+    return BudgetSpec(total, MappingProxyType(stages))
+
+
+def _parse_eval(raw: Mapping[str, Any], total: int, path: str | Path) -> EvalSpec:
+    _no_unknown(raw, _EVAL_KEYS, "eval.", path)
+    interval = _positive_int(raw, "interval", path, "eval.", default=max(1, total // 10))
+    if interval > total:
+        raise ProtocolError(path, "eval.interval", f"{interval} exceeds budget.total_steps {total}")
+    episodes = _positive_int(raw, "episodes", path, "eval.", default=20)
+    task = _get(raw, "task", str, path, "eval.", default="T")
+    delta = _get(raw, "delta", float, path, "eval.", default=NOMINAL_DELTA)
+    if not delta > 0:
+        raise ProtocolError(path, "eval.delta", f"must be positive (metres), got {delta}")
+    seed = _get(raw, "seed", int, path, "eval.", default=10_000)
+    return EvalSpec(interval, episodes, task, float(delta), seed)
+
+
+def _parse_methods(
+    raw: Mapping[str, Any], path: str | Path, check_method: MethodChecker | None
+) -> tuple[MethodSpec, ...]:
+    if not raw:
+        raise ProtocolError(path, "methods", "no method: add at least one [methods.NAME] table")
+    methods: list[MethodSpec] = []
+    for name, overrides in raw.items():
+        key = f"methods.{name}"
+        if not isinstance(overrides, dict):
+            raise ProtocolError(path, key, f"must be a table of setting overrides, got {overrides!r}")
+        if check_method is not None:
+            try:
+                check_method(name, overrides)
+            except (ValueError, KeyError, TypeError) as exc:
+                raise ProtocolError(path, key, _one_line(exc)) from None
+        methods.append(MethodSpec(name, MappingProxyType(dict(overrides))))
+    return tuple(methods)
+
+
+def check_seeds(seeds: tuple[int, ...], path: str | Path, key: str) -> None:
+    """Raise :class:`ProtocolError` for an empty, negative or duplicate seed list."""
+    if not seeds:
+        raise ProtocolError(path, key, "empty seed list")
+    duplicates = sorted({s for s in seeds if seeds.count(s) > 1})
+    if duplicates:
+        raise ProtocolError(path, key, f"duplicate seeds {duplicates}")
+    negative = [s for s in seeds if s < 0]
+    if negative:
+        raise ProtocolError(path, key, f"seeds must be non-negative, got {negative}")
+
+
+def _one_line(exc: BaseException) -> str:
+    text = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+    return " ".join(str(text).split())
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _no_unknown(table: Mapping[str, Any], known: set[str], prefix: str, path: str | Path) -> None:
+    for key in table:
+        if key not in known:
+            raise ProtocolError(path, f"{prefix}{key}", f"unknown key (known: {', '.join(sorted(known))})")
+
+
+def _table(raw: Mapping[str, Any], key: str, path: str | Path, *, required: bool, prefix: str = "") -> dict[str, Any]:
+    value = raw.get(key)
+    if value is None:
+        if required:
+            raise ProtocolError(path, f"{prefix}{key}", "missing table")
+        return {}
+    if not isinstance(value, dict):
+        raise ProtocolError(path, f"{prefix}{key}", f"must be a table, got {value!r}")
+    return value
+
+
+def _get(
+    raw: Mapping[str, Any],
+    key: str,
+    kind: type,
+    path: str | Path,
+    prefix: str,
+    default: Any = ...,
+) -> Any:
+    if key not in raw:
+        if default is ...:
+            raise ProtocolError(path, f"{prefix}{key}", "missing")
+        return default
+    value = raw[key]
+    if kind is float and _is_int(value):
+        value = float(value)
+    ok = _is_int(value) if kind is int else isinstance(value, kind)
+    if not ok:
+        raise ProtocolError(path, f"{prefix}{key}", f"must be {kind.__name__}, got {value!r}")
+    return value
+
+
+def _positive_int(raw: Mapping[str, Any], key: str, path: str | Path, prefix: str, default: int | None = None) -> int:
+    if key not in raw and default is not None:
+        return default
+    value = _get(raw, key, int, path, prefix)
+    if value <= 0:
+        raise ProtocolError(path, f"{prefix}{key}", f"must be a positive integer, got {value}")
+    return int(value)

@@ -1,0 +1,178 @@
+"""The results store: ``results/NAME/METHOD/seed-S/{trial.json, evals.csv, policy.*, train.log}``.
+
+Every file is written atomically (a temporary file in the same folder, fsync, then ``os.replace``), so a
+run killed at any moment, even with ``kill -9``, leaves either the old or the new version, never half of
+one. ``trial.json`` is written last when a trial finishes: a trial is done exactly when its ``trial.json``
+says ``status = "done"``, and everything it points to exists by then.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import fcntl
+import io
+import json
+import os
+import socket
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+TRIAL_FILE = "trial.json"
+EVALS_FILE = "evals.csv"
+LOG_FILE = "train.log"
+POLICY_STEM = "policy"
+LOCK_FILE = ".lock"
+
+EVAL_COLUMNS = (
+    "step",
+    "wall_time_s",
+    "success",
+    "success_stage",
+    "delta",
+    "stage",
+    "mean_return",
+    "mean_return_stage",
+    "eval_time_s",
+)
+"""Columns of ``evals.csv``: one row per checkpoint (success at the protocol's delta on its eval task,
+success on the current stage at its current delta)."""
+
+STATUSES = ("done", "running", "interrupted", "failed", "pending")
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder, fsync, rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.fchmod(fd, 0o644)
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Atomic :func:`atomic_write_bytes` of UTF-8 text."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: Path, data: Mapping[str, Any]) -> None:
+    """Atomic, indented JSON."""
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+
+
+def evals_csv(rows: Sequence[Mapping[str, Any]]) -> str:
+    """The text of ``evals.csv`` for ``rows`` (missing values are empty cells)."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=EVAL_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in EVAL_COLUMNS})
+    return buffer.getvalue()
+
+
+def read_json(path: Path) -> dict[str, Any] | None:
+    """The JSON in ``path``, or ``None`` when it is missing (atomic writes mean it is never partial)."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None
+
+
+def read_evals(path: Path) -> list[dict[str, str]]:
+    """Rows of an ``evals.csv`` (strings; empty list when missing)."""
+    try:
+        with path.open(newline="", encoding="utf-8") as handle:
+            return list(csv.DictReader(handle))
+    except FileNotFoundError:
+        return []
+
+
+@dataclass(frozen=True)
+class TrialState:
+    """What the store says about one trial folder."""
+
+    path: Path
+    """The ``METHOD/seed-S`` folder."""
+    method: str
+    """Method name."""
+    seed: int
+    """Training seed."""
+    status: str
+    """done, running, interrupted (was running, its process is gone), failed or pending."""
+    record: Mapping[str, Any]
+    """The ``trial.json`` content (empty when pending)."""
+    last_step: int
+    """Step of the last evaluation row (0 when none)."""
+    last_success: float | None
+    """Success of the last evaluation row."""
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with ``pid`` exists on this host."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def trial_state(folder: Path) -> TrialState:
+    """The state of the trial in ``folder`` (``.../METHOD/seed-S``)."""
+    record = read_json(folder / TRIAL_FILE) or {}
+    rows = read_evals(folder / EVALS_FILE)
+    status = str(record.get("status", "pending"))
+    if status == "running":
+        pid, host = record.get("pid"), record.get("host")
+        if host == socket.gethostname() and isinstance(pid, int) and not pid_alive(pid):
+            status = "interrupted"
+    last = rows[-1] if rows else {}
+    seed_text = folder.name.removeprefix("seed-")
+    return TrialState(
+        path=folder,
+        method=str(record.get("method", folder.parent.name)),
+        seed=int(record.get("seed", seed_text if seed_text.isdigit() else -1)),
+        status=status,
+        record=record,
+        last_step=int(float(last["step"])) if last.get("step") else 0,
+        last_success=float(last["success"]) if last.get("success") else None,
+    )
+
+
+def scan(root: Path) -> list[TrialState]:
+    """Every trial folder under a results root (``root/METHOD/seed-S``), sorted by method and seed."""
+    folders = sorted(p.parent for p in root.glob(f"*/seed-*/{TRIAL_FILE}"))
+    states = [trial_state(f) for f in folders]
+    return sorted(states, key=lambda s: (s.method, s.seed))
+
+
+@contextlib.contextmanager
+def run_lock(root: Path) -> Iterator[None]:
+    """Hold an exclusive lock on a results root for one run (released by the kernel even on ``kill -9``).
+
+    :raises RuntimeError: when another run holds it.
+    """
+    root.mkdir(parents=True, exist_ok=True)
+    handle = (root / LOCK_FILE).open("w")
+    try:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RuntimeError(f"{root}: another `tatd run` is writing here (lock {root / LOCK_FILE})") from None
+        handle.write(f"{socket.gethostname()} {os.getpid()}\n")
+        handle.flush()
+        yield
+    finally:
+        handle.close()

@@ -1,0 +1,264 @@
+"""One trial, in its own process: seed everything, train, evaluate at every checkpoint, store the results.
+
+``python -m protocols.worker`` reads a job (JSON) on stdin and runs it; the local backend starts one such
+process per trial with stdout and stderr going to the trial's ``train.log``. The Ray backend calls
+:func:`run_trial` inside a fresh Ray worker process.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import json
+import os
+import platform
+import random
+import socket
+import sys
+import time
+import traceback
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from protocols import store
+from protocols.trials import Trial
+
+PACKAGES = (
+    "tatd-suite",
+    "torch",
+    "stable-baselines3",
+    "gymnasium",
+    "gymnasium-robotics",
+    "mujoco",
+    "numpy",
+)
+"""Packages whose versions every ``trial.json`` records."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """A trial plus how to run it (none of this changes the result, so none of it is in the trial id)."""
+
+    trial: Trial
+    """What to run."""
+    folder: str
+    """Where its files go (``results/NAME/METHOD/seed-S`` or a scratch folder on a Ray node)."""
+    threads: int = 1
+    """torch intra-op threads (and OMP/MKL threads) of the trial."""
+    methods_module: str = "methods"
+    """Module with ``REGISTRY`` and ``make_method`` (tests point it at their fake methods)."""
+    tensorboard: bool = False
+    """Ask the method for TensorBoard logs in ``FOLDER/tensorboard`` (if its Config has ``tensorboard_log``)."""
+    provenance: Mapping[str, Any] = field(default_factory=dict)
+    """What the launching side knows: protocol file, command, git commit."""
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready dict read back by :meth:`from_json`."""
+        return {
+            "trial": self.trial.to_json(),
+            "folder": self.folder,
+            "threads": self.threads,
+            "methods_module": self.methods_module,
+            "tensorboard": self.tensorboard,
+            "provenance": dict(self.provenance),
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Job:
+        """Inverse of :meth:`to_json`."""
+        return cls(
+            trial=Trial.from_json(data["trial"]),
+            folder=data["folder"],
+            threads=int(data.get("threads", 1)),
+            methods_module=data.get("methods_module", "methods"),
+            tensorboard=bool(data.get("tensorboard", False)),
+            provenance=data.get("provenance", {}),
+        )
+
+
+def thread_env(threads: int) -> dict[str, str]:
+    """Environment variables that cap the BLAS/OpenMP threads of a trial process."""
+    n = str(threads)
+    return {"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n}
+
+
+def seed_everything(seed: int, threads: int) -> None:
+    """Seed Python, NumPy and torch, and set torch's thread counts (env and action space: the method)."""
+    import numpy as np
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads)
+    with contextlib.suppress(RuntimeError):  # only settable before the first parallel work
+        torch.set_num_interop_threads(1)
+
+
+def package_versions() -> dict[str, str]:
+    """Installed versions of :data:`PACKAGES`."""
+    versions = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def cpu_description() -> str:
+    """CPU model and core count of this host."""
+    model = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return f"{model} ({os.cpu_count()} logical cores)"
+
+
+def _clear_previous_attempt(folder: Path) -> int:
+    """Remove what a killed or failed earlier attempt left; returns the attempt number of this one."""
+    previous = store.read_json(folder / store.TRIAL_FILE) or {}
+    for path in [folder / store.EVALS_FILE, *folder.glob(f"{store.POLICY_STEM}.*")]:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+    return int(previous.get("attempt", 0)) + 1
+
+
+def run_trial(job: Job) -> str:
+    """Run ``job``; returns the final status (``done`` or ``failed``) that its ``trial.json`` records."""
+    trial = job.trial
+    folder = Path(job.folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    seed_everything(trial.seed, job.threads)
+    attempt = _clear_previous_attempt(folder)
+    started = time.time()
+    record: dict[str, Any] = {
+        "id": trial.id,
+        "method": trial.method,
+        "seed": trial.seed,
+        "protocol": trial.protocol,
+        "status": "running",
+        "attempt": attempt,
+        "settings": trial.settings,
+        "trial": trial.to_json(),
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "cpu": cpu_description(),
+        "threads": job.threads,
+        "versions": package_versions(),
+        "started_at": _iso(started),
+        **dict(job.provenance),
+    }
+    store.atomic_write_json(folder / store.TRIAL_FILE, record)
+    rows: list[dict[str, Any]] = []
+    try:
+        policy = _train(job, folder, rows, started)
+        record["policy_file"] = _save_policy(policy, folder)
+        record["policy_class"] = f"{type(policy).__module__}:{type(policy).__qualname__}"
+        record["status"] = "done"
+    except Exception as exc:
+        record["status"] = "failed"
+        record["error"] = f"{type(exc).__name__}: {exc}"
+        record["traceback"] = traceback.format_exc()
+        print(record["traceback"], file=sys.stderr, flush=True)
+    record["finished_at"] = _iso(time.time())
+    record["wall_time_s"] = round(time.time() - started, 3)
+    record["env_steps"] = rows[-1]["step"] if rows else 0
+    record["final_success"] = rows[-1]["success"] if rows else None
+    record["checkpoints"] = len(rows)
+    store.atomic_write_json(folder / store.TRIAL_FILE, record)
+    return str(record["status"])
+
+
+def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -> Any:
+    from methods.base import Budget
+    from protocols.evaluation import Evaluator
+
+    trial = job.trial
+    module = importlib.import_module(job.methods_module)
+    overrides = dict(trial.overrides)
+    if job.tensorboard and "tensorboard_log" in trial.config:
+        overrides["tensorboard_log"] = str(folder / "tensorboard")
+    method = module.make_method(trial.method, overrides)
+    budget = Budget(trial.total_steps, trial.eval_interval, dict(trial.stage_steps))
+    # two sets of env copies: one stays on the evaluation task and delta, one follows the current stage
+    nominal, staged = Evaluator(trial.eval_task), Evaluator(trial.eval_task)
+
+    def score(step: int, policy: Any, stage: str | None, delta: float | None) -> dict[str, Any]:
+        t0 = time.time()
+        main = nominal(policy, trial.eval_episodes, trial.eval_seed, task=None, delta=trial.eval_delta)
+        row: dict[str, Any] = {
+            "step": int(step),
+            "wall_time_s": round(t0 - started, 3),
+            "success": main["success"],
+            "mean_return": main["mean_return"],
+            "stage": stage or trial.eval_task,
+            "delta": round(trial.eval_delta if delta is None else float(delta), 6),
+        }
+        same = stage in (None, trial.eval_task) and (delta is None or float(delta) == trial.eval_delta)
+        if same:
+            row["success_stage"], row["mean_return_stage"] = main["success"], main["mean_return"]
+        else:
+            on_stage = staged(
+                policy,
+                trial.eval_episodes,
+                trial.eval_seed,
+                task=stage,
+                delta=row["delta"],
+                success_key="is_success",
+            )
+            row["success_stage"], row["mean_return_stage"] = on_stage["success"], on_stage["mean_return"]
+        row["eval_time_s"] = round(time.time() - t0, 3)
+        rows.append(row)
+        store.atomic_write_text(folder / store.EVALS_FILE, store.evals_csv(rows))
+        print(
+            f"step {row['step']}: success {row['success']:.3f} (stage {row['stage']} at "
+            f"{row['delta']:.4f}: {row['success_stage']:.3f})",
+            flush=True,
+        )
+        return row
+
+    def on_checkpoint(step: int, policy: Any, extras: Mapping[str, Any]) -> dict[str, float]:
+        stage = extras.get("stage")
+        delta = extras.get("delta")
+        row = score(step, policy, None if stage is None else str(stage), None if delta is None else delta)
+        return {"success": row["success"], "success_stage": row["success_stage"]}
+
+    try:
+        policy = method.train(trial.task, budget, trial.seed, on_checkpoint=on_checkpoint, workdir=folder / "work")
+        if not rows or rows[-1]["step"] < trial.total_steps:
+            last = rows[-1] if rows else {}
+            score(trial.total_steps, policy, last.get("stage"), last.get("delta"))
+    finally:
+        nominal.close()
+        staged.close()
+    return policy
+
+
+def _save_policy(policy: Any, folder: Path) -> str:
+    """Save atomically: to a hidden name, then rename to ``policy<suffix>``; returns the file name."""
+    stem = f".{store.POLICY_STEM}-{os.getpid()}"
+    written = Path(policy.save(folder / f"{stem}.pt"))
+    final = folder / f"{store.POLICY_STEM}{written.name.removeprefix(stem)}"
+    os.replace(written, final)
+    return final.name
+
+
+def _iso(t: float) -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(t))
+
+
+def main() -> int:
+    """Entry of a trial process: a :class:`Job` as JSON on stdin."""
+    job = Job.from_json(json.loads(sys.stdin.read()))
+    status = run_trial(job)
+    return 0 if status == "done" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,154 @@
+"""Protocol files: the shipped ones parse; every bad case is one line naming file, key and problem (exit 2)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+from protocols import cli
+from protocols.spec import ProtocolError, load_protocol, registry_checker
+from protocols.trials import expand
+
+FIXTURES = Path(__file__).parent / "fixtures"
+sys.path.insert(0, str(FIXTURES))
+
+PAPER_ORDER = [
+    "tatd_her",
+    "reward_shaping",
+    "overcoming",
+    "her",
+    "ddpg",
+    "ppo",
+    "tatd_her_no_tatd",
+    "tatd_her_no_her",
+    "tatd_her_no_ta",
+    "tatd_her_no_td",
+]
+
+GOOD = """
+name = "t"
+task = "FakeReach-v0"
+seeds = [0, 1]
+[budget]
+total_steps = 400
+stage_steps = { A1 = 100, A2 = 100, T = 200 }
+[eval]
+interval = 100
+episodes = 4
+task = "FakeReach-v0"
+[methods.fake_curriculum]
+[methods.fake_flat]
+final_gain = 0.5
+"""
+
+CHECK = registry_checker("fake_methods")
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "p.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("name", ["smoke", "quick", "paper"])
+def test_shipped_protocols_have_every_method_in_paper_order(name: str) -> None:
+    protocol = load_protocol(name)  # found by name in protocols/
+    assert [m.name for m in protocol.methods] == PAPER_ORDER
+    assert protocol.eval.task == "T" and protocol.eval.delta == 0.005
+    assert sum(protocol.budget.stage_steps.values()) == protocol.budget.total_steps
+    assert len(protocol.seeds) == (5 if name == "paper" else 1)
+
+
+def test_shipped_protocols_pass_the_real_registry_when_it_exists() -> None:
+    methods = pytest.importorskip("methods")
+    if not hasattr(methods, "REGISTRY"):
+        pytest.skip("methods.REGISTRY not written yet")
+    for name in ("smoke", "quick", "paper"):
+        load_protocol(name, registry_checker("methods"))
+
+
+def test_good_protocol_values(tmp_path: Path) -> None:
+    protocol = load_protocol(write(tmp_path, GOOD), CHECK)
+    assert protocol.seeds == (0, 1)
+    assert protocol.budget.total_steps == 400
+    assert dict(protocol.budget.stage_steps) == {"A1": 100, "A2": 100, "T": 200}
+    assert protocol.eval.episodes == 4 and protocol.eval.delta == 0.005
+    assert dict(protocol.method("fake_flat").overrides) == {"final_gain": 0.5}
+
+
+BAD = [
+    ("name = [", "(file)", "not valid TOML"),
+    (GOOD.replace("[methods.fake_flat]", "[methods.nope]"), "methods.nope", "unknown method 'nope'"),
+    (GOOD.replace("final_gain = 0.5", "learning_rat = 0.1"), "methods.fake_flat", "unknown setting"),
+    (GOOD.replace("seeds = [0, 1]", "seeds = []"), "seeds", "empty seed list"),
+    (GOOD.replace("seeds = [0, 1]", "seeds = [0, 1, 0]"), "seeds", "duplicate seeds [0]"),
+    (GOOD.replace("seeds = [0, 1]", "seeds = [0, 'a']"), "seeds", "list of integers"),
+    (GOOD.replace("seeds = [0, 1]\n", ""), "seeds", "missing"),
+    (GOOD.replace("total_steps = 400", "total_steps = 0"), "budget.total_steps", "positive integer"),
+    (GOOD.replace("A1 = 100", "A1 = -5"), "budget.stage_steps.A1", "positive integer"),
+    (GOOD.replace("T = 200", "T = 100"), "budget.stage_steps", "sums to 300"),
+    (GOOD.replace("interval = 100", "interval = 0"), "eval.interval", "positive integer"),
+    (GOOD.replace("episodes = 4", "episodes = 2.5"), "eval.episodes", "must be int"),
+    (GOOD.replace('name = "t"', 'name = "t"\nbudjet = 3'), "budjet", "unknown key"),
+    (GOOD.replace("[methods.fake_curriculum]\n[methods.fake_flat]\nfinal_gain = 0.5", ""), "methods", ""),
+]
+
+
+@pytest.mark.parametrize(("text", "key", "problem"), BAD, ids=[b[1] + ":" + b[2][:12] for b in BAD])
+def test_bad_protocol_is_one_clear_line(tmp_path: Path, text: str, key: str, problem: str) -> None:
+    path = write(tmp_path, text)
+    with pytest.raises(ProtocolError) as info:
+        load_protocol(path, CHECK)
+    message = str(info.value)
+    assert message.startswith(f"{path}: {key}: ")
+    assert problem in message
+    assert "\n" not in message
+
+
+def test_cli_bad_protocol_exits_2_and_writes_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setenv("TATD_METHODS_MODULE", "fake_methods")
+    path = write(tmp_path, GOOD.replace("seeds = [0, 1]", "seeds = [3, 3]"))
+    out = tmp_path / "results"
+    assert cli.main(["run", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"tatd run: error: {path}: seeds: duplicate seeds [3]"
+    assert not out.exists()
+    # a --seeds override is checked the same way
+    assert cli.main(["run", str(write(tmp_path, GOOD)), "--seeds", "1,1", "--out", str(out)]) == 2
+    assert "--seeds: duplicate seeds [1]" in capsys.readouterr().err
+    assert cli.main(["run", str(tmp_path / "missing.toml")]) == 2
+    assert "no such protocol file" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_expansion_and_ids(tmp_path: Path) -> None:
+    protocol = load_protocol(write(tmp_path, GOOD), CHECK)
+    trials = expand(protocol, methods_module="fake_methods")
+    assert [(t.method, t.seed) for t in trials] == [
+        ("fake_curriculum", 0),
+        ("fake_curriculum", 1),
+        ("fake_flat", 0),
+        ("fake_flat", 1),
+    ]
+    ids = [t.id for t in trials]
+    assert len(set(ids)) == 4 and all(len(i) == 12 for i in ids)
+    assert ids == [t.id for t in expand(protocol, methods_module="fake_methods")]  # stable
+    flat = trials[2]
+    assert flat.config["final_gain"] == 0.5 and flat.config["sleep_s"] == 0.0  # resolved, defaults included
+    assert flat.relpath == Path("fake_flat/seed-0")
+    # the id depends on settings, not on the protocol's name; spelling a default out changes nothing
+    renamed = load_protocol(write(tmp_path, GOOD.replace('name = "t"', 'name = "other"')), CHECK)
+    assert [t.id for t in expand(renamed, methods_module="fake_methods")] == ids
+    spelled = GOOD.replace("[methods.fake_curriculum]", "[methods.fake_curriculum]\nfinal_gain = 1.0")
+    assert expand(load_protocol(write(tmp_path, spelled), CHECK), methods_module="fake_methods")[0].id == ids[0]
+    changed = load_protocol(write(tmp_path, GOOD.replace("episodes = 4", "episodes = 5")), CHECK)
+    assert not set(ids) & {t.id for t in expand(changed, methods_module="fake_methods")}
+    # --methods / --seeds
+    subset = expand(protocol, ["fake_flat"], [7], methods_module="fake_methods")
+    assert [(t.method, t.seed) for t in subset] == [("fake_flat", 7)]
+    with pytest.raises(ProtocolError, match="--methods: \\['her'\\] not in this protocol"):
+        expand(protocol, ["her"], methods_module="fake_methods")

@@ -1,0 +1,245 @@
+"""The runner: evaluation, local runs, resume, failure isolation, kill -9, status, and Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocols import cli, store
+from protocols.evaluation import Evaluator, evaluate
+from protocols.runner import RunOptions, run
+from protocols.spec import load_protocol, registry_checker
+from protocols.trials import expand
+
+FIXTURES = Path(__file__).parent / "fixtures"
+sys.path.insert(0, str(FIXTURES))
+
+from fake_methods import ENV_ID, GainPolicy  # noqa: E402
+
+FAKE = (FIXTURES / "fake.toml").read_text()
+
+
+@pytest.fixture(autouse=True)
+def fake_registry(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Trial processes import the fake methods too."""
+    monkeypatch.setenv("TATD_METHODS_MODULE", "fake_methods")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(FIXTURES), str(Path.cwd())]))
+
+
+def protocol_file(tmp_path: Path, text: str = FAKE, **replace: str) -> Path:
+    for old, new in replace.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / "proto.toml"
+    path.write_text(text)
+    return path
+
+
+def cli_process(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "protocols.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def starts(marker: Path) -> list[str]:
+    return (marker / "starts.txt").read_text().splitlines() if (marker / "starts.txt").exists() else []
+
+
+# --- evaluation -------------------------------------------------------------------------------------
+
+
+def test_evaluate_counts_nominal_success_at_the_last_step() -> None:
+    assert evaluate(GainPolicy(1.0), ENV_ID, 12, seed=5) == pytest.approx(
+        {
+            "success": 1.0,
+            "mean_return": evaluate(GainPolicy(1.0), ENV_ID, 12, seed=5)["mean_return"],
+            "mean_length": 10.0,
+            "episodes": 12.0,
+        }
+    )
+    assert evaluate(GainPolicy(0.0), ENV_ID, 12, seed=5)["success"] == 0.0
+    # a loose delta makes is_success easy, but success counts is_success_nominal (0.5 cm)
+    half = GainPolicy(0.3)
+    loose = evaluate(half, ENV_ID, 20, seed=5, delta=0.2, success_key="is_success")
+    nominal = evaluate(half, ENV_ID, 20, seed=5, delta=0.2)
+    assert loose["success"] > nominal["success"]
+
+
+def test_evaluate_same_seeded_episodes_whatever_the_batch() -> None:
+    policy = GainPolicy(0.35)
+    one = Evaluator(ENV_ID, batch=1)(policy, 13, seed=100)
+    many = Evaluator(ENV_ID, batch=5)(policy, 13, seed=100)
+    assert one == many
+    assert 0.0 < one["success"] < 1.0
+    # episode i is reset with seed + i: 13 episodes from 100 contain the 12 from 101
+    later = Evaluator(ENV_ID)(policy, 12, seed=101)
+    ok_first = Evaluator(ENV_ID)(policy, 1, seed=100)["success"]
+    assert one["success"] * 13 == pytest.approx(ok_first + later["success"] * 12)
+
+
+def test_evaluate_falls_back_to_is_success_on_fetch() -> None:
+    class Reach(GainPolicy):
+        def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
+            move = np.clip(10 * (obs["desired_goal"] - obs["achieved_goal"]), -1, 1)
+            return np.concatenate([move, np.zeros((*move.shape[:-1], 1))], axis=-1)
+
+    result = evaluate(Reach(1.0), "FetchReach-v4", 3, seed=0)
+    assert result["success"] == 1.0 and result["mean_length"] == 50.0
+    assert evaluate(GainPolicy(0.0), "FetchReach-v4", 3, seed=0)["success"] == 0.0
+
+
+# --- local runs -------------------------------------------------------------------------------------
+
+
+def test_local_run_stores_everything_and_resume_skips(tmp_path: Path) -> None:
+    marker = tmp_path / "marker"
+    marker.mkdir()
+    path = protocol_file(tmp_path, **{"[methods.fake_flat]": f"[methods.fake_flat]\nmarker_dir = '{marker}'"})
+    protocol = load_protocol(path, registry_checker("fake_methods"))
+    trials = expand(protocol, methods_module="fake_methods")
+    out = tmp_path / "out"
+    summary = run(trials, RunOptions(out=out, workers=2, methods_module="fake_methods"))
+    assert summary.ok and len(summary.done) == 4
+    record = json.loads((out / "fake_flat/seed-1/trial.json").read_text())
+    assert record["status"] == "done" and record["id"] == trials[3].id
+    assert record["settings"]["seed"] == 1 and record["versions"]["numpy"] == np.__version__
+    assert record["policy_file"] == "policy.pt" and (out / "fake_flat/seed-1/policy.pt").exists()
+    assert record["env_steps"] == 400 and record["wall_time_s"] > 0 and record["threads"] == 1
+    rows = store.read_evals(out / "fake_curriculum/seed-0/evals.csv")
+    assert [int(r["step"]) for r in rows] == [100, 200, 300, 400]
+    assert [r["stage"] for r in rows] == ["A1", "A2", "T", "T"]
+    assert float(rows[2]["delta"]) == pytest.approx(0.0275)  # stage T halfway through its difficulty ramp
+    assert float(rows[-1]["success"]) >= float(rows[0]["success"])
+    assert "step 400: success" in (out / "fake_curriculum/seed-0/train.log").read_text()
+    assert not list(out.rglob(".*.tmp"))  # no leftovers of atomic writes
+    assert sorted(starts(marker)) == ["fake_flat 0", "fake_flat 1"]
+    # rerun: everything is skipped, nothing is retrained
+    again = run(trials, RunOptions(out=out, workers=2, methods_module="fake_methods"))
+    assert len(again.skipped) == 4 and not again.done
+    assert len(starts(marker)) == 2
+
+
+def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = protocol_file(tmp_path, **{"final_gain = 0.9": "fail_at_step = 200"})
+    out = tmp_path / "out"
+    assert cli.main(["run", str(path), "--out", str(out), "--workers", "2"]) == 1
+    printed = capsys.readouterr().out
+    assert "2 done, 0 already done, 2 failed" in printed
+    assert "FAILED fake_flat seed 0: RuntimeError: fake failure at step 200" in printed
+    failed = json.loads((out / "fake_flat/seed-0/trial.json").read_text())
+    assert failed["status"] == "failed" and "fake failure at step 200" in failed["traceback"]
+    assert "Traceback" in failed["traceback"]
+    assert json.loads((out / "fake_curriculum/seed-1/trial.json").read_text())["status"] == "done"
+    assert cli.main(["status", str(out)]) == 0
+    status = capsys.readouterr().out
+    assert "2 done, 2 failed" in status and "RuntimeError: fake failure" in status
+
+
+def wait_for(predicate, timeout: float = 60.0) -> None:  # type: ignore[no-untyped-def]
+    end = time.time() + timeout
+    while not predicate():
+        assert time.time() < end, "timed out"
+        time.sleep(0.2)
+
+
+def test_sigkill_of_a_trial_then_rerun_finishes_it_without_redoing_others(tmp_path: Path) -> None:
+    marker = tmp_path / "marker"
+    marker.mkdir()
+    slow = f"[methods.fake_flat]\nmarker_dir = '{marker}'\nsleep_s = 1.0"
+    path = protocol_file(
+        tmp_path,
+        **{"[methods.fake_flat]": slow, "[methods.fake_curriculum]\n": "", "seeds = [0, 1]": "seeds = [0, 1]"},
+    )
+    out = tmp_path / "out"
+    runner = cli_process("run", str(path), "--out", str(out), "--workers", "1")
+    victim = out / "fake_flat/seed-0"
+    wait_for(lambda: len(store.read_evals(victim / "evals.csv")) >= 1)
+    pid = json.loads((victim / "trial.json").read_text())["pid"]
+    os.kill(pid, signal.SIGKILL)
+    output, _ = runner.communicate(timeout=120)
+    assert runner.returncode == 1, output
+    assert "trial process killed by signal 9 (SIGKILL)" in output
+    assert store.trial_state(out / "fake_flat/seed-1").status == "done"
+    assert store.trial_state(victim).status == "failed"
+    assert starts(marker) == ["fake_flat 0", "fake_flat 1"]
+    rerun = cli_process("run", str(path), "--out", str(out), "--workers", "1")
+    output, _ = rerun.communicate(timeout=120)
+    assert rerun.returncode == 0, output
+    assert "1 done, 1 already done, 0 failed" in output
+    assert starts(marker) == ["fake_flat 0", "fake_flat 1", "fake_flat 0"]  # only the killed one again
+    rows = store.read_evals(victim / "evals.csv")
+    assert [int(r["step"]) for r in rows] == [100, 200, 300, 400]  # one clean attempt, nothing duplicated
+    assert json.loads((victim / "trial.json").read_text())["attempt"] == 2
+
+
+def test_sigkill_of_the_runner_loses_no_finished_trial(tmp_path: Path) -> None:
+    marker = tmp_path / "marker"
+    marker.mkdir()
+    slow = f"[methods.fake_flat]\nmarker_dir = '{marker}'\nsleep_s = 0.5"
+    path = protocol_file(tmp_path, **{"[methods.fake_flat]": slow, "[methods.fake_curriculum]\n": ""})
+    out = tmp_path / "out"
+    runner = cli_process("run", str(path), "--out", str(out), "--workers", "1")
+    wait_for(lambda: len(store.read_evals(out / "fake_flat/seed-1/evals.csv")) >= 1)
+    runner.kill()
+    runner.communicate(timeout=30)
+    # the trial process dies with its runner (no orphan keeps training); the store says so
+    wait_for(lambda: store.trial_state(out / "fake_flat/seed-1").status == "interrupted", timeout=20)
+    assert store.trial_state(out / "fake_flat/seed-0").status == "done"
+    rerun = cli_process("run", str(path), "--out", str(out), "--workers", "1")
+    output, _ = rerun.communicate(timeout=120)
+    assert rerun.returncode == 0, output
+    assert starts(marker) == ["fake_flat 0", "fake_flat 1", "fake_flat 1"]
+
+
+def test_a_finished_trial_with_other_settings_is_not_overwritten(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    path = protocol_file(tmp_path, **{"[methods.fake_curriculum]\n": "", "seeds = [0, 1]": "seeds = [0]"})
+    assert cli.main(["run", str(path), "--out", str(out)]) == 0
+    before = (out / "fake_flat/seed-0/trial.json").read_text()
+    path.write_text(path.read_text().replace("final_gain = 0.9", "final_gain = 0.8"))
+    assert cli.main(["run", str(path), "--out", str(out)]) == 2
+    assert "made with other settings" in capsys.readouterr().err
+    assert (out / "fake_flat/seed-0/trial.json").read_text() == before
+
+
+# --- Ray --------------------------------------------------------------------------------------------
+
+
+def test_ray_backend_on_a_local_ray(tmp_path: Path) -> None:
+    ray = pytest.importorskip("ray")
+    path = protocol_file(tmp_path, **{"final_gain = 0.9": "fail_at_step = 300"})
+    protocol = load_protocol(path, registry_checker("fake_methods"))
+    trials = expand(protocol, seeds=[0], methods_module="fake_methods")
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}},
+    )
+    try:
+        out = tmp_path / "out"
+        summary = run(trials, RunOptions(out=out, backend="ray", methods_module="fake_methods"))
+    finally:
+        ray.shutdown()
+    assert [t.method for t in summary.done] == ["fake_curriculum"]
+    assert [t.method for t, _ in summary.failed.values()] == ["fake_flat"]
+    done = json.loads((out / "fake_curriculum/seed-0/trial.json").read_text())
+    assert done["status"] == "done" and done["id"] == trials[0].id
+    assert len(store.read_evals(out / "fake_curriculum/seed-0/evals.csv")) == 4
+    assert (out / "fake_curriculum/seed-0/policy.pt").exists()
+    assert "step 400" in (out / "fake_curriculum/seed-0/train.log").read_text()
+    failed = json.loads((out / "fake_flat/seed-0/trial.json").read_text())
+    assert failed["status"] == "failed" and "fake failure at step 300" in failed["traceback"]
