@@ -9,6 +9,7 @@ the Q-filter of Nair et al. 2018, separate actor and critic learning rates).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,23 @@ from stable_baselines3.common.utils import polyak_update
 
 from methods.buffer import CurriculumHerBuffer
 from methods.network import RunningMeanStd, extractors
+
+
+@dataclass
+class Batch:
+    """A training batch on normalised features (``obs``/``next_obs`` are the networks' inputs)."""
+
+    obs: th.Tensor
+    next_obs: th.Tensor
+    actions: th.Tensor
+    rewards: th.Tensor
+    dones: th.Tensor
+
+
+def _split_head(net: th.nn.Sequential) -> tuple[th.nn.Sequential, th.nn.Sequential]:
+    """Split an MLP before its last Linear layer: (hidden layers, output layer and its activation)."""
+    last = max(i for i, m in enumerate(net) if isinstance(m, th.nn.Linear))
+    return net[:last], net[last:]
 
 
 class HerDDPG(DDPG):
@@ -36,6 +54,7 @@ class HerDDPG(DDPG):
     :param bc_lambda1: weight of the Q term of the actor loss when demos are used (Nair et al.: 1e-3).
     :param bc_lambda2: weight of the behaviour-cloning term (Nair et al.: 1/128).
     :param q_filter: apply the BC loss only where ``Q(s, a_demo) > Q(s, pi(s))``.
+    :param bf16: run hidden layers under bf16 autocast (AMX on recent Xeons); outputs stay fp32.
     """
 
     replay_buffer: CurriculumHerBuffer
@@ -55,6 +74,7 @@ class HerDDPG(DDPG):
         bc_lambda1: float = 1e-3,
         bc_lambda2: float = 1.0 / 128,
         q_filter: bool = True,
+        bf16: bool = False,
         **kwargs: Any,
     ) -> None:
         self.actor_lr = actor_lr
@@ -69,6 +89,7 @@ class HerDDPG(DDPG):
         self.bc_lambda1 = bc_lambda1
         self.bc_lambda2 = bc_lambda2
         self.q_filter = q_filter
+        self.bf16 = bf16
         super().__init__(*args, **kwargs)
 
     def _setup_model(self) -> None:
@@ -81,6 +102,9 @@ class HerDDPG(DDPG):
         self.obs_rms = RunningMeanStd(int(np.prod(spaces["observation"].shape)), self.norm_eps)
         self.goal_rms = RunningMeanStd(int(np.prod(spaces["desired_goal"].shape)), self.norm_eps)
         self._norm_pos = 0
+        self._ext = self.actor.features_extractor  # shared by actor and critic; targets hold the same stats
+        nets = [self.actor.mu, self.actor_target.mu, self.critic.q_networks[0], self.critic_target.q_networks[0]]
+        self._split = {id(net): _split_head(net) for net in nets}
         self.last_train_stats: dict[str, float] = {}
 
     # -- exploration ----------------------------------------------------------------------------------
@@ -114,65 +138,74 @@ class HerDDPG(DDPG):
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         self.update_normalizer()
         self.policy.set_training_mode(True)
-        clip_lo = -1.0 / (1.0 - self.gamma)
-        critic_losses, actor_losses, q_means, bc_fracs = [], [], [], []
+        logs: dict[str, list[float]] = {}
         for _ in range(gradient_steps):
             self._n_updates += 1
-            data = self.replay_buffer.sample(batch_size - self.demo_batch)
-            obs, next_obs, actions, rewards, dones = (
-                data.observations,
-                data.next_observations,
-                data.actions,
-                data.rewards,
-                data.dones,
-            )
-            if self.demo_buffer is not None and self.demo_batch > 0:
-                demo = self.demo_buffer.sample(self.demo_batch)
-                obs = {k: th.cat([obs[k], demo.observations[k]]) for k in obs}
-                next_obs = {k: th.cat([next_obs[k], demo.next_observations[k]]) for k in next_obs}
-                actions = th.cat([actions, demo.actions])
-                rewards = th.cat([rewards, demo.rewards])
-                dones = th.cat([dones, demo.dones])
-
-            with th.no_grad():
-                next_q = self.critic_target(next_obs, self.actor_target(next_obs))[0]
-                target = rewards + (1 - dones) * self.gamma * next_q
-                if self.clip_target:
-                    target = target.clamp(clip_lo, 0.0)
-            q = self.critic(obs, actions)[0]
-            critic_loss = F.mse_loss(q, target)
-            self.critic.optimizer.zero_grad()
-            critic_loss.backward()
-            self.critic.optimizer.step()
-
-            pi = self.actor(obs)
-            q_pi = self.critic.q1_forward(obs, pi)  # type: ignore[arg-type]
-            actor_loss = -q_pi.mean() + self.action_l2 * pi.pow(2).mean()
-            if self.demo_buffer is not None and self.demo_batch > 0:
-                n = self.demo_batch
-                bc, mask = self.bc_loss(pi[-n:], actions[-n:], q[-n:], q_pi[-n:])
-                actor_loss = self.bc_lambda1 * actor_loss + self.bc_lambda2 * bc
-                bc_fracs.append(float(mask.mean()))
-            self.actor.optimizer.zero_grad()
-            actor_loss.backward()
-            self.actor.optimizer.step()
+            for key, value in self.update(self.sample_batch(batch_size)).items():
+                logs.setdefault(key, []).append(value)
             if not self.polyak_per_cycle:
                 self._polyak()
-            critic_losses.append(critic_loss.item())
-            actor_losses.append(actor_loss.item())
-            q_means.append(q.mean().item())
         if self.polyak_per_cycle:
             self._polyak()
-        self.last_train_stats = {
-            "critic_loss": float(np.mean(critic_losses)),
-            "actor_loss": float(np.mean(actor_losses)),
-            "q_mean": float(np.mean(q_means)),
-        }
-        if bc_fracs:
-            self.last_train_stats["q_filter_pass"] = float(np.mean(bc_fracs))
+        self.last_train_stats = {key: float(np.mean(values)) for key, values in logs.items()}
         for key, value in self.last_train_stats.items():
             self.logger.record(f"train/{key}", value)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def sample_batch(self, batch_size: int) -> Batch:
+        """A training batch: ``batch_size - demo_batch`` replay samples, then the demo samples."""
+        data = self.replay_buffer.sample(batch_size - self.demo_batch)
+        parts = [data]
+        if self.demo_buffer is not None and self.demo_batch > 0:
+            parts.append(self.demo_buffer.sample(self.demo_batch))
+        ext = self._ext
+        with th.no_grad():  # the normaliser is applied once per batch, not once per network
+            return Batch(
+                obs=th.cat([ext(p.observations) for p in parts]),
+                next_obs=th.cat([ext(p.next_observations) for p in parts]),
+                actions=th.cat([p.actions for p in parts]),
+                rewards=th.cat([p.rewards for p in parts]),
+                dones=th.cat([p.dones for p in parts]),
+            )
+
+    def _run(self, net: th.nn.Sequential, x: th.Tensor) -> th.Tensor:
+        """``net(x)``, its hidden layers under bf16 autocast when ``bf16`` is on; the output layer (Q-values,
+        actions) always in fp32, so Q-values near -1/(1-gamma) keep their resolution."""
+        body, head = self._split[id(net)]
+        with th.autocast("cpu", dtype=th.bfloat16, enabled=self.bf16):
+            h = body(x)
+        return head(h.float())
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One DDPG update on normalised features: critic step, then actor step (HER's losses)."""
+        q_net, q_target = self.critic.q_networks[0], self.critic_target.q_networks[0]
+        with th.no_grad():
+            next_q = self._run(q_target, th.cat([batch.next_obs, self._run(self.actor_target.mu, batch.next_obs)], 1))
+            target = batch.rewards + (1 - batch.dones) * self.gamma * next_q
+            if self.clip_target:
+                target = target.clamp(-1.0 / (1.0 - self.gamma), 0.0)
+        q = self._run(q_net, th.cat([batch.obs, batch.actions], 1))
+        critic_loss = F.mse_loss(q, target)
+        self.critic.optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic.optimizer.step()
+
+        q_net.requires_grad_(False)  # the actor loss needs no critic gradients
+        pi = self._run(self.actor.mu, batch.obs)
+        q_pi = self._run(q_net, th.cat([batch.obs, pi], 1))
+        actor_loss = -q_pi.mean() + self.action_l2 * pi.pow(2).mean()
+        stats = {"critic_loss": critic_loss.item(), "q_mean": q.mean().item()}
+        if self.demo_buffer is not None and self.demo_batch > 0:
+            n = self.demo_batch
+            bc, mask = self.bc_loss(pi[-n:], batch.actions[-n:], q[-n:].detach(), q_pi[-n:].detach())
+            actor_loss = self.bc_lambda1 * actor_loss + self.bc_lambda2 * bc
+            stats["q_filter_pass"] = mask.mean().item()
+        self.actor.optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor.optimizer.step()
+        q_net.requires_grad_(True)
+        stats["actor_loss"] = actor_loss.item()
+        return stats
 
     def bc_loss(
         self, pi_demo: th.Tensor, a_demo: th.Tensor, q_demo: th.Tensor, q_pi_demo: th.Tensor

@@ -65,6 +65,8 @@ class HerConfig:
     """Clip of normalised inputs (HER: 5)."""
     torch_threads: int = 1
     """Torch threads per trial (trials are packed one per core)."""
+    bf16: bool = True
+    """Hidden layers of the update under bf16 autocast (outputs fp32); ~5x faster on AMX CPUs at batch 2048."""
     shaping_scale: float = 0.0
     """Scale of the potential-based shaping term (0: sparse reward only)."""
     demos: int = 0
@@ -188,6 +190,7 @@ class HerFamilyMethod(Method):
             bc_lambda1=cfg.bc_lambda1,
             bc_lambda2=cfg.bc_lambda2,
             q_filter=cfg.q_filter,
+            bf16=cfg.bf16,
             tensorboard_log=self.tensorboard_log,
             seed=seed,
             device="cpu",

@@ -193,3 +193,60 @@ def test_unknown_method_or_setting_is_a_clear_error() -> None:
         methods.make_method("her", {"her_k": "four"})
     with pytest.raises(ValueError, match="unknown curriculum stage"):
         methods.make_method("tatd_her", {"stages": ["A1", "B"]}).train("T", BUDGET, 0)
+
+
+def _reference_update(model, data, gamma: float) -> dict[str, th.Tensor]:  # type: ignore[no-untyped-def]
+    """HER's update written with SB3's own module forwards (fp32): the math the fast path must keep."""
+    import torch.nn.functional as F
+
+    with th.no_grad():
+        next_q = model.critic_target(data.next_observations, model.actor_target(data.next_observations))[0]
+        target = (data.rewards + (1 - data.dones) * gamma * next_q).clamp(-1 / (1 - gamma), 0)
+    critic_loss = F.mse_loss(model.critic(data.observations, data.actions)[0], target)
+    model.critic.optimizer.zero_grad()
+    critic_loss.backward()
+    model.critic.optimizer.step()
+    pi = model.actor(data.observations)
+    actor_loss = -model.critic.q1_forward(data.observations, pi).mean() + model.action_l2 * pi.pow(2).mean()
+    model.actor.optimizer.zero_grad()
+    actor_loss.backward()
+    model.actor.optimizer.step()
+    return {"critic": critic_loss.detach(), "actor": actor_loss.detach()}
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_fast_update_matches_the_reference_math(bf16: bool) -> None:
+    import copy
+
+    from methods.core import Batch
+
+    method = methods.make_method("her", {**TINY_HER, "bf16": bf16})
+    method.train("T", Budget(300, 300), 0)
+    model = method.model  # type: ignore[attr-defined]
+    data = model.replay_buffer.sample(256)
+    ext = model._ext
+    batch = Batch(ext(data.observations), ext(data.next_observations), data.actions, data.rewards, data.dones)
+    state = copy.deepcopy(model.policy.state_dict())
+    opt_state = [copy.deepcopy(o.state_dict()) for o in (model.actor.optimizer, model.critic.optimizer)]
+    fast = model.update(batch)
+    fast_params = model.policy.parameters_to_vector()
+    model.policy.load_state_dict(state)
+    for opt, st in zip((model.actor.optimizer, model.critic.optimizer), opt_state, strict=True):
+        opt.load_state_dict(st)
+    ref = _reference_update(model, data, model.gamma)
+    ref_params = model.policy.parameters_to_vector()
+    tol = {"rel": 2e-2, "abs": 2e-3} if bf16 else {"rel": 1e-5, "abs": 1e-6}
+    assert fast["critic_loss"] == pytest.approx(float(ref["critic"]), **tol)
+    assert fast["actor_loss"] == pytest.approx(float(ref["actor"]), **tol)
+    before = state_vector(state, model)
+    if bf16:  # Adam normalises each step, so compare the direction of the whole update
+        d_fast, d_ref = fast_params - before, ref_params - before
+        cosine = float(d_fast @ d_ref / (np.linalg.norm(d_fast) * np.linalg.norm(d_ref)))
+        assert cosine > 0.95
+    else:
+        np.testing.assert_allclose(fast_params, ref_params, rtol=1e-5, atol=1e-7)
+
+
+def state_vector(state: dict, model) -> np.ndarray:  # type: ignore[no-untyped-def]
+    params = dict(model.policy.named_parameters())
+    return np.concatenate([state[k].numpy().ravel() for k in params])
