@@ -33,8 +33,9 @@ class Batch:
     dones: th.Tensor
 
 
-def _split_head(net: th.nn.Sequential) -> tuple[th.nn.Sequential, th.nn.Sequential]:
+def _split_head(net: th.nn.Module) -> tuple[th.nn.Module, th.nn.Module]:
     """Split an MLP before its last Linear layer: (hidden layers, output layer and its activation)."""
+    assert isinstance(net, th.nn.Sequential)
     last = max(i for i, m in enumerate(net) if isinstance(m, th.nn.Linear))
     return net[:last], net[last:]
 
@@ -168,7 +169,7 @@ class HerDDPG(DDPG):
                 dones=th.cat([p.dones for p in parts]),
             )
 
-    def _run(self, net: th.nn.Sequential, x: th.Tensor) -> th.Tensor:
+    def _run(self, net: th.nn.Module, x: th.Tensor) -> th.Tensor:
         """``net(x)``, its hidden layers under bf16 autocast when ``bf16`` is on; the output layer (Q-values,
         actions) always in fp32, so Q-values near -1/(1-gamma) keep their resolution."""
         body, head = self._split[id(net)]
