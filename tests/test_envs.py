@@ -9,7 +9,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
-from envs import ENV_IDS, NOMINAL_DELTA, OBS_CUBE1_POS, OBS_CUBE2_POS, OBS_DIM, TASKS, make_env
+from envs import ENV_IDS, NOMINAL_DELTA, OBS_CUBE1_POS, OBS_CUBE2_POS, OBS_DIM, TASKS, make_env, render_frames
 from envs.two_cube import AIR_HEIGHT, MIN_SEPARATION, TwoCubeEnv, sparse_reward, success
 
 
@@ -192,3 +192,9 @@ def test_render_rgb_array() -> None:
     env.reset(seed=0)
     frame = np.asarray(env.render())
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
+
+
+def test_render_frames() -> None:
+    env = make_env("A2", render_mode="rgb_array", width=32, height=32)
+    frames = render_frames(env, lambda obs: np.zeros(4, dtype=np.float32), seed=0, every=75)
+    assert len(frames) == 3 and all(frame.shape == (32, 32, 3) for frame in frames)
