@@ -17,11 +17,15 @@ if "MUJOCO_GL" not in os.environ:
 from collections.abc import Callable
 from typing import Any
 
+import farama_notifications
 import gymnasium as gym
-import gymnasium_robotics
 import numpy as np
 
-from envs.two_cube import (
+# gymnasium-robotics prints an Adroit-env notice to stderr on every import (unrelated to Fetch): drop it.
+farama_notifications.notifications.pop("gymnasium_robotics", None)
+import gymnasium_robotics  # noqa: E402
+
+from envs.two_cube import (  # noqa: E402
     NOMINAL_DELTA,
     OBS_CUBE1_POS,
     OBS_CUBE2_POS,
