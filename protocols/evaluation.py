@@ -16,7 +16,7 @@ import numpy as np
 
 from methods.base import Policy
 
-EnvFactory = Callable[[str], gym.Env]
+EnvFactory = Callable[..., gym.Env]
 """``factory(env_id_or_task) -> env``."""
 
 NOMINAL_KEY = "is_success_nominal"
@@ -26,25 +26,18 @@ BATCH = 10
 """Env copies stepped together (episodes are evaluated in groups of this size)."""
 
 
-def make_env(env_id: str) -> gym.Env:
-    """An env for a two-cube task name or id (via ``envs.make_env``) or any registered gymnasium id."""
-    try:
-        import envs
+def make_env(env_id: str, **kwargs: Any) -> gym.Env:
+    """An env for a two-cube task name or id (``envs.make_env``) or any registered gymnasium id.
 
-        factory: EnvFactory | None = getattr(envs, "make_env", None)
-    except ImportError:
-        factory = None
-    if factory is not None:
-        try:
-            return factory(env_id)
-        except (KeyError, ValueError, gym.error.Error):
-            if env_id not in gym.envs.registry:
-                raise
-    if env_id not in gym.envs.registry:
+    :param kwargs: passed on to the env (e.g. ``render_mode="rgb_array"``).
+    """
+    import envs
+
+    if env_id not in gym.envs.registry and env_id not in getattr(envs, "TASKS", ()):
         import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)
-    return gym.make(env_id)
+    return envs.make_env(env_id, **kwargs)
 
 
 def configure(env: gym.Env, task: str | None, delta: float | None) -> None:

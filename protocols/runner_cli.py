@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import shlex
 import subprocess
@@ -77,6 +78,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     trials = expand(protocol, args.methods, args.seeds, module)
     if args.threads <= 0:
         raise ValueError(f"--threads: must be positive, got {args.threads}")
+    if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
+        raise ValueError("--tensorboard: the tensorboard package is not installed (pip install tensorboard)")
     cores = os.cpu_count() or 1
     workers = args.workers if args.workers is not None else max(1, cores // args.threads)
     if workers <= 0:

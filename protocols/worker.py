@@ -51,7 +51,7 @@ class Job:
     methods_module: str = "methods"
     """Module with ``REGISTRY`` and ``make_method`` (tests point it at their fake methods)."""
     tensorboard: bool = False
-    """Ask the method for TensorBoard logs in ``FOLDER/tensorboard`` (if its Config has ``tensorboard_log``)."""
+    """Ask the method for SB3's TensorBoard logs in ``FOLDER/tensorboard`` (``Method.tensorboard_log``)."""
     provenance: Mapping[str, Any] = field(default_factory=dict)
     """What the launching side knows: protocol file, command, git commit."""
 
@@ -181,10 +181,9 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
 
     trial = job.trial
     module = importlib.import_module(job.methods_module)
-    overrides = dict(trial.overrides)
-    if job.tensorboard and "tensorboard_log" in trial.config:
-        overrides["tensorboard_log"] = str(folder / "tensorboard")
-    method = module.make_method(trial.method, overrides)
+    method = module.make_method(trial.method, dict(trial.overrides))
+    if job.tensorboard:
+        method.tensorboard_log = str(folder / "tensorboard")
     budget = Budget(trial.total_steps, trial.eval_interval, dict(trial.stage_steps))
     # two sets of env copies: one stays on the evaluation task and delta, one follows the current stage
     nominal, staged = Evaluator(trial.eval_task), Evaluator(trial.eval_task)

@@ -1,9 +1,33 @@
-"""Subcommands of ``tatd`` owned by this package."""
+"""Subcommands of ``tatd`` owned by this package: ``tatd report``."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
     """Add this package's subcommands (and ``tatd bench`` targets) to the parser."""
+    report = sub.add_parser("report", help="build report.html and report.pdf from a results folder")
+    report.add_argument("results", type=Path, help="results folder, e.g. results/quick")
+    report.add_argument("--reps", type=int, default=2000, help="bootstrap replicates (default 2000)")
+    report.add_argument("--no-filmstrip", action="store_true", help="do not render the TATD-HER filmstrip")
+    report.set_defaults(func=cmd_report)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """``tatd report RESULTS``."""
+    from report.build import build, write
+
+    if args.reps <= 0:
+        raise ValueError(f"--reps: must be positive, got {args.reps}")
+    report = build(args.results, reps=args.reps, with_filmstrip=not args.no_filmstrip)
+    html_path, pdf_path = write(report)
+    for banner in report.banners:
+        print(banner)
+    for claim in report.claims:
+        print(f"[{claim.status}] {claim.text}")
+    for note in report.notes:
+        print(note)
+    print(f"wrote {html_path} and {pdf_path}")
+    return 0

@@ -1,0 +1,295 @@
+"""``tatd report``: results store -> tidy tables -> statistics -> figures -> ``report.html`` and ``report.pdf``.
+
+The HTML is self-contained (figures embedded as base64 PNG); the PDF holds the same figures, table, claims
+and provenance (matplotlib's ``PdfPages``). Both are written atomically. A store with unfinished or failed
+trials, or a budget below the ``paper`` protocol's, gets a banner that says so.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from matplotlib.backends.backend_pdf import PdfPages
+from matplotlib.figure import Figure
+
+from protocols import store
+from protocols.spec import load_protocol
+from report import figures
+from report.claims import Claim, check_claims
+from report.filmstrip import Filmstrip, render
+from report.load import final_scores, load_store
+from report.stats import REPS, aggregates, median_steps, probability_of_improvement, steps_to_threshold
+
+REFERENCE = "tatd_her"
+"""The method every other is compared with."""
+THRESHOLDS = (0.5, 0.9)
+"""Success levels for the steps-to-threshold columns."""
+
+
+@dataclass
+class Report:
+    """Everything the report shows (also what the tests inspect)."""
+
+    root: Path
+    """The results folder."""
+    methods: list[str]
+    """Methods in figure order."""
+    table: pd.DataFrame
+    """The table of numbers, one row per method."""
+    claims: list[Claim]
+    """The paper's claims, checked."""
+    banners: list[str]
+    """Warnings shown at the top (unfinished trials, short budget)."""
+    provenance: pd.DataFrame
+    """One row per trial: protocol, commit, versions, hardware, wall time."""
+    figures: dict[str, Figure] = field(default_factory=dict)
+    """Title -> figure, in display order."""
+    notes: list[str] = field(default_factory=list)
+    """Remarks (e.g. why the filmstrip was skipped)."""
+
+
+def _fmt_ci(value: float, low: float, high: float, pct: bool = True) -> str:
+    if pct:
+        return f"{100 * value:.1f}% [{100 * low:.1f}, {100 * high:.1f}]"
+    return f"{value:.2f} [{low:.2f}, {high:.2f}]"
+
+
+def _fmt_steps(values: np.ndarray) -> str:
+    reached = int(np.isfinite(values).sum())
+    if not reached:
+        return f"not reached (0/{values.size})"
+    return f"{median_steps(values):,.0f} ({reached}/{values.size})"
+
+
+def summary_table(
+    trials: pd.DataFrame, evals: pd.DataFrame, methods: list[str], reps: int = REPS
+) -> tuple[pd.DataFrame, dict, dict, dict[str, np.ndarray]]:
+    """The table of numbers and the statistics behind it: ``(table, aggregates, improvement, scores)``."""
+    scores = final_scores(trials, evals)
+    aggs = aggregates(scores, reps)
+    improvement = probability_of_improvement(scores, REFERENCE, reps)
+    rows = []
+    for method in methods:
+        mine = trials[trials["method"] == method]
+        agg = aggs.get(method)
+        row: dict[str, str | float] = {
+            "method": method,
+            "name": figures.label(method),
+            "seeds done": f"{int((mine['status'] == 'done').sum())}/{len(mine)}",
+            "mean final success [95% CI]": _fmt_ci(agg.mean.value, agg.mean.low, agg.mean.high) if agg else "",
+            "IQM final success [95% CI]": _fmt_ci(agg.iqm.value, agg.iqm.low, agg.iqm.high) if agg else "",
+            f"P({figures.label(REFERENCE)} > method) [95% CI]": (
+                _fmt_ci(improvement[method].value, improvement[method].low, improvement[method].high, pct=False)
+                if method in improvement
+                else ""
+            ),
+        }
+        done = evals[(evals["method"] == method) & (evals["status"] == "done")]
+        for threshold in THRESHOLDS:
+            values = np.zeros(0)
+            if not done.empty:
+                table = done.pivot_table(index="seed", columns="step", values="success", aggfunc="last")
+                values = steps_to_threshold(table.columns.to_numpy(float), table.to_numpy(float), threshold)
+            row[f"steps to {int(100 * threshold)}% (median, seeds)"] = _fmt_steps(values) if values.size else ""
+        row["mean_final_success"] = agg.mean.value if agg else math.nan
+        row["iqm_final_success"] = agg.iqm.value if agg else math.nan
+        rows.append(row)
+    return pd.DataFrame(rows), aggs, improvement, scores
+
+
+def banners(trials: pd.DataFrame) -> list[str]:
+    """Warnings: unfinished or failed trials; a budget below the paper protocol's."""
+    out = []
+    unfinished = trials[trials["status"] != "done"]
+    if not unfinished.empty:
+        listed = ", ".join(f"{m} seed {s} ({st})" for m, s, st in unfinished[["method", "seed", "status"]].values)
+        out.append(
+            f"UNFINISHED: {len(unfinished)} of {len(trials)} trials are not done ({listed}); "
+            "their numbers are left out of the statistics."
+        )
+    try:
+        paper = load_protocol("paper")
+        paper_steps, paper_seeds = paper.budget.total_steps, len(paper.seeds)
+    except (OSError, ValueError):
+        paper_steps, paper_seeds = 0, 0
+    budgets = pd.to_numeric(trials["total_steps"], errors="coerce")
+    smallest = budgets.min()
+    if paper_steps and (not np.isfinite(smallest) or smallest < paper_steps):
+        out.append(
+            f"SHORT BUDGET: trials trained for {int(smallest) if np.isfinite(smallest) else '?'} environment "
+            f"steps, below the paper protocol's {paper_steps:,} per trial; these numbers do not test the "
+            "paper's claims."
+        )
+    seeds = trials.groupby("method", observed=True)["seed"].nunique()
+    if paper_seeds and not seeds.empty and int(seeds.min()) < paper_seeds:
+        out.append(
+            f"FEW SEEDS: {int(seeds.min())} seed(s) per method (the paper protocol runs {paper_seeds}); "
+            "intervals from so few runs are not meaningful."
+        )
+    return out
+
+
+def provenance_table(trials: pd.DataFrame) -> pd.DataFrame:
+    """Who ran what where: one row per trial."""
+    columns = [
+        "method",
+        "seed",
+        "status",
+        "protocol",
+        "id",
+        "git_commit",
+        "host",
+        "cpu",
+        "threads",
+        "wall_time_s",
+        "env_steps",
+        "versions",
+        "command",
+    ]
+    table = trials[columns].copy()
+    table["method"] = table["method"].astype(str)
+    return table
+
+
+def _filmstrip(trials: pd.DataFrame, root: Path) -> Filmstrip:
+    done = trials[(trials["method"] == REFERENCE) & (trials["status"] == "done")]
+    if done.empty:
+        return Filmstrip([], f"filmstrip skipped: no finished {REFERENCE} trial")
+    with_policy = done[done["policy_file"].notna() & done["policy_class"].notna()]
+    if with_policy.empty:
+        return Filmstrip([], f"filmstrip skipped: no finished {REFERENCE} trial recorded a policy file")
+    best = with_policy.sort_values(["final_success", "seed"], ascending=[False, True]).iloc[0]
+    folder = root / REFERENCE / f"seed-{int(best['seed'])}"
+    record = store.read_json(folder / store.TRIAL_FILE) or {}
+    evaluation = record.get("settings", {}).get("eval", {})
+    return render(
+        str(best["policy_class"]),
+        folder / str(best["policy_file"]),
+        evaluation.get("task", "T"),
+        int(evaluation.get("seed", 0)),
+    )
+
+
+def build(root: Path, reps: int = REPS, with_filmstrip: bool = True) -> Report:
+    """Read ``root`` and compute everything the report shows (writes nothing)."""
+    trials, evals = load_store(root)
+    methods = [str(m) for m in trials["method"].cat.categories]
+    table, aggs, _improvement, scores = summary_table(trials, evals, methods, reps)
+    configs = {str(m): dict(trials[trials["method"] == m]["config"].iloc[0] or {}) for m in methods}
+    claims = check_claims(aggs, _improvement, configs, REFERENCE)
+    report = Report(root, methods, table, claims, banners(trials), provenance_table(trials))
+    report.figures["Fig. 1(d): final success per method"] = figures.bar_chart(methods, scores, aggs)
+    report.figures["Success during training"] = figures.success_curves(methods, evals, reps)
+    report.figures["TATD-HER curriculum timeline"] = figures.curriculum_timeline(evals, REFERENCE)
+    strip = _filmstrip(trials, root) if with_filmstrip else Filmstrip([], "filmstrip skipped: --no-filmstrip")
+    if strip.frames:
+        report.figures["Final TATD-HER policy on T (cf. Fig. 1(b))"] = figures.filmstrip(
+            strip.frames, strip.note, strip.steps
+        )
+    else:
+        report.notes.append(strip.note)
+    return report
+
+
+def _png(fig: Figure) -> str:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    return base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
+STATUS_CLASS = {"reproduced": "ok", "not reproduced": "bad", "not checkable": "na"}
+
+CSS = """
+body { font-family: system-ui, sans-serif; max-width: 1100px; margin: 2em auto; color: #222; }
+.banner { background: #fff3cd; border: 1px solid #e0b000; padding: .6em 1em; margin: .5em 0; }
+table { border-collapse: collapse; font-size: 13px; margin: 1em 0; }
+td, th { border: 1px solid #ccc; padding: 3px 6px; text-align: left; vertical-align: top; }
+.ok { color: #137333; font-weight: bold; } .bad { color: #b3261e; font-weight: bold; }
+.na { color: #666; font-weight: bold; } img { max-width: 100%; } .small { font-size: 11px; }
+"""
+
+
+def to_html(report: Report) -> str:
+    """The self-contained HTML page."""
+    esc = html.escape
+    parts = [
+        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
+        f"<title>TATD-HER reproduction: {esc(report.root.name)}</title><style>{CSS}</style></head><body>",
+        f"<h1>TATD-HER reproduction report: <code>{esc(str(report.root))}</code></h1>",
+        *[f"<div class='banner'>{esc(b)}</div>" for b in report.banners],
+        "<h2>Results</h2>",
+        report.table.drop(columns=["mean_final_success", "iqm_final_success"]).to_html(index=False, escape=True),
+        "<p class='small'>Final success: success at 0.5 cm on T of the last evaluation of each finished trial. "
+        "Intervals: rliable stratified bootstrap, 95%. Steps to X%: first evaluation at or above X%.</p>",
+        "<h2>The paper's claims</h2><table><tr><th>claim</th><th>verdict</th><th>evidence</th></tr>",
+    ]
+    for claim in report.claims:
+        parts.append(
+            f"<tr><td>{esc(claim.text)}</td><td class='{STATUS_CLASS[claim.status]}'>{esc(claim.status)}</td>"
+            f"<td>{esc(claim.evidence)}</td></tr>"
+        )
+    parts.append("</table><h2>Figures</h2>")
+    for title, fig in report.figures.items():
+        parts.append(f"<figure><img alt='{esc(title)}' src='data:image/png;base64,{_png(fig)}'>")
+        parts.append(f"<figcaption>{esc(title)}</figcaption></figure>")
+    parts += [f"<p class='note'>{esc(n)}</p>" for n in report.notes]
+    parts.append("<h2>Provenance</h2>")
+    parts.append(report.provenance.to_html(index=False, escape=True, classes="small", na_rep=""))
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def _text_page(pdf: PdfPages, title: str, lines: list[str]) -> None:
+    fig = Figure(figsize=(11.7, 8.3))
+    fig.text(0.04, 0.95, title, fontsize=14, weight="bold", va="top")
+    y = 0.9
+    for line in lines:
+        for chunk in [line[i : i + 150] for i in range(0, max(1, len(line)), 150)]:
+            fig.text(0.04, y, chunk, fontsize=7.5, family="monospace", va="top")
+            y -= 0.022
+            if y < 0.04:
+                pdf.savefig(fig)
+                fig, y = Figure(figsize=(11.7, 8.3)), 0.95
+    pdf.savefig(fig)
+
+
+def write_pdf(report: Report, path: Path) -> None:
+    """The PDF: summary page (banners, table, claims), then figures, then provenance."""
+    columns = [c for c in report.table.columns if c not in ("mean_final_success", "iqm_final_success", "name")]
+    summary = report.table[columns].to_string(index=False).splitlines()
+    claims = [f"[{c.status}] {c.text} -- {c.evidence}" for c in report.claims]
+    with PdfPages(path) as pdf:
+        _text_page(
+            pdf,
+            f"TATD-HER reproduction report: {report.root}",
+            [*report.banners, "", *summary, "", "Claims:", *claims, "", *report.notes],
+        )
+        for fig in report.figures.values():
+            pdf.savefig(fig)
+        _text_page(pdf, "Provenance", report.provenance.to_string(index=False).splitlines())
+
+
+def write(report: Report) -> tuple[Path, Path]:
+    """Write ``report.html``, ``report.pdf`` and ``summary.csv`` into the results folder, atomically."""
+    html_path, pdf_path = report.root / "report.html", report.root / "report.pdf"
+    store.atomic_write_text(html_path, to_html(report))
+    fd, tmp = tempfile.mkstemp(prefix=".report.pdf.", suffix=".tmp", dir=report.root)
+    os.close(fd)
+    try:
+        write_pdf(report, Path(tmp))
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, pdf_path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    store.atomic_write_text(report.root / "summary.csv", report.table.to_csv(index=False))
+    return html_path, pdf_path

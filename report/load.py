@@ -1,0 +1,122 @@
+"""Read a results store into tidy pandas tables, and into rliable-style arrays for the statistics."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from protocols import store
+
+FIGURE_ORDER = (
+    "tatd_her",
+    "reward_shaping",
+    "overcoming",
+    "her",
+    "ddpg",
+    "ppo",
+    "tatd_her_no_tatd",
+    "tatd_her_no_her",
+    "tatd_her_no_ta",
+    "tatd_her_no_td",
+)
+"""The paper's Fig. 1(d) order, then the two extra ablations; other methods follow alphabetically."""
+
+TRIAL_COLUMNS = (
+    "method",
+    "seed",
+    "status",
+    "id",
+    "protocol",
+    "total_steps",
+    "env_steps",
+    "final_success",
+    "wall_time_s",
+    "checkpoints",
+    "policy_file",
+    "policy_class",
+    "git_commit",
+    "host",
+    "cpu",
+    "threads",
+    "versions",
+    "command",
+    "error",
+    "config",
+)
+"""Columns of the trials table (one row per trial folder)."""
+
+
+def method_order(methods: Sequence[str]) -> list[str]:
+    """``methods`` in :data:`FIGURE_ORDER`, unknown ones after it, alphabetically."""
+    known = [m for m in FIGURE_ORDER if m in methods]
+    return known + sorted(set(methods) - set(FIGURE_ORDER))
+
+
+def load_store(root: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """``(trials, evals)``: one row per trial folder, and one row per checkpoint with method and seed.
+
+    :raises FileNotFoundError: when ``root`` is not a folder or holds no trial.
+    """
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such results folder")
+    states = store.scan(root)
+    if not states:
+        raise FileNotFoundError(f"{root}: no trial in this folder (expected METHOD/seed-S/trial.json)")
+    trial_rows, eval_frames = [], []
+    for state in states:
+        record = dict(state.record)
+        settings = record.get("settings", {})
+        versions = record.get("versions", {})
+        row = {key: record.get(key) for key in TRIAL_COLUMNS}
+        row.update(
+            method=state.method,
+            seed=state.seed,
+            status=state.status,
+            total_steps=settings.get("budget", {}).get("total_steps"),
+            config=settings.get("config", {}),
+            versions=", ".join(f"{k} {v}" for k, v in versions.items()) if versions else None,
+        )
+        trial_rows.append(row)
+        evals = pd.DataFrame(store.read_evals(state.path / store.EVALS_FILE))
+        if not evals.empty:
+            for column in evals.columns:
+                if column != "stage":
+                    evals[column] = pd.to_numeric(evals[column], errors="coerce")
+            evals.insert(0, "seed", state.seed)
+            evals.insert(0, "method", state.method)
+            evals["status"] = state.status
+            eval_frames.append(evals)
+    trials = pd.DataFrame(trial_rows, columns=list(TRIAL_COLUMNS))
+    columns = ["method", "seed", *store.EVAL_COLUMNS, "status"]
+    evals_all = pd.concat(eval_frames, ignore_index=True) if eval_frames else pd.DataFrame(columns=columns)
+    order = method_order(trials["method"].unique().tolist())
+    trials["method"] = pd.Categorical(trials["method"], categories=order, ordered=True)
+    trials = trials.sort_values(["method", "seed"]).reset_index(drop=True)
+    return trials, evals_all
+
+
+def final_scores(trials: pd.DataFrame, evals: pd.DataFrame, finished_only: bool = True) -> dict[str, np.ndarray]:
+    """``{method: (runs, 1)}`` success of the last evaluation of each (finished) trial, in figure order."""
+    scores: dict[str, np.ndarray] = {}
+    for method in trials["method"].cat.categories:
+        chosen = trials[(trials["method"] == method) & ((trials["status"] == "done") | (not finished_only))]
+        values = []
+        for seed in chosen["seed"]:
+            rows = evals[(evals["method"] == method) & (evals["seed"] == seed)]
+            if not rows.empty:
+                values.append(float(rows.sort_values("step")["success"].iloc[-1]))
+        scores[str(method)] = np.asarray(values, dtype=float).reshape(-1, 1)
+    return scores
+
+
+def curves(evals: pd.DataFrame, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, success)`` of one method: ``(checkpoints,)`` and ``(runs, checkpoints)``, NaN where a run
+    has no evaluation at that step."""
+    rows = evals[evals["method"] == method]
+    if rows.empty:
+        return np.zeros(0), np.zeros((0, 0))
+    table = rows.pivot_table(index="seed", columns="step", values="success", aggfunc="last")
+    return table.columns.to_numpy(dtype=float), table.to_numpy(dtype=float)

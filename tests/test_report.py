@@ -1,0 +1,193 @@
+"""Aggregation on hand-built arrays with known answers; the report from a fixture store; the browser check."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocols import cli
+from report import stats
+from report.build import build, write
+from report.claims import check_claims
+from report.figures import LABELS
+from report.stats import Aggregate, Estimate
+
+FIXTURES = Path(__file__).parent / "fixtures"
+sys.path.insert(0, str(FIXTURES))
+
+from report_store import FINAL, make_store  # noqa: E402
+
+REPS = 200
+
+
+# --- statistics on known arrays ---------------------------------------------------------------------
+
+
+def test_mean_and_iqm_with_intervals() -> None:
+    eight = (np.arange(8) / 10 + 0.1)[:, None]  # 0.1 ... 0.8
+    result = stats.aggregates({"a": eight, "const": np.full((5, 1), 0.3), "one": np.array([[0.7]])}, REPS)
+    assert result["a"].mean.value == pytest.approx(0.45)
+    assert result["a"].iqm.value == pytest.approx(0.45)  # mean of 0.3, 0.4, 0.5, 0.6
+    assert result["a"].mean.low < 0.45 < result["a"].mean.high
+    assert 0.1 <= result["a"].mean.low and result["a"].mean.high <= 0.8
+    assert result["const"].mean == Estimate(0.3, 0.3, 0.3) and result["const"].runs == 5
+    assert result["one"].iqm == Estimate(0.7, 0.7, 0.7)  # one run: a zero-width interval
+    skewed = np.array([[0.0], [0.0], [0.5], [0.5], [0.5], [0.5], [1.0], [1.0]])
+    assert stats.aggregates({"s": skewed}, REPS)["s"].iqm.value == pytest.approx(0.5)
+    # deterministic: the same report twice gives the same intervals
+    assert stats.aggregates({"a": eight}, REPS) == stats.aggregates({"a": eight}, REPS)
+
+
+def test_probability_of_improvement() -> None:
+    scores = {
+        "ref": np.ones((4, 1)),
+        "worse": np.zeros((4, 1)),
+        "same": np.ones((4, 1)),
+        "half": np.array([[0.0], [2.0]]),
+    }
+    result = stats.probability_of_improvement(scores, "ref", REPS)
+    assert result["worse"] == Estimate(1.0, 1.0, 1.0)
+    assert result["same"].value == pytest.approx(0.5)
+    assert result["half"].value == pytest.approx(0.5)  # ref=1 beats 0, loses to 2
+    assert "ref" not in result
+    assert stats.probability_of_improvement({"x": np.ones((2, 1))}, "ref") == {}
+
+
+def test_steps_to_threshold() -> None:
+    steps = np.array([10, 20, 30, 40])
+    runs = np.array([[0.0, 0.5, 0.9, 1.0], [0.6, 0.2, 0.95, 0.9], [0.0, 0.1, 0.2, np.nan]])
+    assert stats.steps_to_threshold(steps, runs, 0.5).tolist()[:2] == [20.0, 10.0]
+    assert np.isnan(stats.steps_to_threshold(steps, runs, 0.5)[2])
+    assert stats.steps_to_threshold(steps, runs, 0.9)[:2].tolist() == [30.0, 30.0]
+    assert stats.median_steps(np.array([10.0, 30.0, np.nan])) == 20.0
+    assert np.isnan(stats.median_steps(np.array([np.nan])))
+
+
+def test_curve_estimates() -> None:
+    same = np.tile(np.array([0.0, 0.5, 1.0]), (3, 1))
+    iqm, low, high = stats.curve_estimates(same, REPS)
+    assert iqm.tolist() == low.tolist() == high.tolist() == [0.0, 0.5, 1.0]
+    spread = np.array([[0.0, 0.2], [0.4, 0.6], [0.8, np.nan]])
+    iqm, low, high = stats.curve_estimates(spread, REPS)
+    assert iqm[0] == pytest.approx(0.4) and low[0] < 0.4 < high[0]
+    assert np.isnan(iqm[1])  # a run has no value there: no estimate
+
+
+def agg(value: float) -> Aggregate:
+    return Aggregate(Estimate(value, value, value), Estimate(value, value, value), 5)
+
+
+def test_claims() -> None:
+    good = {"tatd_her": agg(0.9), "overcoming": agg(0.6), "tatd_her_no_tatd": agg(0.0), "tatd_her_no_her": agg(0.05)}
+    p = {m: Estimate(0.9, 0.8, 1.0) for m in good if m != "tatd_her"}
+    configs = {"tatd_her": {"demos": 0}, "overcoming": {"demos": 100}}
+    assert [c.status for c in check_claims(good, p, configs)] == ["reproduced"] * 3
+    bad = {**good, "tatd_her_no_her": agg(0.5), "overcoming": agg(0.95)}
+    p_bad = {**p, "overcoming": Estimate(0.3, 0.1, 0.5)}
+    assert [c.status for c in check_claims(bad, p_bad, configs)] == ["not reproduced"] * 3
+    assert "0.30" in check_claims(bad, p_bad, configs)[0].evidence
+    demos = check_claims(good, p, {"tatd_her": {"demos": 10}, "overcoming": {"demos": 100}})[2]
+    assert demos.status == "not reproduced" and "10 demonstrations" in demos.evidence
+    assert [c.status for c in check_claims({"tatd_her": agg(0.9)}, {}, {})] == ["not checkable"] * 3
+
+
+# --- the report -------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def fixture_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The filmstrip child imports the fake policy."""
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(FIXTURES), str(Path.cwd())]))
+
+
+def images(text: str) -> list[str]:
+    return re.findall(r"<img alt='([^']+)' src='data:image/png;base64,[A-Za-z0-9+/=]{100,}'>", text)
+
+
+def test_report_from_a_fixture_store(tmp_path: Path, fixture_env: None) -> None:
+    root = make_store(tmp_path / "res", running=("her", 2), policy=True)
+    report = build(root, reps=REPS)
+    html_path, pdf_path = write(report)
+    text = html_path.read_text()
+    for method in FINAL:
+        assert f"<td>{method}</td>" in text and LABELS[method] in text
+    assert images(text) == [
+        "Fig. 1(d): final success per method",
+        "Success during training",
+        "TATD-HER curriculum timeline",
+        "Final TATD-HER policy on T (cf. Fig. 1(b))",
+    ]
+    for claim in report.claims:
+        assert claim.text in text
+    assert [c.status for c in report.claims] == ["reproduced"] * 3  # the fixture's numbers support them
+    assert "UNFINISHED: 1 of 30 trials are not done (her seed 2 (running))" in text
+    assert "SHORT BUDGET" in text and "FEW SEEDS" in text
+    assert "0123abc" in text and "Fixture CPU" in text  # provenance
+    row = report.table.set_index("method").loc["tatd_her"]
+    assert row["mean_final_success"] == pytest.approx(0.9)
+    assert row["seeds done"] == "3/3"
+    assert report.table.set_index("method").loc["her", "seeds done"] == "2/3"
+    assert row["steps to 50% (median, seeds)"] == "3,000 (3/3)"
+    assert report.table.set_index("method").loc["ddpg", "steps to 50% (median, seeds)"] == "not reached (0/3)"
+    pdf = pdf_path.read_bytes()
+    assert pdf.startswith(b"%PDF") and pdf.count(b"/Type /Page\n") + pdf.count(b"/Type /Page ") >= 6
+    assert (root / "summary.csv").read_text().startswith("method,name,seeds done")
+
+
+def test_report_without_policy_or_renderer_says_why(tmp_path: Path) -> None:
+    root = make_store(tmp_path / "res", seeds=(0,), total_steps=10**9)
+    report = build(root, reps=REPS)
+    assert report.notes == ["filmstrip skipped: no finished tatd_her trial recorded a policy file"]
+    assert "Final TATD-HER policy on T (cf. Fig. 1(b))" not in report.figures
+    assert not any(b.startswith(("SHORT BUDGET", "UNFINISHED")) for b in report.banners)
+
+
+def test_report_cli_bad_input_exits_2_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["report", str(tmp_path / "nope")]) == 2
+    assert "no such results folder" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert cli.main(["report", str(tmp_path / "empty")]) == 2
+    assert (
+        capsys.readouterr().err.strip()
+        == f"tatd report: error: {tmp_path / 'empty'}: no trial in this folder (expected METHOD/seed-S/trial.json)"
+    )
+    assert list((tmp_path / "empty").iterdir()) == []
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+CHECK_SCRIPT = """<script>
+window.addEventListener('load', () => {
+  const states = [...document.images].map(i => i.complete && i.naturalWidth > 0 ? 'ok' : 'broken');
+  document.title = 'IMAGES:' + states.join(',');
+});
+</script>"""
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium not installed (apt-get install -y chromium)")
+def test_report_renders_in_headless_chromium(tmp_path: Path) -> None:
+    root = make_store(tmp_path / "res", seeds=(0, 1))
+    html_path, _ = write(build(root, reps=REPS, with_filmstrip=False))
+    page = tmp_path / "check.html"
+    page.write_text(html_path.read_text().replace("</body>", CHECK_SCRIPT + "</body>"))
+    assert CHROMIUM is not None
+    done = subprocess.run(
+        [
+            CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+            f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000", "--dump-dom",
+            page.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )  # fmt: skip
+    match = re.search(r"<title>IMAGES:([^<]*)</title>", done.stdout)
+    assert match, done.stderr[-2000:]
+    assert match.group(1).split(",") == ["ok", "ok", "ok"]
