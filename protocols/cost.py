@@ -39,7 +39,7 @@ class Cost:
             f"estimated cost: {self.trials} trials, {self.cpu_hours:.2f} CPU-hours "
             f"(about {self.wall_hours(cores):.2f} h on {cores} cores), assuming {self.steps_per_second:g} "
             f"training env steps/s per trial on one core and {EVAL_STEPS_PER_SECOND:g} evaluation steps/s "
-            f"with {EPISODE_STEPS}-step episodes (measure yours with `tatd bench train`)"
+            f"with {EPISODE_STEPS}-step episodes (measure: `tatd bench train`, or time `tatd run PROTOCOL --methods M`)"
         )
 
 

@@ -113,16 +113,24 @@ class Progress:
         if self.bars_enabled:
             from tqdm import tqdm
 
-            self._overall = tqdm(total=total, initial=initial, desc="protocol", unit="trial", position=0)
+            self._overall = tqdm(
+                total=total, initial=initial, desc="protocol", unit="trial", position=0, file=self.stream
+            )
 
     def started(self, trial: Trial) -> None:
         """A trial began."""
         if self.bars_enabled:
             from tqdm import tqdm
 
-            position = 1 + len(self._bars)
+            taken = {abs(bar.pos) for bar in self._bars.values()}
+            position = next(p for p in range(1, len(taken) + 2) if p not in taken)
             self._bars[trial.id] = tqdm(
-                total=trial.total_steps, desc=f"{trial.method} s{trial.seed}", unit="step", position=position
+                total=trial.total_steps,
+                desc=f"{trial.method} s{trial.seed}",
+                unit="step",
+                position=position,
+                file=self.stream,
+                leave=False,
             )
         else:
             self._line(f"start {trial.method} seed {trial.seed} ({trial.id})")

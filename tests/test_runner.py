@@ -243,3 +243,68 @@ def test_ray_backend_on_a_local_ray(tmp_path: Path) -> None:
     assert "step 400" in (out / "fake_curriculum/seed-0/train.log").read_text()
     failed = json.loads((out / "fake_flat/seed-0/trial.json").read_text())
     assert failed["status"] == "failed" and "fake failure at step 300" in failed["traceback"]
+
+
+def test_progress_bars_on_a_terminal_and_lines_elsewhere(tmp_path: Path) -> None:
+    import io
+
+    from protocols.runner import Progress
+
+    protocol = load_protocol(FIXTURES / "fake.toml", registry_checker("fake_methods"))
+    a, b, c = expand(protocol, methods_module="fake_methods")[:3]
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    screen = Terminal()
+    bars = Progress(total=4, initial=1, stream=screen)
+    bars.started(a)
+    bars.started(b)
+    bars.checkpoint(a, 200, 0.25)
+    bars.finished(a, "done")
+    bars.started(c)  # takes the free slot
+    assert sorted(abs(bar.pos) for bar in bars._bars.values()) == [1, 2]
+    bars.close()
+    text = screen.getvalue()
+    assert "protocol" in text and "fake_curriculum s0" in text and "success 0.25" in text
+    plain = io.StringIO()
+    lines = Progress(total=4, initial=0, stream=plain)
+    lines.started(a)
+    lines.checkpoint(a, 200, 0.25)
+    lines.checkpoint(a, 200, 0.25)  # unchanged: not repeated
+    lines.finished(a, "done")
+    assert plain.getvalue().splitlines() == [
+        f"start fake_curriculum seed 0 ({a.id})",
+        "  fake_curriculum seed 0: step 200/400 success 0.25",
+        "done fake_curriculum seed 0 [1/4]",
+    ]
+
+
+# --- the smoke protocol with the real methods (what CI runs) -----------------------------------------
+
+
+def test_smoke_protocol_end_to_end_with_the_real_methods(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    methods = pytest.importorskip("methods")
+    if not hasattr(methods, "REGISTRY"):
+        pytest.skip("methods.REGISTRY not written yet")
+    monkeypatch.delenv("TATD_METHODS_MODULE")
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
+    monkeypatch.setenv("PYOPENGL_PLATFORM", os.environ.get("PYOPENGL_PLATFORM", "egl"))
+    out = tmp_path / "smoke"
+    started = time.time()
+    runner = cli_process("run", "smoke", "--workers", "2", "--out", str(out))
+    output, _ = runner.communicate(timeout=600)
+    assert runner.returncode == 0, output
+    assert "10 done, 0 already done, 0 failed" in output
+    states = store.scan(out)
+    assert sorted(s.method for s in states) == sorted(methods.REGISTRY)
+    assert all(s.status == "done" and s.last_step >= 450 for s in states)
+    report = cli_process("report", str(out), "--reps", "200")
+    output, _ = report.communicate(timeout=300)
+    assert report.returncode == 0, output
+    text = (out / "report.html").read_text()
+    assert text.count("<img alt=") >= 3 and "SHORT BUDGET" in text
+    for name in methods.REGISTRY:
+        assert f"<td>{name}</td>" in text
+    print(f"smoke run and report: {time.time() - started:.0f} s")

@@ -1,0 +1,73 @@
+"""Committed reference curves (``results/reference/``): small CSVs cut from ``tatd train --out`` runs, and
+the figure of them shown in the README, so anyone can compare their machine's curves with ours.
+
+    python -m report.reference NAME RUN_DIR [RUN_DIR ...]   # writes results/reference/NAME.csv (+ .json)
+    python -m report.reference --figure                      # results/reference/reference.png from all CSVs
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+REFERENCE = Path("results/reference")
+COLUMNS = ["step", "minutes", "success", "success_stage", "delta", "stage", "seed"]
+
+
+def collect(name: str, runs: list[Path], out: Path = REFERENCE) -> Path:
+    """Concatenate the runs' ``evals.csv`` (the reference columns only) into ``out/NAME.csv`` and record
+    each run's command, commit and machine (from its ``run.json``) in ``out/NAME.json``."""
+    frames, meta = [], []
+    for run in runs:
+        df = pd.read_csv(run / "evals.csv")
+        frames.append(df[[c for c in COLUMNS if c in df.columns]])
+        info = json.loads((run / "run.json").read_text())
+        meta.append({k: info.get(k) for k in ("command", "commit", "machine", "method", "task", "seed", "steps")})
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{name}.csv"
+    pd.concat(frames).to_csv(path, index=False, float_format="%.4g")
+    (out / f"{name}.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return path
+
+
+def figure(folder: Path = REFERENCE) -> Path:
+    """One panel per reference CSV: success at the nominal threshold against wall minutes, one line per seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    csvs = sorted(folder.glob("*.csv"))
+    fig, axes = plt.subplots(1, len(csvs), figsize=(4.2 * len(csvs), 3.2), squeeze=False)
+    for ax, csv in zip(axes[0], csvs, strict=True):
+        df = pd.read_csv(csv)
+        for seed, runs in df.groupby("seed"):
+            ax.plot(runs["minutes"], runs["success"], marker=".", label=f"seed {seed}")
+        ax.axhline(0.9, color="grey", lw=0.8, ls="--")
+        ax.set(title=csv.stem, xlabel="wall minutes (2-core machine)", ylabel="eval success", ylim=(-0.03, 1.03))
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = folder / "reference.png"
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m report.reference")
+    parser.add_argument("name", nargs="?")
+    parser.add_argument("runs", nargs="*", type=Path)
+    parser.add_argument("--figure", action="store_true")
+    args = parser.parse_args(argv)
+    if args.name:
+        print(collect(args.name, args.runs))
+    if args.figure:
+        print(figure())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
