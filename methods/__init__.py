@@ -33,7 +33,7 @@ _METHODS: list[type[Method]] = [
     _her_method(
         "overcoming",
         "Nair et al. 2018: DDPG+HER + 100 scripted demos, BC loss with Q-filter",
-        {"demos": 100, "batch_per_env": 512},
+        {"demos": 100, "batch_per_env": 128},
     ),
     _her_method("tatd_her_no_tatd", "Ablation: TATD-HER's settings, no curriculum (T at 0.5 cm throughout)", _PAPER_LR),
     _her_method("tatd_her_no_her", "Ablation: TATD-HER's curriculum without HER relabelling", {**_TATD, "her_k": 0}),

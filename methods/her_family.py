@@ -29,8 +29,9 @@ from methods.policy import SB3Policy
 class HerConfig:
     """Settings of the DDPG+HER core (defaults: HER, baselines ``her/experiment/config.py``)."""
 
-    n_envs: int = 2
-    """W: vectorised envs = emulated HER workers; each collects ``episodes_per_env`` episodes per cycle."""
+    n_envs: int = 8
+    """W: vectorised envs = emulated HER workers; each collects ``episodes_per_env`` episodes per cycle.
+    8 by measurement: one worker does not learn FetchPush in 300k steps, 8 do (README, "The core learns")."""
     episodes_per_env: int = 2
     """Episodes per env per training cycle (HER: 2 rollouts per worker)."""
     gradient_steps: int = 40

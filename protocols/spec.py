@@ -25,7 +25,7 @@ default)::
 
     [methods.tatd_her]                        # one table per method, in the figure's order
     [methods.her]
-    n_sampled_goal = 4                        # overrides of the method's Config
+    her_k = 4                                 # overrides of the method's Config
 
 Every problem is reported as one line ``FILE: KEY: PROBLEM`` by :class:`ProtocolError`.
 """

@@ -199,18 +199,11 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
             "stage": stage or trial.eval_task,
             "delta": round(trial.eval_delta if delta is None else float(delta), 6),
         }
-        same = stage in (None, trial.eval_task) and (delta is None or float(delta) == trial.eval_delta)
-        if same:
+        # the current stage is scored at the nominal delta too: it is what ends a curriculum stage early
+        if stage in (None, trial.eval_task):
             row["success_stage"], row["mean_return_stage"] = main["success"], main["mean_return"]
         else:
-            on_stage = staged(
-                policy,
-                trial.eval_episodes,
-                trial.eval_seed,
-                task=stage,
-                delta=row["delta"],
-                success_key="is_success",
-            )
+            on_stage = staged(policy, trial.eval_episodes, trial.eval_seed, task=stage, delta=trial.eval_delta)
             row["success_stage"], row["mean_return_stage"] = on_stage["success"], on_stage["mean_return"]
         row["eval_time_s"] = round(time.time() - t0, 3)
         rows.append(row)
