@@ -5,6 +5,14 @@ stored reward of real ones. Under a curriculum that changes the task or delta, s
 so here the reward of **every** sampled transition is recomputed at sample time by ``compute_reward``
 (the env's own vectorised function, which reads the env's current task and delta), optionally plus a
 potential-based shaping term. Relabelling itself (goal selection, 'future' with k) is SB3's.
+
+Speed and memory (same samples as SB3's sampler for the same NumPy random state):
+
+- observations are stored as float32 (the networks' dtype), half of SB3's float64 for the env's spaces;
+- the indices of sampleable transitions (``ep_length > 0``) are computed once after the buffer changes,
+  over the filled rows only, not by a scan of the whole ``buffer_size x n_envs`` array on every sample;
+- each sampled array is gathered once and handed to torch without another copy;
+- SB3's per-transition ``infos`` array (a million empty dicts) is dropped unless ``copy_info_dict``.
 """
 
 from __future__ import annotations
@@ -13,6 +21,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import torch as th
 from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 
@@ -27,6 +36,7 @@ class CurriculumHerBuffer(HerReplayBuffer):
 
     :param compute_reward: reward of a batch; set by the algorithm (``None`` falls back to sub-env 0).
     :param shaping: optional potential-based shaping term.
+    :param obs_dtype: storage dtype of floating-point observations (float32; ``None``: the space's dtype).
     Other parameters are ``HerReplayBuffer``'s; ``n_sampled_goal=0`` disables relabelling.
     """
 
@@ -35,11 +45,56 @@ class CurriculumHerBuffer(HerReplayBuffer):
         *args: Any,
         compute_reward: RewardFn | None = None,
         shaping: ShapingFn | None = None,
+        obs_dtype: type | None = np.float32,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
         self.compute_reward = compute_reward
         self.shaping = shaping
+        if obs_dtype is not None:  # np.zeros pages are not touched yet: replacing them costs no memory
+            for store in (self.observations, self.next_observations):
+                for key, array in store.items():
+                    if np.issubdtype(array.dtype, np.floating) and array.dtype != obs_dtype:
+                        store[key] = np.zeros(array.shape, dtype=obs_dtype)
+        if not self.copy_info_dict:  # never read nor written then
+            self.infos = np.empty((0, self.n_envs), dtype=object)
+        self._valid: np.ndarray | None = None
+
+    # -- the sampleable transitions, cached until the buffer changes ----------------------------------
+    def valid_indices(self) -> np.ndarray:
+        """Flat indices (``row * n_envs + env``) of transitions in complete episodes, as SB3's
+        ``np.flatnonzero(ep_length > 0)``; rows past ``pos`` of a buffer not yet full hold none."""
+        if self._valid is None:
+            rows = self.buffer_size if self.full else self.pos
+            self._valid = np.flatnonzero(self.ep_length[:rows] > 0)
+        return self._valid
+
+    def add(  # type: ignore[override]
+        self,
+        obs: dict[str, np.ndarray],
+        next_obs: dict[str, np.ndarray],
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        self._valid = None
+        super().add(obs, next_obs, action, reward, done, infos)
+
+    def reset(self) -> None:
+        """Empty the buffer (SB3's ``reset`` leaves old episodes sampleable through ``ep_length``)."""
+        super().reset()
+        self.ep_length[:] = 0
+        self._current_ep_start[:] = 0
+        self._valid = None
+
+    def truncate_last_trajectory(self) -> None:
+        self._valid = None
+        super().truncate_last_trajectory()
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        self._valid = None
 
     def _reward(self, next_ag: np.ndarray, goal: np.ndarray) -> np.ndarray:
         if self.compute_reward is not None:
@@ -47,32 +102,38 @@ class CurriculumHerBuffer(HerReplayBuffer):
         assert self.env is not None
         return np.asarray(self.env.env_method("compute_reward", next_ag, goal, None, indices=[0])[0], np.float32)
 
+    def _tensor(self, array: np.ndarray) -> th.Tensor:
+        """A freshly gathered array as a tensor, without a copy on the CPU."""
+        return th.from_numpy(np.ascontiguousarray(array)).to(self.device)
+
     def sample(self, batch_size: int, env: Any = None) -> DictReplayBufferSamples:  # type: ignore[override]
         """A batch of ``batch_size``: a fraction ``her_ratio`` relabelled, every reward recomputed."""
-        is_valid = self.ep_length > 0
-        if not np.any(is_valid):
+        valid = self.valid_indices()
+        if len(valid) == 0:
             raise RuntimeError("Unable to sample before the end of the first episode.")
-        sampled = np.random.choice(np.flatnonzero(is_valid), size=batch_size, replace=True)
-        batch_idx, env_idx = np.unravel_index(sampled, is_valid.shape)
+        sampled = np.random.choice(valid, size=batch_size, replace=True)
+        batch_idx, env_idx = np.unravel_index(sampled, self.ep_length.shape)
 
-        obs = {k: v[batch_idx, env_idx] for k, v in self.observations.items()}
-        next_obs = {k: v[batch_idx, env_idx] for k, v in self.next_observations.items()}
+        def gather(array: np.ndarray) -> np.ndarray:  # one gather on the flat (row * env) view
+            return np.take(array.reshape(-1, *array.shape[2:]), sampled, axis=0)
+
+        obs = {k: gather(v) for k, v in self.observations.items()}
+        next_obs = {k: gather(v) for k, v in self.next_observations.items()}
         n_virtual = int(self.her_ratio * batch_size)
+        goals = obs["desired_goal"]
         if n_virtual > 0:
-            goals = obs["desired_goal"].copy()
             goals[:n_virtual] = self._sample_goals(batch_idx[:n_virtual], env_idx[:n_virtual])
-            obs["desired_goal"] = goals
-            next_obs["desired_goal"] = goals
-        rewards = self._reward(next_obs["achieved_goal"], obs["desired_goal"])
+            next_obs["desired_goal"] = goals.copy()
+        rewards = self._reward(next_obs["achieved_goal"], goals)
         if self.shaping is not None:
-            rewards = rewards + self.shaping(obs["observation"], next_obs["observation"], obs["desired_goal"])
-        dones = self.dones[batch_idx, env_idx] * (1 - self.timeouts[batch_idx, env_idx])
+            rewards = rewards + self.shaping(obs["observation"], next_obs["observation"], goals)
+        dones = gather(self.dones) * (1 - gather(self.timeouts))
         return DictReplayBufferSamples(
-            observations={k: self.to_torch(v) for k, v in obs.items()},
-            actions=self.to_torch(self.actions[batch_idx, env_idx]),
-            next_observations={k: self.to_torch(v) for k, v in next_obs.items()},
-            dones=self.to_torch(dones).reshape(-1, 1),
-            rewards=self.to_torch(rewards.reshape(-1, 1)),
+            observations={k: self._tensor(v) for k, v in obs.items()},
+            actions=self._tensor(gather(self.actions)),
+            next_observations={k: self._tensor(v) for k, v in next_obs.items()},
+            dones=self._tensor(dones).reshape(-1, 1),
+            rewards=self._tensor(rewards.astype(np.float32, copy=False)).reshape(-1, 1),
         )
 
     def add_episode(self, episode: dict[str, np.ndarray]) -> None:

@@ -56,6 +56,9 @@ class HerDDPG(DDPG):
     :param bc_lambda2: weight of the behaviour-cloning term (Nair et al.: 1/128).
     :param q_filter: apply the BC loss only where ``Q(s, a_demo) > Q(s, pi(s))``.
     :param bf16: run hidden layers under bf16 autocast (AMX on recent Xeons); outputs stay fp32.
+
+    The optimisers are SB3's Adam, fused (one kernel per step instead of a loop over the parameters: the
+    same algorithm) unless ``policy_kwargs`` name another optimiser or its ``optimizer_kwargs``.
     """
 
     replay_buffer: CurriculumHerBuffer
@@ -91,6 +94,10 @@ class HerDDPG(DDPG):
         self.bc_lambda2 = bc_lambda2
         self.q_filter = q_filter
         self.bf16 = bf16
+        policy_kwargs = dict(kwargs.get("policy_kwargs") or {})
+        if policy_kwargs.get("optimizer_class", th.optim.Adam) is th.optim.Adam:  # fused: one kernel per step
+            policy_kwargs["optimizer_kwargs"] = {"fused": True, **policy_kwargs.get("optimizer_kwargs", {})}
+        kwargs["policy_kwargs"] = policy_kwargs
         super().__init__(*args, **kwargs)
 
     def _setup_model(self) -> None:
@@ -161,6 +168,9 @@ class HerDDPG(DDPG):
             parts.append(self.demo_buffer.sample(self.demo_batch))
         ext = self._ext
         with th.no_grad():  # the normaliser is applied once per batch, not once per network
+            if len(parts) == 1:  # no copies by th.cat
+                d = data
+                return Batch(ext(d.observations), ext(d.next_observations), d.actions, d.rewards, d.dones)
             return Batch(
                 obs=th.cat([ext(p.observations) for p in parts]),
                 next_obs=th.cat([ext(p.next_observations) for p in parts]),
