@@ -38,6 +38,23 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     p.add_argument("--out", type=Path, default=None, help="folder for evals.csv, run.json and policy.pt")
     p.set_defaults(func=train)
 
+    p = bench.add_parser("train", help="training speed of the DDPG+HER core vs SB3's stock path and the compute limit")
+    p.add_argument("--seconds", type=float, default=150.0, help="target wall time of the whole bench")
+    p.add_argument("--n-envs", type=int, default=8, help="W: envs (emulated HER workers); the batch is 256*W")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of every in-process row")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-rounds", type=int, default=50, help="at most this many interleaved rounds")
+    p.add_argument("--no-packing", action="store_true", help="skip the packing row (three subprocesses)")
+    p.add_argument("--no-memory", action="store_true", help="skip the memory rows (two subprocesses)")
+    p.add_argument("--json", default=None, help="also write the numbers to this file")
+    p.set_defaults(func=bench_train)
+
+
+def bench_train(args: argparse.Namespace) -> int:
+    from methods.bench import run
+
+    return run(args)
+
 
 def list_methods(args: argparse.Namespace) -> int:
     from methods import REGISTRY

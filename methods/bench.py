@@ -1,0 +1,607 @@
+"""``tatd bench train``: training speed of the DDPG+HER core against SB3's stock path and the compute limit.
+
+All rows are measured in one process, in interleaved rounds, and each row keeps its best round, so the
+ratios hold on a machine shared with other jobs (absolute numbers do not). Rows:
+
+- **limit**: the fastest plain torch loop doing exactly one update's math of the shared network (3x256 ReLU,
+  tanh actor: critic forward/backward, actor forward/backward through the critic, two Adam steps, polyak
+  once per block of steps) on tensors already in memory, at batch 256 and 256*W, fp32 and bf16 autocast,
+  with torch's default (for-loop) and fused Adam;
+- **stock**: SB3's ``DDPG("MultiInputPolicy", env, replay_buffer_class=HerReplayBuffer, ...)`` as a user
+  writes it, with the same network, batch and schedule, on ``TwoCube-T-v0``;
+- **suite**: the suite's core (``methods.make_method("her")``) with the same env and settings.
+
+Times are split with timers wrapped around the calls (buffer sampling, reward recomputation, normalisation,
+update, collection). Peak memory with a full 1e6-transition buffer and the packing row (two 1-thread
+trials side by side against one 2-thread trial) are measured in subprocesses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from torch import nn
+
+ENV_ID = "TwoCube-T-v0"
+HIDDEN = (256, 256, 256)
+
+
+# -- the compute limit ------------------------------------------------------------------------------------
+def mlp(n_in: int, n_out: int, tanh: bool = False) -> nn.Sequential:
+    """The shared network as a plain ``nn.Sequential`` (the layout of SB3's actor ``mu`` and critic ``qf0``)."""
+    layers: list[nn.Module] = []
+    for n in HIDDEN:
+        layers += [nn.Linear(n_in, n), nn.ReLU()]
+        n_in = n
+    layers.append(nn.Linear(n_in, n_out))
+    if tanh:
+        layers.append(nn.Tanh())
+    return nn.Sequential(*layers)
+
+
+class LimitLoop:
+    """One DDPG+HER update in plain torch on normalised features: the math of ``HerDDPG.update``
+    (clipped target, action L2, separate learning rates) with no framework around it.
+
+    :param bf16: run the whole update under bf16 autocast (no fp32 output layers: the limit is a floor).
+    :param fused: fused Adam instead of torch's default for-loop Adam on the CPU.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        *,
+        gamma: float,
+        actor_lr: float = 1e-3,
+        critic_lr: float = 1e-3,
+        action_l2: float = 1.0,
+        tau: float = 0.05,
+        clip_target: bool = True,
+        bf16: bool = False,
+        fused: bool = False,
+        seed: int = 0,
+    ) -> None:
+        th.manual_seed(seed)
+        self.actor, self.critic = mlp(obs_dim, act_dim, tanh=True), mlp(obs_dim + act_dim, 1)
+        self.actor_target, self.critic_target = copy.deepcopy(self.actor), copy.deepcopy(self.critic)
+        for net in (self.actor_target, self.critic_target):
+            net.requires_grad_(False)
+        kw: dict[str, Any] = {"fused": True} if fused else {}
+        self.actor_opt = th.optim.Adam(self.actor.parameters(), lr=actor_lr, **kw)
+        self.critic_opt = th.optim.Adam(self.critic.parameters(), lr=critic_lr, **kw)
+        self.gamma, self.action_l2, self.tau, self.clip_target = gamma, action_l2, tau, clip_target
+        self.bf16 = bf16
+        self._critic_params = list(self.critic.parameters())
+        self._online: list[th.Tensor] = [*self.actor.parameters(), *self.critic.parameters()]
+        self._target: list[th.Tensor] = [*self.actor_target.parameters(), *self.critic_target.parameters()]
+
+    @classmethod
+    def from_model(cls, model: Any, *, bf16: bool = False, fused: bool = False) -> LimitLoop:
+        """A loop holding a copy of a ``HerDDPG``'s networks and optimiser states (to check the math)."""
+        loop = cls(
+            model.actor.mu[0].in_features,
+            model.actor.mu[-2].out_features,
+            gamma=model.gamma,
+            actor_lr=model.actor_lr,
+            critic_lr=model.critic_lr,
+            action_l2=model.action_l2,
+            tau=model.tau,
+            clip_target=model.clip_target,
+            bf16=bf16,
+            fused=fused,
+        )
+        pairs = [
+            (loop.actor, model.actor.mu),
+            (loop.actor_target, model.actor_target.mu),
+            (loop.critic, model.critic.q_networks[0]),
+            (loop.critic_target, model.critic_target.q_networks[0]),
+        ]
+        for mine, theirs in pairs:
+            mine.load_state_dict(theirs.state_dict())
+        # deep copies: load_state_dict keeps the very tensors of the state it is given
+        loop.actor_opt.load_state_dict(copy.deepcopy(model.actor.optimizer.state_dict()))
+        loop.critic_opt.load_state_dict(copy.deepcopy(model.critic.optimizer.state_dict()))
+        return loop
+
+    def step(
+        self, obs: th.Tensor, next_obs: th.Tensor, actions: th.Tensor, rewards: th.Tensor, dones: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """One update; returns the (critic, actor) losses, detached."""
+        with th.autocast("cpu", dtype=th.bfloat16, enabled=self.bf16):
+            with th.no_grad():
+                next_q = self.critic_target(th.cat([next_obs, self.actor_target(next_obs)], 1)).float()
+                target = rewards + (1 - dones) * self.gamma * next_q
+                if self.clip_target:
+                    target = target.clamp(-1.0 / (1.0 - self.gamma), 0.0)
+            q = self.critic(th.cat([obs, actions], 1)).float()
+            critic_loss = F.mse_loss(q, target)
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+        for p in self._critic_params:
+            p.requires_grad_(False)
+        with th.autocast("cpu", dtype=th.bfloat16, enabled=self.bf16):
+            pi = self.actor(obs).float()
+            actor_loss = -self.critic(th.cat([obs, pi], 1)).float().mean() + self.action_l2 * pi.pow(2).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+        for p in self._critic_params:
+            p.requires_grad_(True)
+        return critic_loss.detach(), actor_loss.detach()
+
+    @th.no_grad()
+    def polyak(self) -> None:
+        th._foreach_lerp_(self._target, self._online, self.tau)
+
+    def parameters(self) -> list[th.Tensor]:
+        return [*self.actor.parameters(), *self.critic.parameters()]
+
+
+# -- timers around the calls of an SB3 model -------------------------------------------------------------
+@dataclass
+class Timers:
+    """Seconds spent in wrapped calls since the last :meth:`reset`."""
+
+    totals: dict[str, float] = field(default_factory=dict)
+
+    def wrap(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.totals[name] = self.totals.get(name, 0.0) + time.perf_counter() - start
+
+        return timed
+
+    def patch(self, obj: Any, attr: str, name: str) -> None:
+        """Replace ``obj.attr`` (a method or callable) by a timed wrapper counted under ``name``."""
+        setattr(obj, attr, self.wrap(name, getattr(obj, attr)))
+
+    def reset(self) -> None:
+        self.totals = {}
+
+    def __getitem__(self, name: str) -> float:
+        return self.totals.get(name, 0.0)
+
+
+SPLIT = ("sampling", "reward", "normalise", "update", "collection")
+
+
+@dataclass
+class Path_:
+    """An SB3 model trained cycle by cycle (``learn`` of one cycle's env steps) with its timers."""
+
+    name: str
+    model: Any
+    cycle_steps: int
+    gradient_steps: int
+    timers: Timers
+    split: Callable[[Timers, float], dict[str, float]]
+    cycles: list[dict[str, float]] = field(default_factory=list)
+    trains: list[dict[str, float]] = field(default_factory=list)
+
+    def cycle(self, record: bool = True) -> None:
+        """One training cycle: collection, then the gradient steps."""
+        self.timers.reset()
+        start = time.perf_counter()
+        self.model.learn(self.cycle_steps, reset_num_timesteps=False)
+        total = time.perf_counter() - start
+        if record:
+            split = self.split(self.timers, total)
+            self.cycles.append({**split, "train": self.timers["train"], "total": total})
+            self.trains.append({"train": self.timers["train"], "update": split["update"], "steps": self.gradient_steps})
+
+    def train_only(self, steps: int) -> None:
+        """``steps`` gradient steps with no collection (the buffer holds the warm-up cycle's episodes)."""
+        self.timers.reset()
+        self.model.train(steps, self.model.batch_size)
+        split = self.split(self.timers, self.timers["train"])
+        self.trains.append({"train": self.timers["train"], "update": split["update"], "steps": steps})
+
+    def best(self) -> dict[str, float]:
+        """The fastest recorded cycle (if any), with the time per step of the fastest train phase."""
+        best = dict(min(self.cycles, key=lambda c: c["total"])) if self.cycles else {}
+        fastest = min(self.trains, key=lambda c: c["train"] / c["steps"])
+        best["grad_step"] = fastest["train"] / fastest["steps"]
+        best["update_step"] = fastest["update"] / fastest["steps"]
+        return best
+
+
+def horizon() -> int:
+    import envs
+
+    return envs.MAX_EPISODE_STEPS
+
+
+def stock_path(n_envs: int, seed: int) -> Path_:
+    """SB3's DDPG + HerReplayBuffer as a user writes it, with the suite's network, batch and schedule."""
+    from stable_baselines3 import DDPG, HerReplayBuffer
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    import envs  # noqa: F401  (registers TwoCube-*-v0)
+
+    H = horizon()
+    env = make_vec_env(ENV_ID, n_envs=n_envs, seed=seed)
+    model = DDPG(
+        "MultiInputPolicy",
+        env,
+        replay_buffer_class=HerReplayBuffer,
+        replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future"},
+        buffer_size=1_000_000,
+        learning_starts=0,
+        batch_size=256 * n_envs,
+        learning_rate=1e-3,
+        tau=0.05,
+        gamma=1.0 - 1.0 / H,
+        train_freq=(2 * H, "step"),
+        gradient_steps=40,
+        action_noise=NormalActionNoise(np.zeros(4), 0.2 * np.ones(4)),
+        policy_kwargs={"net_arch": list(HIDDEN), "activation_fn": nn.ReLU},
+        seed=seed,
+        device="cpu",
+    )
+    timers = Timers()
+    timers.patch(model, "collect_rollouts", "collection")
+    timers.patch(model, "train", "train")
+    buf: Any = model.replay_buffer
+    timers.patch(buf, "sample", "sample")
+    timers.patch(buf.env, "env_method", "reward")  # compute_reward of relabelled samples
+
+    def split(t: Timers, total: float) -> dict[str, float]:
+        return {
+            "sampling": t["sample"] - t["reward"],
+            "reward": t["reward"],
+            "normalise": 0.0,
+            "update": t["train"] - t["sample"],
+            "collection": t["collection"],
+        }
+
+    return Path_("SB3 stock", model, 2 * H * n_envs, 40, timers, split)
+
+
+def suite_model(n_envs: int, seed: int, threads: int, overrides: dict[str, Any] | None = None) -> Any:
+    from methods import make_method
+    from methods.base import Budget
+
+    method = make_method("her", {"n_envs": n_envs, "torch_threads": threads, **(overrides or {})})
+    model, _ = method.build("T", Budget(10**9, 10**9), seed, None)  # type: ignore[attr-defined]
+    return model
+
+
+def suite_path(n_envs: int, seed: int, threads: int, bf16: bool = True) -> Path_:
+    model = suite_model(n_envs, seed, threads, {"bf16": bf16})
+    timers = Timers()
+    timers.patch(model, "collect_rollouts", "collection")
+    timers.patch(model, "train", "train")
+    timers.patch(model, "update_normalizer", "norm")
+    timers.patch(model, "_ext", "norm")
+    buf = model.replay_buffer
+    timers.patch(buf, "sample", "sample")
+    timers.patch(buf, "compute_reward", "reward")
+
+    def split(t: Timers, total: float) -> dict[str, float]:
+        return {
+            "sampling": t["sample"] - t["reward"],
+            "reward": t["reward"],
+            "normalise": t["norm"],
+            "update": t["train"] - t["sample"] - t["norm"],
+            "collection": t["collection"],
+        }
+
+    return Path_("suite core" if bf16 else "suite fp32", model, 2 * horizon() * n_envs, 40, timers, split)
+
+
+# -- subprocesses: memory and packing ----------------------------------------------------------------------
+def rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def buffer_arrays(buf: Any) -> Iterator[np.ndarray]:
+    for value in vars(buf).values():
+        if isinstance(value, dict):
+            yield from (v for v in value.values() if isinstance(v, np.ndarray))
+        elif isinstance(value, np.ndarray) and value.dtype != object:
+            yield value
+
+
+def memory_worker(which: str, n_envs: int) -> dict[str, Any]:
+    """Build a trial's model with a 1e6 buffer and fill every array of the buffer (touching its pages)."""
+    import stable_baselines3  # noqa: F401  (imports before the first reading)
+
+    import envs  # noqa: F401
+    import methods  # noqa: F401
+
+    base = rss_mb()
+    path = stock_path(n_envs, 0) if which == "stock" else suite_path(n_envs, 0, 1)
+    buf = path.model.replay_buffer
+    nbytes = 0
+    for array in buffer_arrays(buf):
+        array[...] = 1
+        nbytes += array.nbytes
+    return {
+        "trial_mb": rss_mb() - base,
+        "arrays_mb": nbytes / 2**20,
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "obs_dtype": str(buf.observations["observation"].dtype),
+    }
+
+
+def packing_worker(n_envs: int, seconds: float, threads: int, seed: int) -> dict[str, float]:
+    """One suite trial: built, 'ready', wait for a line on stdin, then whole cycles for ``seconds`` (the first
+    cycle includes the first call's set-up costs, for either packing alike)."""
+    path = suite_path(n_envs, seed, threads)
+    th.set_num_threads(threads)
+    print("ready", flush=True)
+    sys.stdin.readline()
+    start, steps = time.perf_counter(), 0
+    while time.perf_counter() - start < seconds:
+        path.cycle(record=False)
+        steps += path.cycle_steps
+    return {"steps": steps, "seconds": time.perf_counter() - start}
+
+
+def _spawn(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "methods.bench", *args],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
+
+
+def _result(proc: subprocess.Popen[str]) -> dict[str, Any]:
+    out, err = proc.communicate()
+    if proc.returncode != 0:
+        raise RuntimeError(f"bench subprocess failed ({proc.returncode}): {out[-1000:]} {err[-2000:]}")
+    return dict(json.loads(out.strip().splitlines()[-1]))
+
+
+@dataclass
+class Packing:
+    """Two 1-thread suite trials side by side, then one 2-thread trial: their total env steps/s.
+
+    The three processes are started (imports, model) together with the other rows' setup and wait, idle,
+    for their turn; each then runs whole cycles for ``seconds``.
+    """
+
+    n_envs: int
+    seconds: float
+    pair: list[subprocess.Popen[str]] = field(default_factory=list)
+    single: list[subprocess.Popen[str]] = field(default_factory=list)
+
+    def start(self) -> None:
+        args = (str(self.n_envs), str(self.seconds))
+        self.pair = [_spawn("--packing", *args, "1", str(seed)) for seed in (0, 1)]
+        self.single = [_spawn("--packing", *args, "2", "2")]
+
+    def wait_ready(self) -> None:
+        for proc in (*self.pair, *self.single):
+            assert proc.stdout is not None
+            while (line := proc.stdout.readline()) and line.strip() != "ready":
+                pass
+
+    @staticmethod
+    def _go(procs: list[subprocess.Popen[str]]) -> float:
+        for proc in procs:
+            assert proc.stdin is not None
+            proc.stdin.write("go\n")
+            proc.stdin.flush()
+        return sum(r["steps"] / r["seconds"] for r in map(_result, procs))
+
+    def run(self) -> dict[str, float]:
+        return {"2 x 1 thread": self._go(self.pair), "1 x 2 threads": self._go(self.single)}
+
+
+# -- the bench ---------------------------------------------------------------------------------------------
+def time_block(fn: Callable[[], Any], n: int) -> float:
+    start = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - start) / n
+
+
+def run(args: argparse.Namespace) -> int:
+    W, S = args.n_envs, args.seconds
+    t0 = time.perf_counter()
+    th.set_num_threads(args.threads)
+    mem_procs = [] if args.no_memory else [_spawn("--memory", which, str(W)) for which in ("stock", "suite")]
+    pack = Packing(W, max(6.0, 0.06 * S))
+    if not args.no_packing:
+        pack.start()
+    stock, suite = stock_path(W, args.seed), suite_path(W, args.seed, args.threads)
+    fp32 = suite_path(W, args.seed, args.threads, bf16=False)  # gradient steps only: how much is bf16's
+    th.set_num_threads(args.threads)  # build sets the suite's torch_threads; the same for every row
+    paths = [stock, suite]
+    memory = {p.name: _result(proc) for p, proc in zip(paths, mem_procs, strict=False)}
+    for p in (*paths, fp32):  # a first cycle fills the buffers and warms everything up
+        p.cycle(record=False)
+
+    model = suite.model
+    batches = {B: model.sample_batch(B) for B in (256, 256 * W)}
+    variants = [(B, bf16, fused) for B in batches for bf16 in (False, True) for fused in (False, True)]
+    obs_dim, act_dim = batches[256].obs.shape[1], batches[256].actions.shape[1]
+    loops = {v: LimitLoop(obs_dim, act_dim, gamma=model.gamma, bf16=v[1], fused=v[2]) for v in variants}
+    limit: dict[tuple[int, bool, bool], float] = dict.fromkeys(variants, float("inf"))
+
+    def limit_round(steps: int) -> None:
+        """A block of ``steps`` updates per variant (a quarter at the big batch), then one polyak update.
+        Blocks of tenths of a second, not milliseconds: under contention a short block is more likely to
+        fit in one uncontended time slice, which would flatter the limit."""
+        for (B, bf16, fused), loop in loops.items():
+            b = batches[B]
+            n = steps if B == 256 else max(2, steps // 4)
+
+            def block(loop: LimitLoop = loop, b: Any = b, n: int = n) -> None:
+                for _ in range(n):
+                    loop.step(b.obs, b.next_obs, b.actions, b.rewards, b.dones)
+                loop.polyak()
+
+            limit[(B, bf16, fused)] = min(limit[(B, bf16, fused)], time_block(block, 1) / n)
+
+    limit_round(3)  # warm-up
+    limit = dict.fromkeys(variants, float("inf"))
+    if not args.no_packing:
+        pack.wait_ready()  # no setup of another process runs during the timed rounds
+    t_setup = time.perf_counter() - t0
+    rounds_until = time.perf_counter() + (0.35 if not args.no_packing else 0.6) * S
+    rounds = 0
+    while rounds < 2 or (time.perf_counter() < rounds_until and rounds < args.max_rounds):
+        limit_round(40)
+        for p in paths:
+            p.cycle()
+        fp32.train_only(10)
+        rounds += 1
+
+    t_rounds = time.perf_counter() - t0 - t_setup
+    packed = {} if args.no_packing else pack.run()
+    phases = {"setup": t_setup, "rounds": t_rounds, "packing": time.perf_counter() - t0 - t_setup - t_rounds}
+    report(args, rounds, limit, {p.name: p.best() for p in (*paths, fp32)}, memory, packed, phases)
+    return 0
+
+
+LIMIT_COLUMNS = ((False, False), (False, True), (True, False), (True, True))
+
+
+def _fmt_limit(v: tuple[int, bool, bool]) -> str:
+    return f"{'bf16 autocast' if v[1] else 'fp32'}, {'fused' if v[2] else 'for-loop'} Adam"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> None:
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    for r in [header, *rows]:
+        print("  " + r[0].ljust(widths[0]) + "".join(c.rjust(w + 2) for c, w in zip(r[1:], widths[1:], strict=True)))
+
+
+def report(
+    args: argparse.Namespace,
+    rounds: int,
+    limit: dict[tuple[int, bool, bool], float],
+    best: dict[str, dict[str, float]],
+    memory: dict[str, dict[str, Any]],
+    pack: dict[str, float],
+    phases: dict[str, float],
+) -> None:
+    W = args.n_envs
+    B = 256 * W
+    stock, suite = best["SB3 stock"], best["suite core"]
+    cycle_steps = 2 * horizon() * W
+    print(
+        f"tatd bench train: {ENV_ID}, W={W} envs, batch {B}; a cycle = {cycle_steps} env steps (2 episodes per env) "
+        f"+ 40 gradient steps; {args.threads} torch thread(s); best of {rounds} interleaved rounds; "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in phases.items())
+    )
+    print("\ncompute limit: plain torch, eager, tensors in memory, ms per update (polyak once per block of steps)")
+    fastest: dict[int, tuple[int, bool, bool]] = {}
+    rows = []
+    for b in sorted({v[0] for v in limit}):
+        fastest[b] = min((v for v in limit if v[0] == b), key=lambda v: limit[v])
+        rows.append([str(b), *(f"{limit[(b, bf, fu)] * 1e3:.2f}" for bf, fu in LIMIT_COLUMNS)])
+    _table(["batch", "fp32", "fp32 fused-Adam", "bf16", "bf16 fused-Adam"], rows)
+    for b, v in fastest.items():
+        print(f"  fastest at batch {b}: {_fmt_limit(v)} ({limit[v] * 1e3:.2f} ms)")
+    lim = limit[fastest[B]]
+
+    print(f"\nthroughput at batch {B} (limit: the fastest above)")
+    rows = [["limit", f"{1 / lim:.1f}", f"{lim * 1e3:.2f}", f"{lim * 1e3:.2f}", "-", "-"]]
+    for name, r in best.items():
+        mem = memory.get(name, {})
+        rows.append(
+            [
+                name,
+                f"{1 / r['grad_step']:.1f}",
+                f"{r['grad_step'] * 1e3:.2f}",
+                f"{r['update_step'] * 1e3:.2f}",
+                f"{cycle_steps / r['total']:.0f}" if "total" in r else "-",
+                f"{mem['peak_mb']:.0f}" if mem else "-",
+            ]
+        )
+    _table(["row", "grad steps/s", "ms/grad step", "update ms", "env steps/s", "peak MB (1e6 buf)"], rows)
+    print("\ntime split of the fastest cycle, seconds")
+    rows = [
+        [name, *(f"{r[k]:.3f}" for k in SPLIT), f"{r['total'] - sum(r[k] for k in SPLIT):.3f}", f"{r['total']:.3f}"]
+        for name, r in best.items()
+        if "total" in r
+    ]
+    _table(["row", *SPLIT, "other", "cycle"], rows)
+    print("  (stock recomputes rewards of relabelled samples only and has no normaliser; suite fp32: the suite")
+    print("  with bf16=False, gradient steps only, 10 per round, on the warm-up cycle's episodes)")
+    for name, mem in memory.items():
+        print(
+            f"  {name}: full 1e6-transition buffer, {mem['obs_dtype']} observations: {mem['arrays_mb']:.0f} MB of "
+            f"arrays; the trial (model, envs, buffer) adds {mem['trial_mb']:.0f} MB to the bare process, "
+            f"peak RSS {mem['peak_mb']:.0f} MB"
+        )
+    print("\nratios")
+    ratios = [
+        ("suite/stock gradient steps/s", stock["grad_step"] / suite["grad_step"], "(goal >= 1.60x)"),
+        ("suite/stock update alone", stock["update_step"] / suite["update_step"], ""),
+        ("suite fp32/stock gradient steps/s (no bf16)", stock["grad_step"] / best["suite fp32"]["grad_step"], ""),
+        ("suite/stock env steps/s over whole cycles", stock["total"] / suite["total"], ""),
+        ("suite/limit time per update", suite["update_step"] / lim, "(goal <= 1.25x)"),
+        ("suite/limit time per gradient step, with sampling", suite["grad_step"] / lim, ""),
+    ]
+    for label, value, goal in ratios:
+        print(f"  {label:<50} {value:.2f}x  {goal}".rstrip())
+    if pack:
+        two, one = pack["2 x 1 thread"], pack["1 x 2 threads"]
+        print(
+            f"\npacking (suite, W={W}): two 1-thread trials side by side {two:.0f} env steps/s in total; "
+            f"one 2-thread trial {one:.0f} env steps/s; packed/single {two / one:.2f}x"
+        )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(
+                {
+                    "limit": {f"{v[0]} {_fmt_limit(v)}": t for v, t in limit.items()},
+                    "rows": best,
+                    "memory": memory,
+                    "packing": pack,
+                    "rounds": rounds,
+                    "n_envs": W,
+                    "threads": args.threads,
+                    "phases": phases,
+                },
+                f,
+                indent=2,
+            )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry of the bench's subprocesses: ``--memory WHICH W`` or ``--packing W SECONDS THREADS SEED``."""
+    argv = sys.argv[1:] if argv is None else argv
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    if len(argv) == 3 and argv[0] == "--memory":
+        out = memory_worker(argv[1], int(argv[2]))
+    elif len(argv) == 5 and argv[0] == "--packing":
+        out = packing_worker(int(argv[1]), float(argv[2]), int(argv[3]), int(argv[4]))
+    else:
+        print("run the bench with `tatd bench train`", file=sys.stderr)
+        return 2
+    print(json.dumps(out), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

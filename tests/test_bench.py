@@ -1,0 +1,109 @@
+"""`tatd bench train` measures the right things: its compute-limit loop does the core's update math, and the
+fast float32 buffer samples exactly what SB3's scan-every-time sampler would."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.type_aliases import DictReplayBufferSamples
+
+import envs
+import methods
+from methods.base import Budget
+from methods.bench import LimitLoop
+from methods.buffer import CurriculumHerBuffer
+
+
+def test_limit_loop_does_the_math_of_one_core_update() -> None:
+    method = methods.make_method(
+        "her", {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 32, "bf16": False}
+    )
+    model, _ = method.build("T", Budget(300, 300), 0, None)  # type: ignore[attr-defined]
+    model.learn(300)  # optimiser states and normaliser statistics that are not the initial ones
+    batch = model.sample_batch(256)
+    loop = LimitLoop.from_model(model)
+    critic_loss, actor_loss = loop.step(batch.obs, batch.next_obs, batch.actions, batch.rewards, batch.dones)
+    stats = model.update(batch)
+    assert stats["critic_loss"] == pytest.approx(float(critic_loss), rel=1e-6)
+    assert stats["actor_loss"] == pytest.approx(float(actor_loss), rel=1e-6)
+    loop.polyak()
+    model._polyak()
+    pairs = [
+        (loop.actor, model.actor.mu),
+        (loop.critic, model.critic.q_networks[0]),
+        (loop.actor_target, model.actor_target.mu),
+        (loop.critic_target, model.critic_target.q_networks[0]),
+    ]
+    for mine, theirs in pairs:
+        for a, b in zip(mine.parameters(), theirs.parameters(), strict=True):
+            th.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+
+def _scan_sample(buf: CurriculumHerBuffer, batch_size: int) -> DictReplayBufferSamples:
+    """The sampler before the speed-up (SB3's scan of ``ep_length > 0`` over the whole array per sample)."""
+    is_valid = buf.ep_length > 0
+    sampled = np.random.choice(np.flatnonzero(is_valid), size=batch_size, replace=True)
+    batch_idx, env_idx = np.unravel_index(sampled, is_valid.shape)
+    obs = {k: v[batch_idx, env_idx] for k, v in buf.observations.items()}
+    next_obs = {k: v[batch_idx, env_idx] for k, v in buf.next_observations.items()}
+    n_virtual = int(buf.her_ratio * batch_size)
+    goals = obs["desired_goal"].copy()
+    goals[:n_virtual] = buf._sample_goals(batch_idx[:n_virtual], env_idx[:n_virtual])
+    obs["desired_goal"] = next_obs["desired_goal"] = goals
+    rewards = buf._reward(next_obs["achieved_goal"], goals)
+    dones = buf.dones[batch_idx, env_idx] * (1 - buf.timeouts[batch_idx, env_idx])
+    return DictReplayBufferSamples(
+        observations={k: th.tensor(v) for k, v in obs.items()},
+        actions=th.tensor(buf.actions[batch_idx, env_idx]),
+        next_observations={k: th.tensor(v) for k, v in next_obs.items()},
+        dones=th.tensor(dones).reshape(-1, 1),
+        rewards=th.tensor(rewards.reshape(-1, 1)),
+    )
+
+
+def test_float32_buffer_samples_what_the_scanning_sampler_samples() -> None:
+    env = envs.make_env("T")
+    base = env.unwrapped
+    n_envs, rng = 3, np.random.default_rng(0)
+    buf = CurriculumHerBuffer(
+        300 * n_envs,
+        env.observation_space,  # type: ignore[arg-type]
+        env.action_space,
+        env=None,  # type: ignore[arg-type]
+        n_envs=n_envs,
+        compute_reward=lambda ag, g: base.compute_reward(ag, g, None),  # type: ignore[attr-defined]
+    )
+    assert all(v.dtype == np.float32 for v in (*buf.observations.values(), *buf.next_observations.values()))
+    shapes = {k: (n_envs, *s.shape) for k, s in env.observation_space.spaces.items()}  # type: ignore[attr-defined]
+    stored = []
+    for step in range(800):  # episodes of different lengths per env; the buffer wraps around
+        obs = {k: rng.normal(size=s) for k, s in shapes.items()}
+        nxt = {k: rng.normal(size=s) for k, s in shapes.items()}
+        nxt["achieved_goal"] = obs["desired_goal"] + rng.normal(size=shapes["desired_goal"]) * 0.003  # some successes
+        done = np.array([(step + 1) % (37 + 5 * e) == 0 for e in range(n_envs)])
+        infos = [{"TimeLimit.truncated": bool(d)} for d in done]
+        buf.add(obs, nxt, rng.uniform(-1, 1, (n_envs, 4)).astype(np.float32), -np.ones(n_envs), done, infos)
+        stored.append(obs["observation"])
+        if step in (60, 250, 799):
+            for batch_size in (5, 256):
+                np.random.seed(step)
+                fast = buf.sample(batch_size)
+                np.random.seed(step)
+                ref = _scan_sample(buf, batch_size)
+                for name in ("actions", "dones", "rewards"):
+                    assert th.equal(getattr(fast, name), getattr(ref, name)), name
+                for name in ("observations", "next_observations"):
+                    for key, value in getattr(ref, name).items():
+                        assert th.equal(getattr(fast, name)[key], value), (name, key)
+            assert 0 < float((fast.rewards == 0).float().mean()) < 1  # both outcomes are exercised
+    assert buf.full
+    row = 799 % buf.buffer_size  # float32 round trip of the last stored row
+    np.testing.assert_array_equal(buf.observations["observation"][row], stored[-1].astype(np.float32))
+
+
+def test_tatd_bench_train_is_registered() -> None:
+    from protocols.cli import build_parser
+
+    args = build_parser().parse_args(["bench", "train", "--seconds", "60", "--n-envs", "2", "--no-packing"])
+    assert args.func.__name__ == "bench_train" and args.seconds == 60 and args.n_envs == 2 and args.no_packing
