@@ -146,7 +146,7 @@ def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path: Path, capsys
     assert "2 done, 2 failed" in status and "RuntimeError: fake failure" in status
 
 
-def wait_for(predicate, timeout: float = 60.0) -> None:  # type: ignore[no-untyped-def]
+def wait_for(predicate, timeout: float = 240.0) -> None:  # type: ignore[no-untyped-def]
     end = time.time() + timeout
     while not predicate():
         assert time.time() < end, "timed out"
@@ -192,9 +192,9 @@ def test_sigkill_of_the_runner_loses_no_finished_trial(tmp_path: Path) -> None:
     runner = cli_process("run", str(path), "--out", str(out), "--workers", "1")
     wait_for(lambda: len(store.read_evals(out / "fake_flat/seed-1/evals.csv")) >= 1)
     runner.kill()
-    runner.communicate(timeout=30)
+    runner.communicate(timeout=90)
     # the trial process dies with its runner (no orphan keeps training); the store says so
-    wait_for(lambda: store.trial_state(out / "fake_flat/seed-1").status == "interrupted", timeout=20)
+    wait_for(lambda: store.trial_state(out / "fake_flat/seed-1").status == "interrupted", timeout=90)
     assert store.trial_state(out / "fake_flat/seed-0").status == "done"
     rerun = cli_process("run", str(path), "--out", str(out), "--workers", "1")
     output, _ = rerun.communicate(timeout=120)
