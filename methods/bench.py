@@ -344,18 +344,30 @@ def memory_worker(which: str, n_envs: int) -> dict[str, Any]:
     }
 
 
-def packing_worker(n_envs: int, seconds: float, threads: int, seed: int) -> dict[str, float]:
+def packing_worker(n_envs: int, seconds: float, threads: int, seed: int) -> dict[str, Any]:
     """One suite trial: built, 'ready', wait for a line on stdin, then whole cycles for ``seconds`` (the first
-    cycle includes the first call's set-up costs, for either packing alike)."""
+    cycle includes the first call's set-up costs, for either packing alike). A trial slowed down so much
+    that it is still running at ``4 * seconds`` (oversubscribed threads) is cut there, mid-cycle."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Deadline(BaseCallback):
+        def __init__(self, at: float) -> None:
+            super().__init__()
+            self.at = at
+
+        def _on_step(self) -> bool:
+            return time.perf_counter() < self.at
+
     path = suite_path(n_envs, seed, threads)
     th.set_num_threads(threads)
     print("ready", flush=True)
     sys.stdin.readline()
-    start, steps = time.perf_counter(), 0
-    while time.perf_counter() - start < seconds:
-        path.cycle(record=False)
-        steps += path.cycle_steps
-    return {"steps": steps, "seconds": time.perf_counter() - start}
+    model, start = path.model, time.perf_counter()
+    first, deadline, cut = model.num_timesteps, start + 4 * seconds, False
+    while time.perf_counter() - start < seconds and not cut:
+        model.learn(path.cycle_steps, reset_num_timesteps=False, callback=Deadline(deadline))
+        cut = time.perf_counter() >= deadline
+    return {"steps": model.num_timesteps - first, "seconds": time.perf_counter() - start, "cut": cut}
 
 
 def _spawn(*args: str) -> subprocess.Popen[str]:
@@ -401,15 +413,17 @@ class Packing:
                 pass
 
     @staticmethod
-    def _go(procs: list[subprocess.Popen[str]]) -> float:
+    def _go(procs: list[subprocess.Popen[str]]) -> tuple[float, bool]:
         for proc in procs:
             assert proc.stdin is not None
             proc.stdin.write("go\n")
             proc.stdin.flush()
-        return sum(r["steps"] / r["seconds"] for r in map(_result, procs))
+        results = [_result(proc) for proc in procs]
+        return sum(r["steps"] / r["seconds"] for r in results), any(r["cut"] for r in results)
 
     def run(self) -> dict[str, float]:
-        return {"2 x 1 thread": self._go(self.pair), "1 x 2 threads": self._go(self.single)}
+        (two, cut2), (one, cut1) = self._go(self.pair), self._go(self.single)
+        return {"2 x 1 thread": two, "1 x 2 threads": one, "cut": float(cut1 or cut2)}
 
 
 # -- the bench ---------------------------------------------------------------------------------------------
@@ -568,6 +582,9 @@ def report(
             f"\npacking (suite, W={W}): two 1-thread trials side by side {two:.0f} env steps/s in total; "
             f"one 2-thread trial {one:.0f} env steps/s; packed/single {two / one:.2f}x"
         )
+        if pack.get("cut"):
+            print("  (a trial was cut mid-cycle at 4x its window: fewer gradient steps in its count, so its rate")
+            print("  is an upper bound; two threads on cores shared with other work stall on every op)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(
