@@ -180,11 +180,13 @@ class Timers:
         return self.totals.get(name, 0.0)
 
 
+CUT = 2
+"""A packing trial still running at ``CUT`` times its window is cut there."""
 SPLIT = ("sampling", "reward", "normalise", "update", "collection")
 
 
 @dataclass
-class Path_:
+class Row:
     """An SB3 model trained cycle by cycle (``learn`` of one cycle's env steps) with its timers."""
 
     name: str
@@ -229,7 +231,7 @@ def horizon() -> int:
     return envs.MAX_EPISODE_STEPS
 
 
-def stock_path(n_envs: int, seed: int) -> Path_:
+def stock_path(n_envs: int, seed: int) -> Row:
     """SB3's DDPG + HerReplayBuffer as a user writes it, with the suite's network, batch and schedule."""
     from stable_baselines3 import DDPG, HerReplayBuffer
     from stable_baselines3.common.env_util import make_vec_env
@@ -273,7 +275,7 @@ def stock_path(n_envs: int, seed: int) -> Path_:
             "collection": t["collection"],
         }
 
-    return Path_("SB3 stock", model, 2 * H * n_envs, 40, timers, split)
+    return Row("SB3 stock", model, 2 * H * n_envs, 40, timers, split)
 
 
 def suite_model(n_envs: int, seed: int, threads: int, overrides: dict[str, Any] | None = None) -> Any:
@@ -285,7 +287,7 @@ def suite_model(n_envs: int, seed: int, threads: int, overrides: dict[str, Any] 
     return model
 
 
-def suite_path(n_envs: int, seed: int, threads: int, bf16: bool = True) -> Path_:
+def suite_path(n_envs: int, seed: int, threads: int, bf16: bool = True) -> Row:
     model = suite_model(n_envs, seed, threads, {"bf16": bf16})
     timers = Timers()
     timers.patch(model, "collect_rollouts", "collection")
@@ -305,7 +307,7 @@ def suite_path(n_envs: int, seed: int, threads: int, bf16: bool = True) -> Path_
             "collection": t["collection"],
         }
 
-    return Path_("suite core" if bf16 else "suite fp32", model, 2 * horizon() * n_envs, 40, timers, split)
+    return Row("suite core" if bf16 else "suite fp32", model, 2 * horizon() * n_envs, 40, timers, split)
 
 
 # -- subprocesses: memory and packing ----------------------------------------------------------------------
@@ -347,7 +349,7 @@ def memory_worker(which: str, n_envs: int) -> dict[str, Any]:
 def packing_worker(n_envs: int, seconds: float, threads: int, seed: int) -> dict[str, Any]:
     """One suite trial: built, 'ready', wait for a line on stdin, then whole cycles for ``seconds`` (the first
     cycle includes the first call's set-up costs, for either packing alike). A trial slowed down so much
-    that it is still running at ``4 * seconds`` (oversubscribed threads) is cut there, mid-cycle."""
+    that it is still running at ``CUT * seconds`` (oversubscribed threads) is cut there, mid-cycle."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Deadline(BaseCallback):
@@ -363,7 +365,7 @@ def packing_worker(n_envs: int, seconds: float, threads: int, seed: int) -> dict
     print("ready", flush=True)
     sys.stdin.readline()
     model, start = path.model, time.perf_counter()
-    first, deadline, cut = model.num_timesteps, start + 4 * seconds, False
+    first, deadline, cut = model.num_timesteps, start + CUT * seconds, False
     while time.perf_counter() - start < seconds and not cut:
         model.learn(path.cycle_steps, reset_num_timesteps=False, callback=Deadline(deadline))
         cut = time.perf_counter() >= deadline
@@ -416,8 +418,11 @@ class Packing:
     def _go(procs: list[subprocess.Popen[str]]) -> tuple[float, bool]:
         for proc in procs:
             assert proc.stdin is not None
-            proc.stdin.write("go\n")
-            proc.stdin.flush()
+            try:
+                proc.stdin.write("go\n")
+                proc.stdin.flush()
+            except BrokenPipeError:  # it died while setting up: _result says why
+                pass
         results = [_result(proc) for proc in procs]
         return sum(r["steps"] / r["seconds"] for r in results), any(r["cut"] for r in results)
 
@@ -477,7 +482,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_packing:
         pack.wait_ready()  # no setup of another process runs during the timed rounds
     t_setup = time.perf_counter() - t0
-    rounds_until = time.perf_counter() + (0.35 if not args.no_packing else 0.6) * S
+    rounds_until = time.perf_counter() + (0.3 if not args.no_packing else 0.6) * S
     rounds = 0
     while rounds < 2 or (time.perf_counter() < rounds_until and rounds < args.max_rounds):
         limit_round(40)
@@ -583,7 +588,7 @@ def report(
             f"one 2-thread trial {one:.0f} env steps/s; packed/single {two / one:.2f}x"
         )
         if pack.get("cut"):
-            print("  (a trial was cut mid-cycle at 4x its window: fewer gradient steps in its count, so its rate")
+            print(f"  (a trial was cut mid-cycle at {CUT}x its window: fewer gradient steps in its count, so its rate")
             print("  is an upper bound; two threads on cores shared with other work stall on every op)")
     if args.json:
         with open(args.json, "w") as f:
