@@ -56,7 +56,9 @@ class LimitLoop:
     """One DDPG+HER update in plain torch on normalised features: the math of ``HerDDPG.update``
     (clipped target, action L2, separate learning rates) with no framework around it.
 
-    :param bf16: run the whole update under bf16 autocast (no fp32 output layers: the limit is a floor).
+    :param bf16: run the update under bf16 autocast.
+    :param fp32_heads: with ``bf16``, run the output layers in fp32 as the core does (Q-values near
+        ``-1/(1-gamma)`` keep their resolution); without, the whole networks run under autocast.
     :param fused: fused Adam instead of torch's default for-loop Adam on the CPU.
     """
 
@@ -72,6 +74,7 @@ class LimitLoop:
         tau: float = 0.05,
         clip_target: bool = True,
         bf16: bool = False,
+        fp32_heads: bool = False,
         fused: bool = False,
         seed: int = 0,
     ) -> None:
@@ -84,13 +87,15 @@ class LimitLoop:
         self.actor_opt = th.optim.Adam(self.actor.parameters(), lr=actor_lr, **kw)
         self.critic_opt = th.optim.Adam(self.critic.parameters(), lr=critic_lr, **kw)
         self.gamma, self.action_l2, self.tau, self.clip_target = gamma, action_l2, tau, clip_target
-        self.bf16 = bf16
+        self.bf16, self.fp32_heads = bf16, fp32_heads
+        self._heads = {id(net): (net[:-2], net[-2:]) for net in (self.actor, self.actor_target)}
+        self._heads.update({id(net): (net[:-1], net[-1:]) for net in (self.critic, self.critic_target)})
         self._critic_params = list(self.critic.parameters())
         self._online: list[th.Tensor] = [*self.actor.parameters(), *self.critic.parameters()]
         self._target: list[th.Tensor] = [*self.actor_target.parameters(), *self.critic_target.parameters()]
 
     @classmethod
-    def from_model(cls, model: Any, *, bf16: bool = False, fused: bool = False) -> LimitLoop:
+    def from_model(cls, model: Any, *, bf16: bool = False, fp32_heads: bool = False) -> LimitLoop:
         """A loop holding a copy of a ``HerDDPG``'s networks and optimiser states (to check the math)."""
         loop = cls(
             model.actor.mu[0].in_features,
@@ -102,7 +107,7 @@ class LimitLoop:
             tau=model.tau,
             clip_target=model.clip_target,
             bf16=bf16,
-            fused=fused,
+            fp32_heads=fp32_heads,
         )
         pairs = [
             (loop.actor, model.actor.mu),
@@ -117,26 +122,34 @@ class LimitLoop:
         loop.critic_opt.load_state_dict(copy.deepcopy(model.critic.optimizer.state_dict()))
         return loop
 
+    def _run(self, net: nn.Sequential, x: th.Tensor) -> th.Tensor:
+        if self.bf16 and self.fp32_heads:
+            body, head = self._heads[id(net)]
+            with th.autocast("cpu", dtype=th.bfloat16):
+                h = body(x)
+            return head(h.float())
+        with th.autocast("cpu", dtype=th.bfloat16, enabled=self.bf16):
+            return net(x).float()
+
     def step(
         self, obs: th.Tensor, next_obs: th.Tensor, actions: th.Tensor, rewards: th.Tensor, dones: th.Tensor
     ) -> tuple[th.Tensor, th.Tensor]:
         """One update; returns the (critic, actor) losses, detached."""
-        with th.autocast("cpu", dtype=th.bfloat16, enabled=self.bf16):
-            with th.no_grad():
-                next_q = self.critic_target(th.cat([next_obs, self.actor_target(next_obs)], 1)).float()
-                target = rewards + (1 - dones) * self.gamma * next_q
-                if self.clip_target:
-                    target = target.clamp(-1.0 / (1.0 - self.gamma), 0.0)
-            q = self.critic(th.cat([obs, actions], 1)).float()
-            critic_loss = F.mse_loss(q, target)
+        run = self._run
+        with th.no_grad():
+            next_q = run(self.critic_target, th.cat([next_obs, run(self.actor_target, next_obs)], 1))
+            target = rewards + (1 - dones) * self.gamma * next_q
+            if self.clip_target:
+                target = target.clamp(-1.0 / (1.0 - self.gamma), 0.0)
+        q = run(self.critic, th.cat([obs, actions], 1))
+        critic_loss = F.mse_loss(q, target)
         self.critic_opt.zero_grad()
         critic_loss.backward()
         self.critic_opt.step()
         for p in self._critic_params:
             p.requires_grad_(False)
-        with th.autocast("cpu", dtype=th.bfloat16, enabled=self.bf16):
-            pi = self.actor(obs).float()
-            actor_loss = -self.critic(th.cat([obs, pi], 1)).float().mean() + self.action_l2 * pi.pow(2).mean()
+        pi = run(self.actor, obs)
+        actor_loss = -run(self.critic, th.cat([obs, pi], 1)).mean() + self.action_l2 * pi.pow(2).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
@@ -155,9 +168,10 @@ class LimitLoop:
 # -- timers around the calls of an SB3 model -------------------------------------------------------------
 @dataclass
 class Timers:
-    """Seconds spent in wrapped calls since the last :meth:`reset`."""
+    """Seconds spent in wrapped calls since the last :meth:`reset`, and every call's duration (kept)."""
 
     totals: dict[str, float] = field(default_factory=dict)
+    calls: dict[str, list[float]] = field(default_factory=dict)
 
     def wrap(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         def timed(*args: Any, **kwargs: Any) -> Any:
@@ -165,7 +179,9 @@ class Timers:
             try:
                 return fn(*args, **kwargs)
             finally:
-                self.totals[name] = self.totals.get(name, 0.0) + time.perf_counter() - start
+                seconds = time.perf_counter() - start
+                self.totals[name] = self.totals.get(name, 0.0) + seconds
+                self.calls.setdefault(name, []).append(seconds)
 
         return timed
 
@@ -180,8 +196,22 @@ class Timers:
         return self.totals.get(name, 0.0)
 
 
+HEADS = "bf16, fp32 heads"
+"""The core's precision with ``bf16=True``: hidden layers under bf16 autocast, output layers in fp32."""
+Variant = tuple[int, str, bool]
+"""A variant of the limit loop: (batch, precision, fused Adam)."""
+LIMIT_COLUMNS: tuple[tuple[str, bool], ...] = (
+    ("fp32", False),
+    ("fp32", True),
+    ("bf16", False),
+    ("bf16", True),
+    (HEADS, True),
+)
 CUT = 2
 """A packing trial still running at ``CUT`` times its window is cut there."""
+QUANTILE = 25
+"""Per-call times (limit steps, the suite's ``update`` calls) are compared at this percentile: calls of the
+same length interleaved in time meet the same contention, so the same quantile of both is a fair ratio."""
 SPLIT = ("sampling", "reward", "normalise", "update", "collection")
 
 
@@ -222,6 +252,8 @@ class Row:
         fastest = min(self.trains, key=lambda c: c["train"] / c["steps"])
         best["grad_step"] = fastest["train"] / fastest["steps"]
         best["update_step"] = fastest["update"] / fastest["steps"]
+        if "update_call" in self.timers.calls:
+            best["update_call"] = float(np.percentile(self.timers.calls["update_call"], QUANTILE))
         return best
 
 
@@ -294,6 +326,7 @@ def suite_path(n_envs: int, seed: int, threads: int, bf16: bool = True) -> Row:
     timers.patch(model, "train", "train")
     timers.patch(model, "update_normalizer", "norm")
     timers.patch(model, "_ext", "norm")
+    timers.patch(model, "update", "update_call")
     buf = model.replay_buffer
     timers.patch(buf, "sample", "sample")
     timers.patch(buf, "compute_reward", "reward")
@@ -432,13 +465,6 @@ class Packing:
 
 
 # -- the bench ---------------------------------------------------------------------------------------------
-def time_block(fn: Callable[[], Any], n: int) -> float:
-    start = time.perf_counter()
-    for _ in range(n):
-        fn()
-    return (time.perf_counter() - start) / n
-
-
 def run(args: argparse.Namespace) -> int:
     W, S = args.n_envs, args.seconds
     t0 = time.perf_counter()
@@ -457,28 +483,31 @@ def run(args: argparse.Namespace) -> int:
 
     model = suite.model
     batches = {B: model.sample_batch(B) for B in (256, 256 * W)}
-    variants = [(B, bf16, fused) for B in batches for bf16 in (False, True) for fused in (False, True)]
+    variants = [(B, *column) for B in batches for column in LIMIT_COLUMNS]
     obs_dim, act_dim = batches[256].obs.shape[1], batches[256].actions.shape[1]
-    loops = {v: LimitLoop(obs_dim, act_dim, gamma=model.gamma, bf16=v[1], fused=v[2]) for v in variants}
-    limit: dict[tuple[int, bool, bool], float] = dict.fromkeys(variants, float("inf"))
+    loops = {
+        v: LimitLoop(obs_dim, act_dim, gamma=model.gamma, bf16=v[1] != "fp32", fp32_heads=v[1] == HEADS, fused=v[2])
+        for v in variants
+    }
+    calls: dict[Variant, list[float]] = {v: [] for v in variants}
+
+    polyak: list[float] = []
 
     def limit_round(steps: int) -> None:
-        """A block of ``steps`` updates per variant (a quarter at the big batch), then one polyak update.
-        Blocks of tenths of a second, not milliseconds: under contention a short block is more likely to
-        fit in one uncontended time slice, which would flatter the limit."""
-        for (B, bf16, fused), loop in loops.items():
-            b = batches[B]
-            n = steps if B == 256 else max(2, steps // 4)
-
-            def block(loop: LimitLoop = loop, b: Any = b, n: int = n) -> None:
-                for _ in range(n):
-                    loop.step(b.obs, b.next_obs, b.actions, b.rewards, b.dones)
-                loop.polyak()
-
-            limit[(B, bf16, fused)] = min(limit[(B, bf16, fused)], time_block(block, 1) / n)
+        """``steps`` updates per variant (a quarter at the big batch), each timed, then one polyak update."""
+        for v, loop in loops.items():
+            b = batches[v[0]]
+            for _ in range(steps if v[0] == 256 else max(2, steps // 4)):
+                start = time.perf_counter()
+                loop.step(b.obs, b.next_obs, b.actions, b.rewards, b.dones)
+                calls[v].append(time.perf_counter() - start)
+            start = time.perf_counter()
+            loop.polyak()
+            polyak.append(time.perf_counter() - start)
 
     limit_round(3)  # warm-up
-    limit = dict.fromkeys(variants, float("inf"))
+    for v in variants:
+        calls[v].clear()
     if not args.no_packing:
         pack.wait_ready()  # no setup of another process runs during the timed rounds
     t_setup = time.perf_counter() - t0
@@ -492,17 +521,16 @@ def run(args: argparse.Namespace) -> int:
         rounds += 1
 
     t_rounds = time.perf_counter() - t0 - t_setup
+    per_update_polyak = float(np.median(polyak)) / 40  # HER: one polyak update per cycle of 40 updates
+    limit = {v: float(np.percentile(c, QUANTILE)) + per_update_polyak for v, c in calls.items()}
     packed = {} if args.no_packing else pack.run()
     phases = {"setup": t_setup, "rounds": t_rounds, "packing": time.perf_counter() - t0 - t_setup - t_rounds}
     report(args, rounds, limit, {p.name: p.best() for p in (*paths, fp32)}, memory, packed, phases)
     return 0
 
 
-LIMIT_COLUMNS = ((False, False), (False, True), (True, False), (True, True))
-
-
-def _fmt_limit(v: tuple[int, bool, bool]) -> str:
-    return f"{'bf16 autocast' if v[1] else 'fp32'}, {'fused' if v[2] else 'for-loop'} Adam"
+def _fmt_limit(v: Variant) -> str:
+    return f"{v[1]}, {'fused' if v[2] else 'for-loop'} Adam"
 
 
 def _table(header: list[str], rows: list[list[str]]) -> None:
@@ -514,7 +542,7 @@ def _table(header: list[str], rows: list[list[str]]) -> None:
 def report(
     args: argparse.Namespace,
     rounds: int,
-    limit: dict[tuple[int, bool, bool], float],
+    limit: dict[Variant, float],
     best: dict[str, dict[str, float]],
     memory: dict[str, dict[str, Any]],
     pack: dict[str, float],
@@ -529,19 +557,23 @@ def report(
         f"+ 40 gradient steps; {args.threads} torch thread(s); best of {rounds} interleaved rounds; "
         + ", ".join(f"{k} {v:.0f} s" for k, v in phases.items())
     )
-    print("\ncompute limit: plain torch, eager, tensors in memory, ms per update (polyak once per block of steps)")
-    fastest: dict[int, tuple[int, bool, bool]] = {}
+    print(
+        f"\ncompute limit: plain torch, eager, tensors in memory; ms per update, the {QUANTILE}th percentile of "
+        "per-call times, plus 1/40 of a polyak update"
+    )
+    fastest: dict[int, Variant] = {}
     rows = []
     for b in sorted({v[0] for v in limit}):
         fastest[b] = min((v for v in limit if v[0] == b), key=lambda v: limit[v])
-        rows.append([str(b), *(f"{limit[(b, bf, fu)] * 1e3:.2f}" for bf, fu in LIMIT_COLUMNS)])
-    _table(["batch", "fp32", "fp32 fused-Adam", "bf16", "bf16 fused-Adam"], rows)
+        rows.append([str(b), *(f"{limit[(b, *column)] * 1e3:.2f}" for column in LIMIT_COLUMNS)])
+    _table(["batch", *(f"{p}{', fused Adam' if f else ''}" for p, f in LIMIT_COLUMNS)], rows)
     for b, v in fastest.items():
         print(f"  fastest at batch {b}: {_fmt_limit(v)} ({limit[v] * 1e3:.2f} ms)")
     lim = limit[fastest[B]]
+    same = limit[(B, HEADS, True)]
 
-    print(f"\nthroughput at batch {B} (limit: the fastest above)")
-    rows = [["limit", f"{1 / lim:.1f}", f"{lim * 1e3:.2f}", f"{lim * 1e3:.2f}", "-", "-"]]
+    print(f"\nthroughput at batch {B} (limit: the fastest above; other rows: their fastest train phase)")
+    rows = [["limit", f"{1 / lim:.1f}", f"{lim * 1e3:.2f}", f"{lim * 1e3:.2f}", f"{lim * 1e3:.2f}", "-", "-"]]
     for name, r in best.items():
         mem = memory.get(name, {})
         rows.append(
@@ -550,11 +582,13 @@ def report(
                 f"{1 / r['grad_step']:.1f}",
                 f"{r['grad_step'] * 1e3:.2f}",
                 f"{r['update_step'] * 1e3:.2f}",
+                f"{r['update_call'] * 1e3:.2f}" if "update_call" in r else "-",
                 f"{cycle_steps / r['total']:.0f}" if "total" in r else "-",
                 f"{mem['peak_mb']:.0f}" if mem else "-",
             ]
         )
-    _table(["row", "grad steps/s", "ms/grad step", "update ms", "env steps/s", "peak MB (1e6 buf)"], rows)
+    header = ["row", "grad steps/s", "ms/grad step", "update ms", f"p{QUANTILE} update call", "env steps/s"]
+    _table([*header, "peak MB (1e6 buf)"], rows)
     print("\ntime split of the fastest cycle, seconds")
     rows = [
         [name, *(f"{r[k]:.3f}" for k in SPLIT), f"{r['total'] - sum(r[k] for k in SPLIT):.3f}", f"{r['total']:.3f}"]
@@ -576,7 +610,9 @@ def report(
         ("suite/stock update alone", stock["update_step"] / suite["update_step"], ""),
         ("suite fp32/stock gradient steps/s (no bf16)", stock["grad_step"] / best["suite fp32"]["grad_step"], ""),
         ("suite/stock env steps/s over whole cycles", stock["total"] / suite["total"], ""),
-        ("suite/limit time per update", suite["update_step"] / lim, "(goal <= 1.25x)"),
+        (f"suite/limit time per update (p{QUANTILE} per call)", suite["update_call"] / lim, "(goal <= 1.25x)"),
+        (f"suite/limit at the core's precision (p{QUANTILE}, fp32 heads)", suite["update_call"] / same, ""),
+        ("suite/limit time per update (fastest train phase)", suite["update_step"] / lim, ""),
         ("suite/limit time per gradient step, with sampling", suite["grad_step"] / lim, ""),
     ]
     for label, value, goal in ratios:

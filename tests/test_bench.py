@@ -15,14 +15,16 @@ from methods.bench import LimitLoop
 from methods.buffer import CurriculumHerBuffer
 
 
-def test_limit_loop_does_the_math_of_one_core_update() -> None:
+@pytest.mark.parametrize("bf16", [False, True])
+def test_limit_loop_does_the_math_of_one_core_update(bf16: bool) -> None:
+    """fp32, and the core's bf16 (hidden layers under autocast, fp32 output layers): the same numbers."""
     method = methods.make_method(
-        "her", {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 32, "bf16": False}
+        "her", {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 32, "bf16": bf16}
     )
     model, _ = method.build("T", Budget(300, 300), 0, None)  # type: ignore[attr-defined]
     model.learn(300)  # optimiser states and normaliser statistics that are not the initial ones
     batch = model.sample_batch(256)
-    loop = LimitLoop.from_model(model)
+    loop = LimitLoop.from_model(model, bf16=bf16, fp32_heads=True)
     critic_loss, actor_loss = loop.step(batch.obs, batch.next_obs, batch.actions, batch.rewards, batch.dones)
     stats = model.update(batch)
     assert stats["critic_loss"] == pytest.approx(float(critic_loss), rel=1e-6)
