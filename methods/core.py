@@ -19,7 +19,7 @@ from stable_baselines3 import DDPG
 from stable_baselines3.common.utils import polyak_update
 
 from methods.buffer import CurriculumHerBuffer
-from methods.network import RunningMeanStd, extractors
+from methods.network import GoalNormalizer
 
 
 @dataclass
@@ -106,9 +106,7 @@ class HerDDPG(DDPG):
             group["lr"] = self.actor_lr
         for group in self.critic.optimizer.param_groups:
             group["lr"] = self.critic_lr
-        spaces = self.observation_space.spaces  # type: ignore[attr-defined]
-        self.obs_rms = RunningMeanStd(int(np.prod(spaces["observation"].shape)), self.norm_eps)
-        self.goal_rms = RunningMeanStd(int(np.prod(spaces["desired_goal"].shape)), self.norm_eps)
+        self.normalizer = GoalNormalizer(self.observation_space, self.norm_eps)  # type: ignore[arg-type]
         self._norm_pos = 0
         self._ext = self.actor.features_extractor  # shared by actor and critic; targets hold the same stats
         nets = [self.actor.mu, self.actor_target.mu, self.critic.q_networks[0], self.critic_target.q_networks[0]]
@@ -136,11 +134,8 @@ class HerDDPG(DDPG):
         self._norm_pos = buf.pos
         if len(idx) == 0:
             return
-        self.obs_rms.update(buf.observations["observation"][idx])
-        self.goal_rms.update(buf.observations["desired_goal"][idx])
-        self.goal_rms.update(buf.observations["achieved_goal"][idx])
-        for ext in extractors(self.policy):
-            ext.set_stats(self.obs_rms, self.goal_rms)
+        self.normalizer.update({key: buf.observations[key][idx] for key in buf.observations})
+        self.normalizer.apply(self.policy)
 
     # -- one cycle of gradient steps ------------------------------------------------------------------
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:

@@ -51,6 +51,24 @@ class RunningMeanStd:
         return np.sqrt(np.maximum(self.eps**2, var))
 
 
+class GoalNormalizer:
+    """HER's two statistics: one for the observation, one goal statistic fed by achieved and desired goals.
+    :meth:`apply` writes them into every normaliser of a policy (online and target networks alike)."""
+
+    def __init__(self, observation_space: gym.spaces.Dict, eps: float = 0.01) -> None:
+        self.obs = RunningMeanStd(int(np.prod(observation_space["observation"].shape or ())), eps)
+        self.goal = RunningMeanStd(int(np.prod(observation_space["desired_goal"].shape or ())), eps)
+
+    def update(self, observations: dict[str, np.ndarray]) -> None:
+        self.obs.update(observations["observation"])
+        self.goal.update(observations["desired_goal"])
+        self.goal.update(observations["achieved_goal"])
+
+    def apply(self, policy: nn.Module) -> None:
+        for ext in extractors(policy):
+            ext.set_stats(self.obs, self.goal)
+
+
 class NormalizedGoalExtractor(BaseFeaturesExtractor):
     """HER's input: ``concat(clip((o - mu_o) / sd_o), clip((g - mu_g) / sd_g))`` of observation and goal.
 

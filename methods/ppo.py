@@ -18,7 +18,7 @@ import envs
 from methods.base import Budget, CheckpointFn, Method, Policy
 from methods.curriculum import TrainingCallback
 from methods.her_family import horizon
-from methods.network import RunningMeanStd, extractors, policy_kwargs
+from methods.network import GoalNormalizer, policy_kwargs
 from methods.policy import SB3Policy
 
 
@@ -60,9 +60,7 @@ class NormalizerCallback(BaseCallback):
         self.pending: list[dict[str, np.ndarray]] = []
 
     def _on_training_start(self) -> None:
-        space = self.model.observation_space
-        self.obs_rms = RunningMeanStd(int(np.prod(space["observation"].shape)), self.eps)  # type: ignore[index]
-        self.goal_rms = RunningMeanStd(int(np.prod(space["desired_goal"].shape)), self.eps)  # type: ignore[index]
+        self.normalizer = GoalNormalizer(self.model.observation_space, self.eps)  # type: ignore[arg-type]
 
     def _on_step(self) -> bool:
         self.pending.append(self.locals["new_obs"])
@@ -72,12 +70,9 @@ class NormalizerCallback(BaseCallback):
         if not self.pending:
             return
         for obs in self.pending:
-            self.obs_rms.update(obs["observation"])
-            self.goal_rms.update(obs["desired_goal"])
-            self.goal_rms.update(obs["achieved_goal"])
+            self.normalizer.update(obs)
         self.pending.clear()
-        for ext in extractors(self.model.policy):
-            ext.set_stats(self.obs_rms, self.goal_rms)
+        self.normalizer.apply(self.model.policy)
 
 
 class PPOMethod(Method):

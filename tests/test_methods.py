@@ -81,7 +81,7 @@ def test_normaliser_stats_reach_every_network() -> None:
     exts = list(methods.network.extractors(policy.policy))
     assert len(exts) == 2  # online (actor = critic's) and target
     model = method.model  # type: ignore[attr-defined]
-    np.testing.assert_allclose(exts[0].obs_mean.numpy(), model.obs_rms.mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(exts[0].obs_mean.numpy(), model.normalizer.obs.mean, rtol=1e-5, atol=1e-6)
     for ext in exts[1:]:
         assert th.equal(ext.obs_std, exts[0].obs_std) and th.equal(ext.goal_mean, exts[0].goal_mean)
     assert float(exts[0].obs_std.min()) >= 0.01 - 1e-7  # HER's floor
