@@ -179,6 +179,9 @@ def _filmstrip(trials: pd.DataFrame, root: Path) -> Filmstrip:
     )
 
 
+BAR_TITLE = "Fig. 1(d): final success per method"
+
+
 def build(root: Path, reps: int = REPS, with_filmstrip: bool = True) -> Report:
     """Read ``root`` and compute everything the report shows (writes nothing)."""
     trials, evals = load_store(root)
@@ -187,7 +190,7 @@ def build(root: Path, reps: int = REPS, with_filmstrip: bool = True) -> Report:
     configs = {str(m): dict(trials[trials["method"] == m]["config"].iloc[0] or {}) for m in methods}
     claims = check_claims(aggs, _improvement, configs, REFERENCE)
     report = Report(root, methods, table, claims, banners(trials), provenance_table(trials))
-    report.figures["Fig. 1(d): final success per method"] = figures.bar_chart(methods, scores, aggs)
+    report.figures[BAR_TITLE] = figures.bar_chart(methods, scores, aggs)
     report.figures["Success during training"] = figures.success_curves(methods, evals, reps)
     report.figures["TATD-HER curriculum timeline"] = figures.curriculum_timeline(evals, REFERENCE)
     strip = _filmstrip(trials, root) if with_filmstrip else Filmstrip([], "filmstrip skipped: --no-filmstrip")
@@ -279,7 +282,8 @@ def write_pdf(report: Report, path: Path) -> None:
 
 
 def write(report: Report) -> tuple[Path, Path]:
-    """Write ``report.html``, ``report.pdf`` and ``summary.csv`` into the results folder, atomically."""
+    """Write ``report.html``, ``report.pdf``, ``summary.csv`` and the bar chart as ``fig1d.png`` (small, for a
+    README) into the results folder, atomically."""
     html_path, pdf_path = report.root / "report.html", report.root / "report.pdf"
     store.atomic_write_text(html_path, to_html(report))
     fd, tmp = tempfile.mkstemp(prefix=".report.pdf.", suffix=".tmp", dir=report.root)
@@ -292,4 +296,9 @@ def write(report: Report) -> tuple[Path, Path]:
         if os.path.exists(tmp):
             os.unlink(tmp)
     store.atomic_write_text(report.root / "summary.csv", report.table.to_csv(index=False))
+    fd, tmp = tempfile.mkstemp(prefix=".fig1d.", suffix=".png", dir=report.root)
+    os.close(fd)
+    report.figures[BAR_TITLE].savefig(tmp, format="png", dpi=90)
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, report.root / "fig1d.png")
     return html_path, pdf_path

@@ -139,6 +139,7 @@ def test_report_from_a_fixture_store(tmp_path: Path, fixture_env: None) -> None:
     pdf = pdf_path.read_bytes()
     assert pdf.startswith(b"%PDF") and pdf.count(b"/Type /Page\n") + pdf.count(b"/Type /Page ") >= 6
     assert (root / "summary.csv").read_text().startswith("method,name,seeds done")
+    assert (root / "fig1d.png").read_bytes().startswith(b"\x89PNG")
 
 
 def test_report_without_policy_or_renderer_says_why(tmp_path: Path) -> None:
