@@ -15,7 +15,7 @@ from pathlib import Path
 import pandas as pd
 
 REFERENCE = Path("results/reference")
-COLUMNS = ["step", "minutes", "success", "success_stage", "delta", "stage", "seed"]
+COLUMNS = ["run", "step", "minutes", "success", "success_stage", "delta", "stage", "seed", "train_success"]
 
 
 def collect(name: str, runs: list[Path], out: Path = REFERENCE) -> Path:
@@ -23,7 +23,7 @@ def collect(name: str, runs: list[Path], out: Path = REFERENCE) -> Path:
     each run's command, commit and machine (from its ``run.json``) in ``out/NAME.json``."""
     frames, meta = [], []
     for run in runs:
-        df = pd.read_csv(run / "evals.csv")
+        df = pd.read_csv(run / "evals.csv").assign(run=run.name)
         frames.append(df[[c for c in COLUMNS if c in df.columns]])
         info = json.loads((run / "run.json").read_text())
         meta.append({k: info.get(k) for k in ("command", "commit", "machine", "method", "task", "seed", "steps")})
@@ -35,7 +35,7 @@ def collect(name: str, runs: list[Path], out: Path = REFERENCE) -> Path:
 
 
 def figure(folder: Path = REFERENCE) -> Path:
-    """One panel per reference CSV: success at the nominal threshold against wall minutes, one line per seed."""
+    """One panel per reference CSV: success at the nominal threshold against wall minutes, one line per run."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -45,8 +45,8 @@ def figure(folder: Path = REFERENCE) -> Path:
     fig, axes = plt.subplots(1, len(csvs), figsize=(4.2 * len(csvs), 3.2), squeeze=False)
     for ax, csv in zip(axes[0], csvs, strict=True):
         df = pd.read_csv(csv)
-        for seed, runs in df.groupby("seed"):
-            ax.plot(runs["minutes"], runs["success"], marker=".", label=f"seed {seed}")
+        for run, rows in df.groupby("run"):
+            ax.plot(rows["minutes"], rows["success"], marker=".", label=str(run))
         ax.axhline(0.9, color="grey", lw=0.8, ls="--")
         ax.set(title=csv.stem, xlabel="wall minutes (2-core machine)", ylabel="eval success", ylim=(-0.03, 1.03))
         ax.legend(fontsize=7)
