@@ -92,14 +92,13 @@ def train(args: argparse.Namespace) -> int:
 
     from methods import make_method
     from methods.base import Budget, Policy
-    from protocols.evaluation import Evaluator
+    from protocols.evaluation import CheckpointEvaluator
 
     overrides = parse_overrides(args.set)
     method = make_method(args.method, overrides)
     task = args.env or args.task
     eval_env = args.env or args.eval_task or args.task
-    stage_eval: dict[str, Evaluator] = {}
-    evaluator = Evaluator(eval_env)
+    scorer = CheckpointEvaluator(eval_env, args.eval_episodes, seed=1_000_000)
     start = time.time()
     rows: list[dict[str, Any]] = []
     out: Path | None = args.out
@@ -120,13 +119,8 @@ def train(args: argparse.Namespace) -> int:
     bar = tqdm(total=args.steps, desc=args.method, unit="step", dynamic_ncols=True)
 
     def on_checkpoint(step: int, policy: Policy, extras: Any) -> dict[str, float]:
-        metrics = {"success": evaluator(policy, args.eval_episodes, seed=1_000_000)["success"]}
         stage = extras.get("stage")
-        if stage and stage != eval_env and not args.env:
-            ev = stage_eval.setdefault(stage, Evaluator(stage))
-            metrics["success_stage"] = ev(policy, args.eval_episodes, seed=1_000_000, task=stage)["success"]
-        else:
-            metrics["success_stage"] = metrics["success"]
+        metrics = scorer(policy, stage)
         row = {
             "step": step,
             "minutes": round((time.time() - start) / 60, 3),
@@ -145,6 +139,7 @@ def train(args: argparse.Namespace) -> int:
         task, Budget(args.steps, args.eval_interval), args.seed, on_checkpoint=on_checkpoint, workdir=out
     )
     bar.close()
+    scorer.close()
     if out is not None:
         policy.save(out / "policy.pt")
     final = rows[-1]["success"] if rows else float("nan")

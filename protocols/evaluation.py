@@ -106,6 +106,35 @@ class Evaluator:
         self.envs = []
 
 
+class CheckpointEvaluator:
+    """How a checkpoint is scored, by the runner and by ``tatd train`` alike: success at ``delta`` (the
+    nominal 0.5 cm) on the evaluation task, and on the current curriculum stage, the number that ends a
+    stage early. Two sets of env copies: one stays on the evaluation task, one follows the stage."""
+
+    def __init__(self, eval_task: str, episodes: int, seed: int, delta: float = 0.005) -> None:
+        self.eval_task, self.episodes, self.seed, self.delta = eval_task, episodes, seed, delta
+        self.main, self.staged = Evaluator(eval_task), Evaluator(eval_task)
+
+    def __call__(self, policy: Policy, stage: str | None) -> dict[str, float]:
+        """``success``, ``mean_return`` and their ``_stage`` twins for ``stage`` (the same when it is the
+        evaluation task or ``None``)."""
+        main = self.main(policy, self.episodes, self.seed, task=None, delta=self.delta)
+        on_stage = main
+        if stage not in (None, self.eval_task):
+            on_stage = self.staged(policy, self.episodes, self.seed, task=stage, delta=self.delta)
+        return {
+            "success": main["success"],
+            "mean_return": main["mean_return"],
+            "success_stage": on_stage["success"],
+            "mean_return_stage": on_stage["mean_return"],
+        }
+
+    def close(self) -> None:
+        """Close every env copy."""
+        self.main.close()
+        self.staged.close()
+
+
 def evaluate(
     policy: Policy,
     env_id: str,

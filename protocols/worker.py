@@ -177,7 +177,7 @@ def run_trial(job: Job) -> str:
 
 def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -> Any:
     from methods.base import Budget
-    from protocols.evaluation import Evaluator
+    from protocols.evaluation import CheckpointEvaluator
 
     trial = job.trial
     module = importlib.import_module(job.methods_module)
@@ -185,26 +185,21 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
     if job.tensorboard:
         method.tensorboard_log = str(folder / "tensorboard")
     budget = Budget(trial.total_steps, trial.eval_interval, dict(trial.stage_steps))
-    # two sets of env copies: one stays on the evaluation task and delta, one follows the current stage
-    nominal, staged = Evaluator(trial.eval_task), Evaluator(trial.eval_task)
+    scorer = CheckpointEvaluator(trial.eval_task, trial.eval_episodes, trial.eval_seed, trial.eval_delta)
 
     def score(step: int, policy: Any, stage: str | None, delta: float | None) -> dict[str, Any]:
         t0 = time.time()
-        main = nominal(policy, trial.eval_episodes, trial.eval_seed, task=None, delta=trial.eval_delta)
+        metrics = scorer(policy, stage)
         row: dict[str, Any] = {
             "step": int(step),
             "wall_time_s": round(t0 - started, 3),
-            "success": main["success"],
-            "mean_return": main["mean_return"],
+            "success": metrics["success"],
+            "mean_return": metrics["mean_return"],
             "stage": stage or trial.eval_task,
             "delta": round(trial.eval_delta if delta is None else float(delta), 6),
+            "success_stage": metrics["success_stage"],
+            "mean_return_stage": metrics["mean_return_stage"],
         }
-        # the current stage is scored at the nominal delta too: it is what ends a curriculum stage early
-        if stage in (None, trial.eval_task):
-            row["success_stage"], row["mean_return_stage"] = main["success"], main["mean_return"]
-        else:
-            on_stage = staged(policy, trial.eval_episodes, trial.eval_seed, task=stage, delta=trial.eval_delta)
-            row["success_stage"], row["mean_return_stage"] = on_stage["success"], on_stage["mean_return"]
         row["eval_time_s"] = round(time.time() - t0, 3)
         rows.append(row)
         store.atomic_write_text(folder / store.EVALS_FILE, store.evals_csv(rows))
@@ -227,8 +222,7 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
             last = rows[-1] if rows else {}
             score(trial.total_steps, policy, last.get("stage"), last.get("delta"))
     finally:
-        nominal.close()
-        staged.close()
+        scorer.close()
     return policy
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -250,3 +251,23 @@ def test_fast_update_matches_the_reference_math(bf16: bool) -> None:
 def state_vector(state: dict, model) -> np.ndarray:  # type: ignore[no-untyped-def]
     params = dict(model.policy.named_parameters())
     return np.concatenate([state[k].numpy().ravel() for k in params])
+
+
+def test_tatd_train_cli_writes_evals_run_and_policy(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from protocols.cli import main
+
+    tiny = [f"--set={k}={v}" for k, v in TINY_HER.items()]
+    args = ["train", "tatd_her", "--task", "A1", "--set", "stages=['A1']", *tiny]
+    rc = main([*args, "--steps", "300", "--eval-interval", "150", "--eval-episodes", "2", "--out", str(tmp_path)])
+    assert rc == 0
+    import pandas as pd
+
+    evals = pd.read_csv(tmp_path / "evals.csv")
+    assert evals["step"].tolist() == [150, 300] and set(evals["stage"]) == {"A1"}
+    assert {"success", "success_stage", "delta", "minutes", "seed"} <= set(evals.columns)
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["config"]["stages"] == ["A1"] and run["commit"]
+    SB3Policy.load(tmp_path / "policy.pt").act(_obs())
+    assert "tatd_her on A1: success" in capsys.readouterr().out
+    assert main(["train", "nope", "--steps", "10"]) == 2
+    assert "unknown method 'nope'" in capsys.readouterr().err
