@@ -42,7 +42,9 @@ quick: $(STAMP)
 	$(BIN)/tatd report results/quick
 
 report: $(STAMP)
-	for d in results/*/; do [ -f "$$d/report.html" ] || [ -n "$$(ls $$d*/seed-*/trial.json 2>/dev/null)" ] && $(BIN)/tatd report "$$d" || true; done
+	@for d in results/*/; do \
+	  if ls $$d*/seed-*/trial.json >/dev/null 2>&1; then $(BIN)/tatd report "$$d" || exit 1; fi; \
+	done
 
 bench: $(STAMP)
 	$(BIN)/tatd bench env
