@@ -22,9 +22,6 @@ def _her_method(name: str, description: str, defaults: Mapping[str, Any]) -> typ
 
 _METHODS: list[type[Method]] = [
     _her_method("tatd_her", "TATD-HER: curriculum A1 -> A2 -> T, delta 5 cm -> 0.5 cm per stage (eq. 1), HER", _TATD),
-    _her_method("her", "HER (DDPG + 'future' relabelling, k=4) directly on T at 0.5 cm", {}),
-    _her_method("ddpg", "DDPG on T at 0.5 cm, the same core without relabelling", {"her_k": 0}),
-    PPOMethod,
     _her_method(
         "reward_shaping",
         "DDPG+HER on T with potential-based staged-distance shaping (Ng et al. 1999)",
@@ -35,6 +32,9 @@ _METHODS: list[type[Method]] = [
         "Nair et al. 2018: DDPG+HER + 100 scripted demos, BC loss with Q-filter",
         {"demos": 100, "batch_per_env": 128},
     ),
+    _her_method("her", "HER (DDPG + 'future' relabelling, k=4) directly on T at 0.5 cm", {}),
+    _her_method("ddpg", "DDPG on T at 0.5 cm, the same core without relabelling", {"her_k": 0}),
+    PPOMethod,
     _her_method("tatd_her_no_tatd", "Ablation: TATD-HER's settings, no curriculum (T at 0.5 cm throughout)", _PAPER_LR),
     _her_method("tatd_her_no_her", "Ablation: TATD-HER's curriculum without HER relabelling", {**_TATD, "her_k": 0}),
     _her_method(
@@ -50,6 +50,7 @@ _METHODS: list[type[Method]] = [
 ]
 REGISTRY: dict[str, type[Method]] = {m.name: m for m in _METHODS}
 PAPER_ORDER: tuple[str, ...] = tuple(REGISTRY)
+"""The paper's Fig. 1(d) order, then the two extra ablations: the registry is kept in that order."""
 
 
 def _coerce(name: str, key: str, value: Any, hint: Any) -> Any:

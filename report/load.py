@@ -8,20 +8,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from methods import PAPER_ORDER
 from protocols import store
 
-FIGURE_ORDER = (
-    "tatd_her",
-    "reward_shaping",
-    "overcoming",
-    "her",
-    "ddpg",
-    "ppo",
-    "tatd_her_no_tatd",
-    "tatd_her_no_her",
-    "tatd_her_no_ta",
-    "tatd_her_no_td",
-)
+FIGURE_ORDER = PAPER_ORDER
 """The paper's Fig. 1(d) order, then the two extra ablations; other methods follow alphabetically."""
 
 TRIAL_COLUMNS = (
