@@ -242,6 +242,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
             "is_success_nominal": float(success(obs["achieved_goal"], self.goal, self.task, NOMINAL_DELTA)),
             "dist_cube1": float(dist[0]),
             "dist_cube2": float(dist[1]),
+            "distance": float(dist[0] if self.task == "A1" else dist.max()),
         }
         reward = float(self.compute_reward(obs["achieved_goal"], self.goal, info))
         return obs, reward, False, False, info

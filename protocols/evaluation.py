@@ -25,6 +25,10 @@ NOMINAL_KEY = "is_success_nominal"
 BATCH = 10
 """Env copies stepped together (episodes are evaluated in groups of this size)."""
 
+LOOSE_DELTA = 0.05
+"""A diagnostic threshold (5 cm, the curriculum's start and Fetch's own): ``success_5cm`` shows a policy
+that moves the cube to its target without the nominal precision. Never a score."""
+
 
 def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     """An env for a two-cube task name or id (``envs.make_env``) or any registered gymnasium id.
@@ -83,20 +87,24 @@ class Evaluator:
         successes: list[float] = []
         returns: list[float] = []
         lengths: list[int] = []
+        distances: list[float] = []
         for start in range(0, episodes, self.batch):
             group = self._copies(min(self.batch, episodes - start))
             for env in group:
                 configure(env, task, delta)
             seeds = [seed + start + i for i in range(len(group))]
-            ok, ret, length = _run_group(policy, group, seeds, success_key)
+            ok, ret, length, dist = _run_group(policy, group, seeds, success_key)
             successes += ok
             returns += ret
             lengths += length
+            distances += dist
         return {
             "success": float(np.mean(successes)),
             "mean_return": float(np.mean(returns)),
             "mean_length": float(np.mean(lengths)),
             "episodes": float(episodes),
+            "final_distance": float(np.median(distances)),
+            "success_5cm": float(np.mean(np.asarray(distances) < LOOSE_DELTA)),
         }
 
     def close(self) -> None:
@@ -127,6 +135,8 @@ class CheckpointEvaluator:
             "mean_return": main["mean_return"],
             "success_stage": on_stage["success"],
             "mean_return_stage": on_stage["mean_return"],
+            "final_distance": main["final_distance"],
+            "success_5cm": main["success_5cm"],
         }
 
     def close(self) -> None:
@@ -155,7 +165,8 @@ def evaluate(
     :param success_key: info key counted as success (``is_success`` for success at ``delta`` rather than
         at the nominal threshold); envs without it fall back to ``is_success``.
     :return: ``success`` (fraction of episodes successful at their last step), ``mean_return``,
-        ``mean_length`` and ``episodes``.
+        ``mean_length``, ``episodes``, and two diagnostics: ``final_distance`` (median over episodes of
+        the last step's goal distance, metres) and ``success_5cm`` (fraction of those under 5 cm).
     """
     evaluator = Evaluator(env_id)
     try:
@@ -170,6 +181,16 @@ def episode_success(info: Mapping[str, Any], key: str = NOMINAL_KEY) -> bool:
     return bool(np.asarray(value).item())
 
 
+def final_distance(info: Mapping[str, Any], obs: Any) -> float:
+    """The distance that decides success: ``info["distance"]`` in the two-cube envs, else the norm of
+    ``achieved_goal - desired_goal`` (gymnasium-robotics' Fetch tasks); NaN for envs without goals."""
+    if "distance" in info:
+        return float(info["distance"])
+    if isinstance(obs, Mapping) and "achieved_goal" in obs:
+        return float(np.linalg.norm(np.asarray(obs["achieved_goal"]) - np.asarray(obs["desired_goal"])))
+    return float("nan")
+
+
 def _stack(observations: list[Any]) -> Any:
     first = observations[0]
     if isinstance(first, Mapping):
@@ -179,7 +200,7 @@ def _stack(observations: list[Any]) -> Any:
 
 def _run_group(
     policy: Policy, group: list[gym.Env], seeds: list[int], success_key: str
-) -> tuple[list[float], list[float], list[int]]:
+) -> tuple[list[float], list[float], list[int], list[float]]:
     """Run one episode in each env of ``group`` in lockstep; finished envs repeat their last observation."""
     observations = [env.reset(seed=s)[0] for env, s in zip(group, seeds, strict=True)]
     n = len(group)
@@ -187,6 +208,7 @@ def _run_group(
     success = [0.0] * n
     total = [0.0] * n
     length = [0] * n
+    distance = [float("nan")] * n
     while not all(done):
         actions = np.asarray(policy.act(_stack(observations), deterministic=True))
         if actions.ndim == 1:
@@ -201,4 +223,5 @@ def _run_group(
             if terminated or truncated:
                 done[i] = True
                 success[i] = float(episode_success(info, success_key))
-    return success, total, length
+                distance[i] = final_distance(info, obs)
+    return success, total, length, distance

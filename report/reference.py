@@ -15,7 +15,19 @@ from pathlib import Path
 import pandas as pd
 
 REFERENCE = Path("results/reference")
-COLUMNS = ["run", "step", "minutes", "success", "success_stage", "delta", "stage", "seed", "train_success"]
+COLUMNS = [
+    "run",
+    "step",
+    "minutes",
+    "success",
+    "success_stage",
+    "delta",
+    "stage",
+    "seed",
+    "train_success",
+    "success_5cm",
+    "final_distance",
+]
 
 
 def collect(name: str, runs: list[Path], out: Path = REFERENCE) -> Path:
@@ -35,18 +47,26 @@ def collect(name: str, runs: list[Path], out: Path = REFERENCE) -> Path:
 
 
 def figure(folder: Path = REFERENCE) -> Path:
-    """One panel per reference CSV: success at the nominal threshold against wall minutes, one line per run."""
+    """One panel per reference CSV: success at the nominal threshold against wall minutes, one line per run;
+    on two-cube runs (a ``delta`` column) a dotted twin shows the 5 cm diagnostic where it was recorded."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     csvs = sorted(folder.glob("*.csv"))
-    fig, axes = plt.subplots(1, len(csvs), figsize=(4.2 * len(csvs), 3.2), squeeze=False)
-    for ax, csv in zip(axes[0], csvs, strict=True):
+    ncols = min(3, len(csvs))
+    nrows = -(-len(csvs) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.4 * nrows), squeeze=False)
+    for ax in axes.flat[len(csvs) :]:
+        ax.set_visible(False)
+    for ax, csv in zip(axes.flat, csvs, strict=False):
         df = pd.read_csv(csv)
+        two_cube = "delta" in df and df["delta"].notna().any()
         for run, rows in df.groupby("run"):
-            ax.plot(rows["minutes"], rows["success"], marker=".", label=str(run))
+            (line,) = ax.plot(rows["minutes"], rows["success"], marker=".", label=str(run))
+            if two_cube and "success_5cm" in rows and rows["success_5cm"].notna().any():
+                ax.plot(rows["minutes"], rows["success_5cm"], ls=":", color=line.get_color(), label=f"{run} (5 cm)")
         ax.axhline(0.9, color="grey", lw=0.8, ls="--")
         ax.set(title=csv.stem, xlabel="wall minutes (2-core machine)", ylabel="eval success", ylim=(-0.03, 1.03))
         ax.legend(fontsize=7)

@@ -66,7 +66,10 @@ def test_evaluate_counts_nominal_success_at_the_last_step() -> None:
             "mean_return": evaluate(GainPolicy(1.0), ENV_ID, 12, seed=5)["mean_return"],
             "mean_length": 10.0,
             "episodes": 12.0,
-        }
+            "final_distance": 0.0,
+            "success_5cm": 1.0,
+        },
+        abs=1e-6,
     )
     assert evaluate(GainPolicy(0.0), ENV_ID, 12, seed=5)["success"] == 0.0
     # a loose delta makes is_success easy, but success counts is_success_nominal (0.5 cm)
@@ -96,7 +99,32 @@ def test_evaluate_falls_back_to_is_success_on_fetch() -> None:
 
     result = evaluate(Reach(1.0), "FetchReach-v4", 3, seed=0)
     assert result["success"] == 1.0 and result["mean_length"] == 50.0
-    assert evaluate(GainPolicy(0.0), "FetchReach-v4", 3, seed=0)["success"] == 0.0
+    assert result["final_distance"] < 0.05 and result["success_5cm"] == 1.0
+    still = evaluate(GainPolicy(0.0), "FetchReach-v4", 3, seed=0)
+    assert still["success"] == 0.0 and still["final_distance"] > 0.05
+
+
+def test_final_distance_counts_the_cubes_the_task_needs() -> None:
+    from envs.demo import ScriptedDemonstrator
+
+    class Demo(GainPolicy):
+        def __init__(self, task: str) -> None:
+            self.task, self.demo = task, ScriptedDemonstrator(task)
+
+        def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
+            return self.demo.act({k: v[0] for k, v in obs.items()})[None]
+
+    for task in ("A1", "A2"):
+        solved = Evaluator(task, batch=1)(Demo(task), 1, seed=3)  # the demonstrator keeps one episode's state
+        assert solved["success"] == 1.0 and solved["final_distance"] < 0.005 and solved["success_5cm"] == 1.0
+
+    # a still arm leaves every cube at its start, at least MIN_SEPARATION (8 cm) from its target
+    class Still(GainPolicy):
+        def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
+            return np.zeros((len(obs["observation"]), 4), dtype=np.float32)
+
+    still = Evaluator("A1")(Still(0.0), 4, seed=3)
+    assert still["final_distance"] >= 0.08 and still["success_5cm"] == 0.0
 
 
 # --- local runs -------------------------------------------------------------------------------------
