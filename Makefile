@@ -5,6 +5,7 @@ BIN      := $(VENV)/bin
 STAMP    := $(VENV)/.installed
 METHOD   ?=
 WORKERS  ?= 2
+PROTOCOL ?= paper
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
@@ -31,12 +32,13 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check envs methods protocols report tests
 	$(BIN)/mypy envs methods protocols report
 
-# The paper's full table (sized for a cluster: see README, "Scaling out").
+# The paper's full table (sized for a cluster: see README, "Scaling out"); PROTOCOL=paper_working for the
+# working DDPG setting.
 reproduce: $(STAMP)
-	$(BIN)/tatd run protocols/paper.toml --workers $(WORKERS) --out results/paper
-	$(BIN)/tatd report results/paper
+	$(BIN)/tatd run protocols/$(PROTOCOL).toml --workers $(WORKERS) --out results/$(PROTOCOL)
+	$(BIN)/tatd report results/$(PROTOCOL)
 
-# About an hour on 2 cores; `make quick METHOD=her` runs one method.
+# 15 minutes on 2 cores; `make quick METHOD=her` runs one method.
 quick: $(STAMP)
 	$(BIN)/tatd run protocols/quick.toml --workers $(WORKERS) --out results/quick $(if $(METHOD),--methods $(METHOD))
 	$(BIN)/tatd report results/quick

@@ -52,20 +52,36 @@ def write(tmp_path: Path, text: str) -> Path:
     return path
 
 
-@pytest.mark.parametrize("name", ["smoke", "quick", "paper"])
+SHIPPED = ["smoke", "quick", "paper", "paper_working"]
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_protocols_have_every_method_in_paper_order(name: str) -> None:
     protocol = load_protocol(name)  # found by name in protocols/
     assert [m.name for m in protocol.methods] == PAPER_ORDER
     assert protocol.eval.task == "T" and protocol.eval.delta == 0.005
     assert sum(protocol.budget.stage_steps.values()) == protocol.budget.total_steps
-    assert len(protocol.seeds) == (5 if name == "paper" else 1)
+    assert len(protocol.seeds) == (5 if name.startswith("paper") else 1)
+
+
+def test_paper_and_working_share_everything_but_the_ddpg_setting() -> None:
+    """The faithful protocol gives every DDPG-based method the paper's learning rates; the working one
+    gives them all one other setting; PPO, budgets, seeds and evaluation are the same in both."""
+    paper, working = load_protocol("paper"), load_protocol("paper_working")
+    assert (paper.budget, paper.seeds, paper.eval) == (working.budget, working.seeds, working.eval)
+    for faithful, work in zip(paper.methods, working.methods, strict=True):
+        if faithful.name == "ppo":
+            assert dict(faithful.overrides) == dict(work.overrides) == {}
+            continue
+        assert dict(faithful.overrides) == {"actor_lr": 3e-4, "critic_lr": 1e-4}
+        assert dict(work.overrides) == {"actor_lr": 1e-3, "critic_lr": 1e-3, "gradient_steps": 120}
 
 
 def test_shipped_protocols_pass_the_real_registry_when_it_exists() -> None:
     methods = pytest.importorskip("methods")
     if not hasattr(methods, "REGISTRY"):
         pytest.skip("methods.REGISTRY not written yet")
-    for name in ("smoke", "quick", "paper"):
+    for name in SHIPPED:
         load_protocol(name, registry_checker("methods"))
 
 
