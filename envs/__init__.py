@@ -35,6 +35,7 @@ from envs.two_cube import (  # noqa: E402
     TwoCubeEnv,
     sparse_reward,
     success,
+    task_distance,
 )
 
 MAX_EPISODE_STEPS = 150
@@ -64,6 +65,7 @@ __all__ = [
     "render_frames",
     "sparse_reward",
     "success",
+    "task_distance",
 ]
 
 

@@ -77,6 +77,16 @@ def cube_distances(achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.nd
     return np.linalg.norm(diff.reshape(*diff.shape[:-1], 2, 3), axis=-1)
 
 
+def task_distance(achieved_goal: np.ndarray, desired_goal: np.ndarray, task: str) -> np.ndarray:
+    """The distance that decides success, over any leading batch shape: cube 1's for ``A1``, the larger of
+    the two cubes' for ``A2`` and ``T`` (both must be within the threshold)."""
+    return _required(cube_distances(achieved_goal, desired_goal), task)
+
+
+def _required(dist: np.ndarray, task: str) -> np.ndarray:
+    return dist[..., 0] if check_task(task) == "A1" else dist.max(axis=-1)
+
+
 def success(achieved_goal: np.ndarray, desired_goal: np.ndarray, task: str, delta: float) -> np.ndarray:
     """Whether each cube the task requires is closer than ``delta`` to its target (bool over the batch shape).
 
@@ -85,10 +95,7 @@ def success(achieved_goal: np.ndarray, desired_goal: np.ndarray, task: str, delt
     :param task: ``"A1"`` counts cube 1 only; ``"A2"`` and ``"T"`` count both cubes.
     :param delta: success threshold in metres.
     """
-    dist = cube_distances(achieved_goal, desired_goal)
-    if check_task(task) == "A1":
-        return dist[..., 0] < check_delta(delta)
-    return np.all(dist < check_delta(delta), axis=-1)
+    return task_distance(achieved_goal, desired_goal, task) < check_delta(delta)
 
 
 def sparse_reward(achieved_goal: np.ndarray, desired_goal: np.ndarray, task: str, delta: float) -> np.ndarray:
@@ -237,12 +244,13 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
             self.render()
         obs = self._get_obs()
         dist = cube_distances(obs["achieved_goal"], self.goal)
+        distance = float(_required(dist, self.task))
         info = {
-            "is_success": float(success(obs["achieved_goal"], self.goal, self.task, self.delta)),
-            "is_success_nominal": float(success(obs["achieved_goal"], self.goal, self.task, NOMINAL_DELTA)),
+            "is_success": float(distance < self.delta),
+            "is_success_nominal": float(distance < NOMINAL_DELTA),
             "dist_cube1": float(dist[0]),
             "dist_cube2": float(dist[1]),
-            "distance": float(dist[0] if self.task == "A1" else dist.max()),
+            "distance": distance,
         }
         reward = float(self.compute_reward(obs["achieved_goal"], self.goal, info))
         return obs, reward, False, False, info

@@ -98,13 +98,14 @@ class Evaluator:
             returns += ret
             lengths += length
             distances += dist
+        goals = not np.isnan(distances).any()  # NaN: an env without goals, where no distance exists
         return {
             "success": float(np.mean(successes)),
             "mean_return": float(np.mean(returns)),
             "mean_length": float(np.mean(lengths)),
             "episodes": float(episodes),
             "final_distance": float(np.median(distances)),
-            "success_5cm": float(np.mean(np.asarray(distances) < LOOSE_DELTA)),
+            "success_5cm": float(np.mean(np.asarray(distances) < LOOSE_DELTA)) if goals else float("nan"),
         }
 
     def close(self) -> None:
