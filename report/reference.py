@@ -3,6 +3,7 @@ the figure of them shown in the README, so anyone can compare their machine's cu
 
     python -m report.reference NAME RUN_DIR [RUN_DIR ...]   # writes results/reference/NAME.csv (+ .json)
     python -m report.reference --figure                      # results/reference/reference.png from all CSVs
+    python -m report.reference --milestones NAME             # steps and minutes to 0.5 and 0.9, per run and stage
 """
 
 from __future__ import annotations
@@ -46,6 +47,27 @@ def collect(name: str, runs: list[Path], out: Path = REFERENCE) -> Path:
     return path
 
 
+def milestones(df: pd.DataFrame, thresholds: tuple[float, ...] = (0.5, 0.9)) -> pd.DataFrame:
+    """One row per run and stage: the stage's first evaluation, the first evaluation at which success reached
+    each threshold (steps, minutes), on the stage itself (``success_stage``) where a curriculum recorded it,
+    else on the evaluated task (``success``); the last evaluation closes the row. Empty cells: not reached."""
+    rows = []
+    for (run, stage), part in df.groupby(["run", "stage"], sort=False, dropna=False):
+        metric = "success_stage" if "success_stage" in part and part["success_stage"].notna().all() else "success"
+        last = part.iloc[-1]
+        row: dict[str, object] = {"run": run, "stage": stage, "metric": metric, "first_eval": int(part["step"].iloc[0])}
+        for thr in thresholds:
+            hit = part[part[metric] >= thr]
+            row[f"step_{thr:g}"] = int(hit["step"].iloc[0]) if len(hit) else None
+            row[f"minutes_{thr:g}"] = float(hit["minutes"].iloc[0]) if len(hit) else None
+        row.update(last_step=int(last["step"]), last_minutes=float(last["minutes"]), last_success=float(last[metric]))
+        rows.append(row)
+    out = pd.DataFrame(rows)
+    steps = [f"step_{thr:g}" for thr in thresholds]
+    out[steps] = out[steps].astype("Int64")
+    return out
+
+
 def figure(folder: Path = REFERENCE) -> Path:
     """One panel per reference CSV: success at the nominal threshold against wall minutes, one line per run;
     on two-cube runs (a ``delta`` column) a dotted twin shows the 5 cm diagnostic where it was recorded."""
@@ -81,7 +103,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("name", nargs="?")
     parser.add_argument("runs", nargs="*", type=Path)
     parser.add_argument("--figure", action="store_true")
+    parser.add_argument("--milestones", action="store_true", help="print NAME's milestones instead of collecting")
     args = parser.parse_args(argv)
+    if args.milestones:
+        if not args.name:
+            parser.error("--milestones needs NAME (a CSV under results/reference/)")
+        path = REFERENCE / f"{args.name}.csv"
+        if not path.is_file():
+            parser.error(f"no reference curves {path}")
+        print(milestones(pd.read_csv(path)).to_string(index=False))
+        return 0
     if args.name:
         print(collect(args.name, args.runs))
     if args.figure:

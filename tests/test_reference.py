@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from report.reference import collect, figure
+from report.reference import collect, figure, milestones
 
 
 def _run(folder: Path, seed: int) -> Path:
@@ -36,3 +36,22 @@ def test_collect_keeps_the_reference_columns_and_provenance(tmp_path: Path) -> N
     meta = json.loads((tmp_path / "ref" / "demo.json").read_text())
     assert [m["command"] for m in meta] == ["tatd train her --seed 0", "tatd train her --seed 1"]
     assert figure(tmp_path / "ref").read_bytes().startswith(b"\x89PNG")
+
+
+def test_milestones_find_the_first_evaluation_past_each_threshold_per_stage() -> None:
+    df = pd.DataFrame(
+        {
+            "run": "r",
+            "step": [10, 20, 30, 40, 50],
+            "minutes": [1.0, 2.0, 3.0, 4.0, 5.0],
+            "success": [0.0, 0.0, 0.0, 0.0, 0.1],
+            "success_stage": [0.2, 0.6, 0.95, 0.3, 0.4],
+            "stage": ["A1", "A1", "A1", "A2", "A2"],
+        }
+    )
+    m = milestones(df).set_index("stage")
+    assert m.loc["A1", "step_0.5"] == 20 and m.loc["A1", "minutes_0.9"] == 3.0 and m.loc["A1", "first_eval"] == 10
+    assert pd.isna(m.loc["A2", "step_0.5"]) and m.loc["A2", "last_success"] == 0.4
+    assert (m["metric"] == "success_stage").all()
+    plain = milestones(df.drop(columns="success_stage").assign(stage="FetchPush-v4"))
+    assert plain["metric"].tolist() == ["success"] and pd.isna(plain["step_0.5"].iloc[0])
