@@ -125,8 +125,8 @@ class CheckpointEvaluator:
         self.main, self.staged = Evaluator(eval_task), Evaluator(eval_task)
 
     def __call__(self, policy: Policy, stage: str | None) -> dict[str, float]:
-        """``success``, ``mean_return`` and their ``_stage`` twins for ``stage`` (the same when it is the
-        evaluation task or ``None``)."""
+        """``success``, ``mean_return``, the diagnostics ``final_distance`` and ``success_5cm``, and the
+        ``_stage`` twins of all four for ``stage`` (the same when it is the evaluation task or ``None``)."""
         main = self.main(policy, self.episodes, self.seed, task=None, delta=self.delta)
         on_stage = main
         if stage not in (None, self.eval_task):
@@ -138,6 +138,8 @@ class CheckpointEvaluator:
             "mean_return_stage": on_stage["mean_return"],
             "final_distance": main["final_distance"],
             "success_5cm": main["success_5cm"],
+            "final_distance_stage": on_stage["final_distance"],
+            "success_5cm_stage": on_stage["success_5cm"],
         }
 
     def close(self) -> None:

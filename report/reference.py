@@ -28,6 +28,8 @@ COLUMNS = [
     "train_success",
     "success_5cm",
     "final_distance",
+    "success_5cm_stage",
+    "final_distance_stage",
 ]
 
 
@@ -70,7 +72,8 @@ def milestones(df: pd.DataFrame, thresholds: tuple[float, ...] = (0.5, 0.9)) -> 
 
 def figure(folder: Path = REFERENCE) -> Path:
     """One panel per reference CSV: success at the nominal threshold against wall minutes, one line per run;
-    on two-cube runs (a ``delta`` column) a dotted twin shows the 5 cm diagnostic where it was recorded."""
+    on two-cube runs (a ``delta`` column) a dotted twin shows the 5 cm diagnostic where it was recorded, and
+    on curriculum runs a dashed twin the success on the current stage, with a grey line at each switch."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -89,6 +92,11 @@ def figure(folder: Path = REFERENCE) -> Path:
             (line,) = ax.plot(rows["minutes"], rows["success"], marker=".", label=str(run))
             if two_cube and "success_5cm" in rows and rows["success_5cm"].notna().any():
                 ax.plot(rows["minutes"], rows["success_5cm"], ls=":", color=line.get_color(), label=f"{run} (5 cm)")
+            if "stage" in rows and rows["stage"].nunique() > 1:  # a curriculum: success on its current stage
+                ax.plot(rows["minutes"], rows["success_stage"], ls="--", color=line.get_color(), label=f"{run} (stage)")
+                for _, first in rows.drop_duplicates("stage").iloc[1:].iterrows():
+                    ax.axvline(first["minutes"], color="grey", lw=0.6)
+                    ax.text(first["minutes"], 0.5, f" {first['stage']}", fontsize=7, color="grey")
         ax.axhline(0.9, color="grey", lw=0.8, ls="--")
         ax.set(title=csv.stem, xlabel="wall minutes (2-core machine)", ylabel="eval success", ylim=(-0.03, 1.03))
         ax.legend(fontsize=7)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from protocols import cli, store
-from protocols.evaluation import Evaluator, evaluate
+from protocols.evaluation import CheckpointEvaluator, Evaluator, evaluate
 from protocols.runner import RunOptions, run
 from protocols.spec import load_protocol, registry_checker
 from protocols.trials import expand
@@ -125,6 +125,31 @@ def test_final_distance_counts_the_cubes_the_task_needs() -> None:
 
     still = Evaluator("A1")(Still(0.0), 4, seed=3)
     assert still["final_distance"] >= 0.08 and still["success_5cm"] == 0.0
+
+
+def test_checkpoint_scores_the_stage_beside_the_evaluation_task() -> None:
+    import envs
+    from envs.demo import ScriptedDemonstrator
+
+    class CubeOne(GainPolicy):  # solves A1 only: on T, cube 2 stays where it starts
+        def __init__(self) -> None:
+            self.demo, self.t = ScriptedDemonstrator("A1"), 0
+
+        def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
+            if self.t % envs.MAX_EPISODE_STEPS == 0:  # one episode at a time: a fresh script for each
+                self.demo.reset()
+            self.t += 1
+            return self.demo.act({k: v[0] for k, v in obs.items()})[None]
+
+    scorer = CheckpointEvaluator("T", episodes=1, seed=3)
+    try:
+        m = scorer(CubeOne(), "A1")
+        assert m["success_stage"] == 1.0 and m["final_distance_stage"] < 0.005 and m["success_5cm_stage"] == 1.0
+        assert m["success"] == 0.0 and m["final_distance"] >= 0.05 and m["success_5cm"] == 0.0
+        same = scorer(CubeOne(), None)  # no stage: the twins are the evaluation task's own numbers
+        assert same["final_distance_stage"] == same["final_distance"] and same["success_stage"] == same["success"]
+    finally:
+        scorer.close()
 
 
 # --- local runs -------------------------------------------------------------------------------------
