@@ -133,6 +133,7 @@ def train(args: argparse.Namespace) -> int:
         bar.set_postfix(success=f"{metrics['success']:.2f}", stage=stage, delta=extras.get("delta"))
         if out is not None:
             write_csv(out / "evals.csv", rows)
+            policy.save(out / "policy.pt")  # the latest checkpoint's: a run cut by a time box keeps it
         return metrics
 
     policy = method.train(

@@ -271,3 +271,27 @@ def test_tatd_train_cli_writes_evals_run_and_policy(tmp_path: Path, capsys: pyte
     assert "tatd_her on A1: success" in capsys.readouterr().out
     assert main(["train", "nope", "--steps", "10"]) == 2
     assert "unknown method 'nope'" in capsys.readouterr().err
+
+
+def test_tatd_train_keeps_the_last_checkpoint_when_cut_short(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from protocols.cli import main
+    from protocols.evaluation import CheckpointEvaluator
+
+    score = CheckpointEvaluator.__call__
+    calls: list[int] = []
+
+    def cut_at_the_second(self, policy, stage):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # as a time box's signal would, mid-run
+        return score(self, policy, stage)
+
+    monkeypatch.setattr(CheckpointEvaluator, "__call__", cut_at_the_second)
+    tiny = [f"--set={k}={v}" for k, v in TINY_HER.items()]
+    args = ["train", "tatd_her", "--task", "A1", "--set", "stages=['A1']", *tiny, "--steps", "300"]
+    with pytest.raises(KeyboardInterrupt):
+        main([*args, "--eval-interval", "150", "--eval-episodes", "2", "--out", str(tmp_path)])
+    import pandas as pd
+
+    assert pd.read_csv(tmp_path / "evals.csv")["step"].tolist() == [150]
+    SB3Policy.load(tmp_path / "policy.pt").act(_obs())
