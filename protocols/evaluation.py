@@ -115,6 +115,10 @@ class Evaluator:
         self.envs = []
 
 
+CHECKPOINT_KEYS = ("success", "mean_return", "final_distance", "success_5cm")
+"""What a checkpoint records of an evaluation, on the evaluation task and (``_stage``) on the stage."""
+
+
 class CheckpointEvaluator:
     """How a checkpoint is scored, by the runner and by ``tatd train`` alike: success at ``delta`` (the
     nominal 0.5 cm) on the evaluation task, and on the current curriculum stage, the number that ends a
@@ -125,22 +129,13 @@ class CheckpointEvaluator:
         self.main, self.staged = Evaluator(eval_task), Evaluator(eval_task)
 
     def __call__(self, policy: Policy, stage: str | None) -> dict[str, float]:
-        """``success``, ``mean_return``, the diagnostics ``final_distance`` and ``success_5cm``, and the
-        ``_stage`` twins of all four for ``stage`` (the same when it is the evaluation task or ``None``)."""
+        """:data:`CHECKPOINT_KEYS` on the evaluation task, and their ``_stage`` twins for ``stage`` (the same
+        when it is the evaluation task or ``None``)."""
         main = self.main(policy, self.episodes, self.seed, task=None, delta=self.delta)
         on_stage = main
         if stage not in (None, self.eval_task):
             on_stage = self.staged(policy, self.episodes, self.seed, task=stage, delta=self.delta)
-        return {
-            "success": main["success"],
-            "mean_return": main["mean_return"],
-            "success_stage": on_stage["success"],
-            "mean_return_stage": on_stage["mean_return"],
-            "final_distance": main["final_distance"],
-            "success_5cm": main["success_5cm"],
-            "final_distance_stage": on_stage["final_distance"],
-            "success_5cm_stage": on_stage["success_5cm"],
-        }
+        return {k: main[k] for k in CHECKPOINT_KEYS} | {f"{k}_stage": on_stage[k] for k in CHECKPOINT_KEYS}
 
     def close(self) -> None:
         """Close every env copy."""

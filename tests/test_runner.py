@@ -104,18 +104,26 @@ def test_evaluate_falls_back_to_is_success_on_fetch() -> None:
     assert still["success"] == 0.0 and still["final_distance"] > 0.05
 
 
+class Scripted(GainPolicy):
+    """The scripted demonstrator for ``task`` as a policy on one env copy, a fresh script per episode."""
+
+    def __init__(self, task: str) -> None:
+        from envs.demo import ScriptedDemonstrator
+
+        self.demo, self.t = ScriptedDemonstrator(task), 0
+
+    def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
+        import envs
+
+        if self.t % envs.MAX_EPISODE_STEPS == 0:
+            self.demo.reset()
+        self.t += 1
+        return self.demo.act({k: v[0] for k, v in obs.items()})[None]
+
+
 def test_final_distance_counts_the_cubes_the_task_needs() -> None:
-    from envs.demo import ScriptedDemonstrator
-
-    class Demo(GainPolicy):
-        def __init__(self, task: str) -> None:
-            self.task, self.demo = task, ScriptedDemonstrator(task)
-
-        def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
-            return self.demo.act({k: v[0] for k, v in obs.items()})[None]
-
     for task in ("A1", "A2"):
-        solved = Evaluator(task, batch=1)(Demo(task), 1, seed=3)  # the demonstrator keeps one episode's state
+        solved = Evaluator(task, batch=1)(Scripted(task), 1, seed=3)  # the script acts on one env copy
         assert solved["success"] == 1.0 and solved["final_distance"] < 0.005 and solved["success_5cm"] == 1.0
 
     # a still arm leaves every cube at its start, at least MIN_SEPARATION (8 cm) from its target
@@ -128,25 +136,12 @@ def test_final_distance_counts_the_cubes_the_task_needs() -> None:
 
 
 def test_checkpoint_scores_the_stage_beside_the_evaluation_task() -> None:
-    import envs
-    from envs.demo import ScriptedDemonstrator
-
-    class CubeOne(GainPolicy):  # solves A1 only: on T, cube 2 stays where it starts
-        def __init__(self) -> None:
-            self.demo, self.t = ScriptedDemonstrator("A1"), 0
-
-        def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
-            if self.t % envs.MAX_EPISODE_STEPS == 0:  # one episode at a time: a fresh script for each
-                self.demo.reset()
-            self.t += 1
-            return self.demo.act({k: v[0] for k, v in obs.items()})[None]
-
     scorer = CheckpointEvaluator("T", episodes=1, seed=3)
     try:
-        m = scorer(CubeOne(), "A1")
+        m = scorer(Scripted("A1"), "A1")  # solves A1 only: on T, cube 2 stays where it starts
         assert m["success_stage"] == 1.0 and m["final_distance_stage"] < 0.005 and m["success_5cm_stage"] == 1.0
         assert m["success"] == 0.0 and m["final_distance"] >= 0.05 and m["success_5cm"] == 0.0
-        same = scorer(CubeOne(), None)  # no stage: the twins are the evaluation task's own numbers
+        same = scorer(Scripted("A1"), None)  # no stage: the twins are the evaluation task's own numbers
         assert same["final_distance_stage"] == same["final_distance"] and same["success_stage"] == same["success"]
     finally:
         scorer.close()
