@@ -40,6 +40,9 @@ MIN_SEPARATION = 0.08
 """Least distance (m) between any two of the cubes and targets at reset: no overlap, and no cube starts
 within 5 cm of its target."""
 
+MOVED = 0.01
+"""A cube counts as moved (``info["moved_cube*"]``, metres from its start) beyond this: 1 cm."""
+
 _ROT_CTRL = np.array([1.0, 0.0, 1.0, 0.0])
 _INITIAL_QPOS = {
     "robot0:slide0": 0.405,
@@ -196,8 +199,9 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         for adr, pos in zip(self._cube_qpos, cubes, strict=True):
             self.data.qpos[adr : adr + 2] = pos[:2]
         mujoco.mj_forward(self.model, self.data)
+        self._cube_start = self.data.site_xpos[self._cube_sites].copy()
         if self.task == "A1":  # cube 2's target is where it starts, exactly
-            self.goal[3:] = self.data.site_xpos[self._cube_sites[1]]
+            self.goal[3:] = self._cube_start[1]
         return True
 
     def _sample_layout(self) -> tuple[np.ndarray, np.ndarray]:
@@ -244,12 +248,15 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
             self.render()
         obs = self._get_obs()
         dist = cube_distances(obs["achieved_goal"], self.goal)
+        moved = np.linalg.norm(obs["achieved_goal"].reshape(2, 3) - self._cube_start, axis=-1)
         distance = float(_required(dist, self.task))
         info = {
             "is_success": float(distance < self.delta),
             "is_success_nominal": float(distance < NOMINAL_DELTA),
             "dist_cube1": float(dist[0]),
             "dist_cube2": float(dist[1]),
+            "moved_cube1": float(moved[0]),
+            "moved_cube2": float(moved[1]),
             "distance": distance,
         }
         reward = float(self.compute_reward(obs["achieved_goal"], self.goal, info))

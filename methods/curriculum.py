@@ -6,6 +6,7 @@ pattern), and only at cycle boundaries, so no episode mixes two tasks.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -13,6 +14,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+import envs
 from methods.base import CheckpointFn
 from methods.policy import SB3Policy
 
@@ -95,6 +97,8 @@ class TrainingCallback(BaseCallback):
         self.next_eval = eval_interval
         self.last_eval_step = -1
         self.history: list[dict[str, Any]] = []
+        self.moved_cube2: deque[bool] = deque(maxlen=100)
+        """Whether each of the last 100 finished training episodes moved cube 2 (two-cube envs only)."""
 
     def _apply(self) -> None:
         if self.curriculum is not None:
@@ -112,6 +116,8 @@ class TrainingCallback(BaseCallback):
         }
         if len(model.ep_success_buffer):
             out["train_success"] = float(np.mean(model.ep_success_buffer))
+        if self.moved_cube2:
+            out["train_moved_cube2"] = float(np.mean(self.moved_cube2))
         out.update(getattr(model, "last_train_stats", {}))
         return out
 
@@ -125,6 +131,9 @@ class TrainingCallback(BaseCallback):
         self.last_eval_step = step
 
     def _on_step(self) -> bool:
+        for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
+            if done and "moved_cube2" in info:
+                self.moved_cube2.append(info["moved_cube2"] > envs.MOVED)
         if self.num_timesteps >= self.next_eval:
             self.checkpoint()
             while self.next_eval <= self.num_timesteps:

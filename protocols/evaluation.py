@@ -29,6 +29,11 @@ LOOSE_DELTA = 0.05
 """A diagnostic threshold (5 cm, the curriculum's start and Fetch's own): ``success_5cm`` shows a policy
 that moves the cube to its target without the nominal precision. Never a score."""
 
+CUBE_KEYS = ("dist_cube1", "dist_cube2", "moved_cube2")
+"""Two-cube diagnostics, NaN on other envs: the median last-step distance of each cube to its target, and
+the fraction of episodes that end with cube 2 moved (more than ``envs.MOVED``, 1 cm): this tells a policy
+that ignores cube 2 from one that moves it to the wrong place."""
+
 
 def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     """An env for a two-cube task name or id (``envs.make_env``) or any registered gymnasium id.
@@ -88,16 +93,18 @@ class Evaluator:
         returns: list[float] = []
         lengths: list[int] = []
         distances: list[float] = []
+        cubes: list[dict[str, float]] = []
         for start in range(0, episodes, self.batch):
             group = self._copies(min(self.batch, episodes - start))
             for env in group:
                 configure(env, task, delta)
             seeds = [seed + start + i for i in range(len(group))]
-            ok, ret, length, dist = _run_group(policy, group, seeds, success_key)
+            ok, ret, length, dist, last = _run_group(policy, group, seeds, success_key)
             successes += ok
             returns += ret
             lengths += length
             distances += dist
+            cubes += last
         goals = not np.isnan(distances).any()  # NaN: an env without goals, where no distance exists
         return {
             "success": float(np.mean(successes)),
@@ -106,6 +113,7 @@ class Evaluator:
             "episodes": float(episodes),
             "final_distance": float(np.median(distances)),
             "success_5cm": float(np.mean(np.asarray(distances) < LOOSE_DELTA)) if goals else float("nan"),
+            **cube_diagnostics(cubes),
         }
 
     def close(self) -> None:
@@ -115,7 +123,7 @@ class Evaluator:
         self.envs = []
 
 
-CHECKPOINT_KEYS = ("success", "mean_return", "final_distance", "success_5cm")
+CHECKPOINT_KEYS = ("success", "mean_return", "final_distance", "success_5cm", *CUBE_KEYS)
 """What a checkpoint records of an evaluation, on the evaluation task and (``_stage``) on the stage."""
 
 
@@ -189,6 +197,19 @@ def final_distance(info: Mapping[str, Any], obs: Any) -> float:
     return float("nan")
 
 
+def cube_diagnostics(last_infos: list[dict[str, float]]) -> dict[str, float]:
+    """:data:`CUBE_KEYS` from the last-step infos of the episodes (all NaN where the env reports no cubes)."""
+    import envs
+
+    if not last_infos or any("moved_cube2" not in info for info in last_infos):
+        return dict.fromkeys(CUBE_KEYS, float("nan"))
+    return {
+        "dist_cube1": float(np.median([i["dist_cube1"] for i in last_infos])),
+        "dist_cube2": float(np.median([i["dist_cube2"] for i in last_infos])),
+        "moved_cube2": float(np.mean([i["moved_cube2"] > envs.MOVED for i in last_infos])),
+    }
+
+
 def _stack(observations: list[Any]) -> Any:
     first = observations[0]
     if isinstance(first, Mapping):
@@ -198,8 +219,9 @@ def _stack(observations: list[Any]) -> Any:
 
 def _run_group(
     policy: Policy, group: list[gym.Env], seeds: list[int], success_key: str
-) -> tuple[list[float], list[float], list[int], list[float]]:
-    """Run one episode in each env of ``group`` in lockstep; finished envs repeat their last observation."""
+) -> tuple[list[float], list[float], list[int], list[float], list[dict[str, float]]]:
+    """Run one episode in each env of ``group`` in lockstep; finished envs repeat their last observation.
+    Returns each episode's success, return, length, final distance and last-step info."""
     observations = [env.reset(seed=s)[0] for env, s in zip(group, seeds, strict=True)]
     n = len(group)
     done = [False] * n
@@ -207,6 +229,7 @@ def _run_group(
     total = [0.0] * n
     length = [0] * n
     distance = [float("nan")] * n
+    last: list[dict[str, float]] = [{} for _ in range(n)]
     while not all(done):
         actions = np.asarray(policy.act(_stack(observations), deterministic=True))
         if actions.ndim == 1:
@@ -222,4 +245,5 @@ def _run_group(
                 done[i] = True
                 success[i] = float(episode_success(info, success_key))
                 distance[i] = final_distance(info, obs)
-    return success, total, length, distance
+                last[i] = dict(info)
+    return success, total, length, distance, last

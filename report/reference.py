@@ -30,6 +30,10 @@ COLUMNS = [
     "final_distance",
     "success_5cm_stage",
     "final_distance_stage",
+    "dist_cube1_stage",
+    "dist_cube2_stage",
+    "moved_cube2_stage",
+    "train_moved_cube2",
 ]
 
 

@@ -82,7 +82,8 @@ def test_reward_contract(env_id: str) -> None:
     for obs, reward, _, _, info in _rollout(env, 1, 60)[1:]:
         assert reward == _two_cube(env).compute_reward(obs["achieved_goal"], obs["desired_goal"], info)
         assert info["is_success"] == float(reward == 0.0)
-        assert set(info) >= {"is_success", "is_success_nominal", "dist_cube1", "dist_cube2"}
+        assert set(info) >= {"is_success", "is_success_nominal", "dist_cube1", "dist_cube2", "moved_cube1"}
+        assert "moved_cube2" in info
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)

@@ -121,6 +121,7 @@ def test_tatd_her_walks_its_stages_and_logs_them() -> None:
         on_checkpoint=lambda s, p, e: calls.append(e),
     )
     assert [e["stage"] for e in calls] == ["A1", "A1", "A2", "A2", "T", "T"]
+    assert all(0.0 <= e["train_moved_cube2"] <= 1.0 for e in calls)  # from the finished training episodes
     assert calls[0]["delta"] > calls[1]["delta"] >= 0.005 or calls[0]["delta"] == pytest.approx(0.005)
     tasks = method.model.env.get_attr("task")  # type: ignore[attr-defined]
     assert tasks == ["T"]

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from protocols import cli, store
-from protocols.evaluation import CheckpointEvaluator, Evaluator, evaluate
+from protocols.evaluation import CUBE_KEYS, CheckpointEvaluator, Evaluator, evaluate
 from protocols.runner import RunOptions, run
 from protocols.spec import load_protocol, registry_checker
 from protocols.trials import expand
@@ -68,8 +68,10 @@ def test_evaluate_counts_nominal_success_at_the_last_step() -> None:
             "episodes": 12.0,
             "final_distance": 0.0,
             "success_5cm": 1.0,
+            **dict.fromkeys(CUBE_KEYS, float("nan")),  # the fake env has no cubes
         },
         abs=1e-6,
+        nan_ok=True,
     )
     assert evaluate(GainPolicy(0.0), ENV_ID, 12, seed=5)["success"] == 0.0
     # a loose delta makes is_success easy, but success counts is_success_nominal (0.5 cm)
@@ -83,7 +85,7 @@ def test_evaluate_same_seeded_episodes_whatever_the_batch() -> None:
     policy = GainPolicy(0.35)
     one = Evaluator(ENV_ID, batch=1)(policy, 13, seed=100)
     many = Evaluator(ENV_ID, batch=5)(policy, 13, seed=100)
-    assert one == many
+    assert one == pytest.approx(many, rel=0, abs=0, nan_ok=True)  # equal, NaN cube keys included
     assert 0.0 < one["success"] < 1.0
     # episode i is reset with seed + i: 13 episodes from 100 contain the 12 from 101
     later = Evaluator(ENV_ID)(policy, 12, seed=101)
@@ -100,6 +102,7 @@ def test_evaluate_falls_back_to_is_success_on_fetch() -> None:
     result = evaluate(Reach(1.0), "FetchReach-v4", 3, seed=0)
     assert result["success"] == 1.0 and result["mean_length"] == 50.0
     assert result["final_distance"] < 0.05 and result["success_5cm"] == 1.0
+    assert all(np.isnan(result[k]) for k in CUBE_KEYS)
     still = evaluate(GainPolicy(0.0), "FetchReach-v4", 3, seed=0)
     assert still["success"] == 0.0 and still["final_distance"] > 0.05
 
@@ -125,6 +128,9 @@ def test_final_distance_counts_the_cubes_the_task_needs() -> None:
     for task in ("A1", "A2"):
         solved = Evaluator(task, batch=1)(Scripted(task), 1, seed=3)  # the script acts on one env copy
         assert solved["success"] == 1.0 and solved["final_distance"] < 0.005 and solved["success_5cm"] == 1.0
+        assert solved["dist_cube1"] < 0.005
+        # A1's cube-2 target is its start: solving A1 leaves it there; A2 needs it moved to its target
+        assert solved["moved_cube2"] == (1.0 if task == "A2" else 0.0) and solved["dist_cube2"] < 0.005
 
     # a still arm leaves every cube at its start, at least MIN_SEPARATION (8 cm) from its target
     class Still(GainPolicy):
@@ -133,6 +139,7 @@ def test_final_distance_counts_the_cubes_the_task_needs() -> None:
 
     still = Evaluator("A1")(Still(0.0), 4, seed=3)
     assert still["final_distance"] >= 0.08 and still["success_5cm"] == 0.0
+    assert still["dist_cube1"] >= 0.08 and still["moved_cube2"] == 0.0
 
 
 def test_checkpoint_scores_the_stage_beside_the_evaluation_task() -> None:
@@ -141,6 +148,7 @@ def test_checkpoint_scores_the_stage_beside_the_evaluation_task() -> None:
         m = scorer(Scripted("A1"), "A1")  # solves A1 only: on T, cube 2 stays where it starts
         assert m["success_stage"] == 1.0 and m["final_distance_stage"] < 0.005 and m["success_5cm_stage"] == 1.0
         assert m["success"] == 0.0 and m["final_distance"] >= 0.05 and m["success_5cm"] == 0.0
+        assert m["dist_cube1"] < 0.005 and m["dist_cube2"] >= 0.08 and m["moved_cube2"] == 0.0  # the per-cube why
         same = scorer(Scripted("A1"), None)  # no stage: the twins are the evaluation task's own numbers
         assert same["final_distance_stage"] == same["final_distance"] and same["success_stage"] == same["success"]
     finally:
