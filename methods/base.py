@@ -73,12 +73,27 @@ and ``delta`` (its current threshold). The runner evaluates and returns its metr
 current stage); a curriculum method ends a stage early when ``success_stage`` reaches its threshold."""
 
 
+class TrainingInterrupted(Exception):
+    """Training stopped on SIGTERM or SIGINT before its budget ended, with its state saved to resume from."""
+
+    def __init__(self, step: int, state: Path) -> None:
+        super().__init__(f"training stopped at step {step}; its state is saved in {state}")
+        self.step = step
+        """Environment steps done when it stopped."""
+        self.state = state
+        """Folder of the saved state (inside the ``workdir`` given to ``train``)."""
+
+
 class Method(abc.ABC):
     """A trainable method. Subclasses set ``name``, ``description`` and ``Config`` (a frozen dataclass)."""
 
     name: ClassVar[str]
     description: ClassVar[str]
     Config: ClassVar[type]
+
+    resumable: ClassVar[bool] = False
+    """Whether :meth:`train` resumes from a state saved in its ``workdir`` (and saves one when stopped by
+    SIGTERM or SIGINT, raising :class:`TrainingInterrupted`); other methods restart from scratch."""
 
     tensorboard_log: str | None = None
     """Folder for SB3's TensorBoard logs (needs the ``tensorboard`` package); ``None``: no logs."""
@@ -96,4 +111,8 @@ class Method(abc.ABC):
         on_checkpoint: CheckpointFn | None = None,
         workdir: str | Path | None = None,
     ) -> Policy:
-        """Train on ``task`` (an env id or a two-cube task name) within ``budget``; return the policy."""
+        """Train on ``task`` (an env id or a two-cube task name) within ``budget``; return the policy.
+
+        :param workdir: a folder the method may keep files in; a :attr:`resumable` method keeps its
+            training state there when stopped, and resumes from it.
+        """

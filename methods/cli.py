@@ -8,7 +8,6 @@ import json
 import platform
 import subprocess
 import sys
-import time
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,11 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
         help="override a setting; VALUE is a TOML literal (e.g. n_envs=8, stages=['A1'])",
     )
     p.add_argument("--out", type=Path, default=None, help="folder for evals.csv, run.json and policy.pt")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run saved in --out (SIGTERM or Ctrl-C stops a run with --out and saves it there)",
+    )
     p.set_defaults(func=train)
 
     p = bench.add_parser("train", help="training speed of the DDPG+HER core vs SB3's stock path and the compute limit")
@@ -85,45 +89,62 @@ def git_commit() -> str:
         return "unknown"
 
 
+SAME_ON_RESUME = ("method", "task", "seed", "config", "eval_task", "eval_interval", "eval_episodes")
+"""What a resumed run must share with the run it continues (``--steps`` may change: a run can be extended)."""
+
+
 def train(args: argparse.Namespace) -> int:
     import dataclasses
 
     from tqdm import tqdm
 
-    from methods import make_method
-    from methods.base import Budget, Policy
+    from methods import make_method, state
+    from methods.base import Budget, Policy, TrainingInterrupted
+    from protocols import store
     from protocols.evaluation import CheckpointEvaluator
 
     overrides = parse_overrides(args.set)
     method = make_method(args.method, overrides)
     task = args.env or args.task
     eval_env = args.env or args.eval_task or args.task
-    scorer = CheckpointEvaluator(eval_env, args.eval_episodes, seed=1_000_000)
-    start = time.time()
-    rows: list[dict[str, Any]] = []
     out: Path | None = args.out
+    meta = {
+        "method": args.method,
+        "task": task,
+        "seed": args.seed,
+        "steps": args.steps,
+        "config": json.loads(json.dumps(dataclasses.asdict(method.config), default=str)),
+        "eval_task": eval_env,
+        "eval_interval": args.eval_interval,
+        "eval_episodes": args.eval_episodes,
+        "command": " ".join(sys.argv),
+        "commit": git_commit(),
+        "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
+        "python": platform.python_version(),
+    }
+    saved = state.saved_progress(out) if out is not None else None
+    rows: list[dict[str, Any]] = []
+    if args.resume:
+        meta, rows = _resumed(args, method, meta, saved)
+    elif saved is not None:
+        raise ValueError(
+            f"{out} holds the saved state of a stopped run (step {saved['step']}); "
+            "pass --resume to continue it, or choose another --out"
+        )
+    clock = state.clock(saved["elapsed_s"] if args.resume and saved else 0.0)
+    scorer = CheckpointEvaluator(eval_env, args.eval_episodes, seed=1_000_000)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        meta = {
-            "method": args.method,
-            "task": task,
-            "seed": args.seed,
-            "steps": args.steps,
-            "config": dataclasses.asdict(method.config),
-            "command": " ".join(sys.argv),
-            "commit": git_commit(),
-            "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
-            "python": platform.python_version(),
-        }
-        (out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
-    bar = tqdm(total=args.steps, desc=args.method, unit="step", dynamic_ncols=True)
+        store.atomic_write_json(out / "run.json", meta)
+    done = rows[-1]["step"] if rows else 0
+    bar = tqdm(total=args.steps, initial=done, desc=args.method, unit="step", dynamic_ncols=True)
 
     def on_checkpoint(step: int, policy: Policy, extras: Any) -> dict[str, float]:
         stage = extras.get("stage")
         metrics = scorer(policy, stage)
         row = {
             "step": step,
-            "minutes": round((time.time() - start) / 60, 3),
+            "minutes": round(clock() / 60, 3),
             **metrics,
             "seed": args.seed,
             **{k: v for k, v in extras.items()},
@@ -136,19 +157,49 @@ def train(args: argparse.Namespace) -> int:
             policy.save(out / "policy.pt")  # the latest checkpoint's: a run cut by a time box keeps it
         return metrics
 
-    policy = method.train(
-        task, Budget(args.steps, args.eval_interval), args.seed, on_checkpoint=on_checkpoint, workdir=out
-    )
-    bar.close()
-    scorer.close()
+    try:
+        policy = method.train(
+            task, Budget(args.steps, args.eval_interval), args.seed, on_checkpoint=on_checkpoint, workdir=out
+        )
+    except TrainingInterrupted as stop:
+        print(f"\n{args.method}: {stop}; rerun the same command with --resume to continue", flush=True)
+        return 3
+    finally:
+        bar.close()
+        scorer.close()
     if out is not None:
         policy.save(out / "policy.pt")
     final = rows[-1]["success"] if rows else float("nan")
     print(
         f"{args.method} on {eval_env}: success {final:.3f} at the nominal threshold after {args.steps} steps "
-        f"({(time.time() - start) / 60:.1f} min, {args.eval_episodes} episodes)"
+        f"({clock() / 60:.1f} min, {args.eval_episodes} episodes)"
     )
     return 0
+
+
+def _resumed(
+    args: argparse.Namespace, method: Any, meta: dict[str, Any], saved: dict[str, Any] | None
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """For ``--resume``: the run's ``run.json`` with this resume appended, and its rows up to the saved
+    state. Raises ``ValueError`` (one line) when there is nothing to resume or the settings differ."""
+    from protocols import store
+
+    out: Path | None = args.out
+    if out is None:
+        raise ValueError("--resume needs --out, the folder of the run to continue")
+    if not method.resumable:
+        raise ValueError(f"{args.method} cannot resume (only the DDPG+HER family saves its state)")
+    if saved is None:
+        raise ValueError(f"no saved state in {out}: nothing to resume (run without --resume)")
+    before = store.read_json(out / "run.json") or {}
+    for key in SAME_ON_RESUME:
+        if key in before and before[key] != meta[key]:
+            raise ValueError(f"--resume with another {key} than the saved run: {before[key]!r} != {meta[key]!r}")
+    rows = [store.parse_row(r) for r in store.read_evals(out / "evals.csv")]
+    resume = {k: meta[k] for k in ("command", "commit", "machine", "steps")} | {"at_step": saved["step"]}
+    return {**before, "steps": args.steps, "resumes": [*before.get("resumes", []), resume]}, [
+        r for r in rows if r["step"] <= saved["step"]
+    ]
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:

@@ -99,6 +99,11 @@ class TrainingCallback(BaseCallback):
         self.history: list[dict[str, Any]] = []
         self.moved_cube2: deque[bool] = deque(maxlen=100)
         """Whether each of the last 100 finished training episodes moved cube 2 (two-cube envs only)."""
+        self.stop: Any = None
+        """Truthy when training should stop at the next cycle start (a :class:`methods.state.StopRequest`)."""
+        self.stopped = False
+        """Whether training stopped on :attr:`stop`, at a cycle boundary, before the budget ended."""
+        self._cycle_start = True
 
     def _apply(self) -> None:
         if self.curriculum is not None:
@@ -131,6 +136,14 @@ class TrainingCallback(BaseCallback):
         self.last_eval_step = step
 
     def _on_step(self) -> bool:
+        if self._cycle_start and self.stop:
+            # the first step of a cycle: its transitions are not stored yet, so the buffer holds whole
+            # episodes and the last cycle's updates are done; the step is taken back from the count
+            self.model.num_timesteps -= self.training_env.num_envs
+            self.num_timesteps = self.model.num_timesteps
+            self.stopped = True
+            return False
+        self._cycle_start = False
         for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
             if done and "moved_cube2" in info:
                 self.moved_cube2.append(info["moved_cube2"] > envs.MOVED)
@@ -141,10 +154,11 @@ class TrainingCallback(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
+        self._cycle_start = True
         if self.curriculum is not None:
             self.curriculum.end_cycle(self.num_timesteps)
             self._apply()
 
     def _on_training_end(self) -> None:
-        if self.last_eval_step != self.num_timesteps:
+        if not self.stopped and self.last_eval_step != self.num_timesteps:
             self.checkpoint()

@@ -5,6 +5,7 @@ buffer), so a fix to the core reaches all of them.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +18,8 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import envs
-from methods.base import Budget, CheckpointFn, Method, Policy
+from methods import state
+from methods.base import Budget, CheckpointFn, Method, Policy, TrainingInterrupted
 from methods.buffer import CurriculumHerBuffer, ShapingFn
 from methods.core import HerDDPG
 from methods.curriculum import Curriculum, Stage, TrainingCallback
@@ -133,6 +135,7 @@ class HerFamilyMethod(Method):
     """A method on the DDPG+HER core; subclasses set ``name``, ``description`` and ``defaults``."""
 
     Config: ClassVar[type] = HerConfig
+    resumable: ClassVar[bool] = True
     defaults: ClassVar[Mapping[str, Any]] = {}
     config: HerConfig
 
@@ -242,8 +245,23 @@ class HerFamilyMethod(Method):
         on_checkpoint: CheckpointFn | None = None,
         workdir: str | Path | None = None,
     ) -> Policy:
-        model, curriculum = self.build(task, budget, seed, Path(workdir) if workdir is not None else None)
+        """Train (see :meth:`Method.train`). With a ``workdir``, the run resumes from the state saved there,
+        and SIGTERM or SIGINT makes it stop at the next cycle, save its state there and raise
+        :class:`TrainingInterrupted`; a run that ends its budget deletes the state."""
+        work = Path(workdir) if workdir is not None else None
+        model, curriculum = self.build(task, budget, seed, work)
         callback = TrainingCallback(budget.eval_interval, on_checkpoint, curriculum, task=task)
-        model.learn(total_timesteps=budget.total_steps, callback=callback)
+        resumed = work is not None and state.saved_progress(work) is not None
+        elapsed = state.clock(state.load(model, callback, work) if resumed and work is not None else 0.0)
+        remaining = budget.total_steps - model.num_timesteps
+        with state.stop_on_signals() if work is not None else contextlib.nullcontext() as stop:
+            callback.stop = stop
+            if remaining > 0:
+                model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=not resumed)
         self.model, self.history = model, callback.history
+        if work is not None:
+            if callback.stopped:
+                path = state.save(model, callback, work, elapsed())
+                raise TrainingInterrupted(model.num_timesteps, path)
+            state.remove(work)
         return SB3Policy(model.policy)

@@ -1,7 +1,9 @@
 """The runner: a protocol's trials on a local process pool or as Ray tasks, into one results store.
 
 Finished trials (``trial.json`` with ``status = "done"`` and the same id) are skipped; every other trial
-(never run, failed, or interrupted by a kill) runs from the start. A trial that fails is recorded with its
+(never run, failed, or interrupted by a kill) runs again: from the start, or from the training state that
+a resumable method saved when SIGTERM or SIGINT stopped it (the DDPG+HER family; its rows up to that
+state are kept). A trial that fails is recorded with its
 traceback and the others go on; :func:`run` returns the summary and the CLI exits non-zero if any failed.
 """
 

@@ -98,6 +98,21 @@ def read_evals(path: Path) -> list[dict[str, str]]:
         return []
 
 
+def parse_row(row: Mapping[str, str]) -> dict[str, Any]:
+    """A row of :func:`read_evals` with numbers as numbers (int where exact) and empty cells as ``None``."""
+    out: dict[str, Any] = {}
+    for key, text in row.items():
+        value: Any = text if text != "" else None
+        for kind in (int, float):
+            try:
+                value = kind(text)
+                break
+            except (TypeError, ValueError):
+                continue
+        out[key] = value
+    return out
+
+
 @dataclass(frozen=True)
 class TrialState:
     """What the store says about one trial folder."""

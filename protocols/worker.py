@@ -79,6 +79,10 @@ class Job:
         )
 
 
+WORK = "work"
+"""A trial's work folder: where a resumable method keeps its training state when stopped."""
+
+
 def thread_env(threads: int) -> dict[str, str]:
     """Environment variables that cap the BLAS/OpenMP threads of a trial process."""
     n = str(threads)
@@ -120,13 +124,26 @@ def cpu_description() -> str:
     return f"{model} ({os.cpu_count()} logical cores)"
 
 
-def _clear_previous_attempt(folder: Path) -> int:
-    """Remove what a killed or failed earlier attempt left; returns the attempt number of this one."""
+def _previous_attempt(folder: Path, trial_id: str) -> tuple[int, list[dict[str, Any]], float]:
+    """What an earlier attempt of this trial left: the number of this attempt, and, when that attempt saved
+    a training state (stopped by SIGTERM or SIGINT), its evaluation rows up to the state's step and its
+    training seconds, to resume from. Everything else it left is removed, and so is a state of other
+    settings."""
+    from methods import state
+
     previous = store.read_json(folder / store.TRIAL_FILE) or {}
+    attempt = int(previous.get("attempt", 0)) + 1
+    saved = state.saved_progress(folder / WORK) if previous.get("id") == trial_id else None
+    rows = [store.parse_row(r) for r in store.read_evals(folder / store.EVALS_FILE)] if saved else []
+    rows = [r for r in rows if saved and int(r["step"]) <= saved["step"]]
     for path in [folder / store.EVALS_FILE, *folder.glob(f"{store.POLICY_STEM}.*")]:
         with contextlib.suppress(FileNotFoundError):
             path.unlink()
-    return int(previous.get("attempt", 0)) + 1
+    if saved is None:
+        state.remove(folder / WORK)
+        return attempt, [], 0.0
+    store.atomic_write_text(folder / store.EVALS_FILE, store.evals_csv(rows))
+    return attempt, rows, saved["elapsed_s"]
 
 
 def run_trial(job: Job) -> str:
@@ -135,8 +152,8 @@ def run_trial(job: Job) -> str:
     folder = Path(job.folder)
     folder.mkdir(parents=True, exist_ok=True)
     seed_everything(trial.seed, job.threads)
-    attempt = _clear_previous_attempt(folder)
-    started = time.time()
+    attempt, rows, trained_s = _previous_attempt(folder, trial.id)
+    started = time.time() - trained_s  # a resumed trial's clock goes on from its saved state
     record: dict[str, Any] = {
         "id": trial.id,
         "method": trial.method,
@@ -151,11 +168,11 @@ def run_trial(job: Job) -> str:
         "cpu": cpu_description(),
         "threads": job.threads,
         "versions": package_versions(),
-        "started_at": _iso(started),
+        "started_at": _iso(time.time()),
+        "resumed_at_step": rows[-1]["step"] if rows else None,
         **dict(job.provenance),
     }
     store.atomic_write_json(folder / store.TRIAL_FILE, record)
-    rows: list[dict[str, Any]] = []
     try:
         policy = _train(job, folder, rows, started)
         record["policy_file"] = _save_policy(policy, folder)
@@ -217,7 +234,7 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
         return {"success": row["success"], "success_stage": row["success_stage"]}
 
     try:
-        policy = method.train(trial.task, budget, trial.seed, on_checkpoint=on_checkpoint, workdir=folder / "work")
+        policy = method.train(trial.task, budget, trial.seed, on_checkpoint=on_checkpoint, workdir=folder / WORK)
         if not rows or rows[-1]["step"] < trial.total_steps:
             last = rows[-1] if rows else {}
             score(trial.total_steps, policy, last.get("stage"), last.get("delta"))

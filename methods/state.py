@@ -1,0 +1,179 @@
+"""A training run's full state on disk, so that a run cut by a time box, a preemption or Ctrl-C resumes.
+
+What a DDPG+HER run needs to go on as if it had not stopped, each piece with the tool made for it: the
+networks and optimisers (SB3's ``get_parameters``/``set_parameters``, ``torch.save``), the replay buffer's
+filled rows (``numpy.savez``), and the small rest in one pickle: counters, HER's normaliser, the
+curriculum's stage and iteration, the checkpoint schedule, SB3's episode statistics and the NumPy and torch
+random states. SB3's own ``save``/``load`` is not used: it would pickle the buffer's reward function with
+a stale copy of the env (the curriculum would then stop reaching the rewards) and rebuild the normaliser
+empty. The envs restart with fresh episodes, seeded from the run's seed and step, so a resumed run is
+not bitwise the run that was never cut, but the same saved state always resumes the same way.
+
+Layout of ``STATE`` (written to a sibling folder first, then renamed, so a kill while saving keeps the
+previous state): ``params.pt``, ``buffer.npz``, ``progress.pkl``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import pickle
+import shutil
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+
+STATE = "state"
+"""Folder of the saved state inside a run's work folder."""
+
+BUFFER_ARRAYS = ("actions", "rewards", "dones", "timeouts", "ep_start", "ep_length", "_current_ep_start")
+"""The HER buffer's per-row arrays besides its observation dicts (SB3 ``HerReplayBuffer``)."""
+
+
+def state_dir(workdir: str | Path) -> Path:
+    """Where a run keeps its state inside ``workdir``."""
+    return Path(workdir) / STATE
+
+
+def saved_progress(workdir: str | Path) -> dict[str, Any] | None:
+    """``{"step": ..., "elapsed_s": ...}`` of the state saved in ``workdir``, or ``None`` if there is none."""
+    path = state_dir(workdir) / "progress.pkl"
+    if not path.exists():
+        return None
+    with path.open("rb") as f:
+        progress = pickle.load(f)
+    return {"step": int(progress["num_timesteps"]), "elapsed_s": float(progress["elapsed_s"])}
+
+
+def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Path:
+    """Write the state of ``model`` (a :class:`~methods.core.HerDDPG`) and its ``TrainingCallback``."""
+    final = state_dir(workdir)
+    tmp = final.with_name(final.name + ".new")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    th.save(model.get_parameters(), tmp / "params.pt")
+    buf = model.replay_buffer
+    rows = buf.buffer_size if buf.full else buf.pos
+    arrays = {f"obs.{k}": v[:rows] for k, v in buf.observations.items()}
+    arrays |= {f"next_obs.{k}": v[:rows] for k, v in buf.next_observations.items()}
+    arrays |= {name: getattr(buf, name)[:rows] for name in BUFFER_ARRAYS}
+    np.savez(tmp / "buffer.npz", **arrays)
+    cur = callback.curriculum
+    progress = {
+        "num_timesteps": model.num_timesteps,
+        "elapsed_s": elapsed_s,
+        "n_updates": model._n_updates,
+        "episode_num": model._episode_num,
+        "norm_pos": model._norm_pos,
+        "normalizer": model.normalizer,
+        "buffer": {"pos": buf.pos, "full": buf.full, "rows": rows},
+        "ep_info_buffer": model.ep_info_buffer,
+        "ep_success_buffer": model.ep_success_buffer,
+        "curriculum": None if cur is None else {k: getattr(cur, k) for k in ("k", "cycle", "stage_start", "converged")},
+        "callback": {k: getattr(callback, k) for k in ("next_eval", "last_eval_step", "history", "moved_cube2")},
+        "numpy_rng": np.random.get_state(),
+        "torch_rng": th.get_rng_state(),
+    }
+    with (tmp / "progress.pkl").open("wb") as f:
+        pickle.dump(progress, f)
+    old = final.with_name(final.name + ".old")
+    shutil.rmtree(old, ignore_errors=True)
+    if final.exists():
+        final.rename(old)
+    tmp.rename(final)
+    shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def load(model: Any, callback: Any, workdir: str | Path) -> float:
+    """Restore a state written by :func:`save` into a freshly built ``model`` and ``callback`` of the same
+    settings; returns the wall seconds the run had trained before. Sets the envs' task and delta."""
+    path = state_dir(workdir)
+    with (path / "progress.pkl").open("rb") as f:
+        progress = pickle.load(f)
+    model.set_parameters(th.load(path / "params.pt", weights_only=False), exact_match=True, device="cpu")
+    buf = model.replay_buffer
+    rows = progress["buffer"]["rows"]
+    if rows > buf.buffer_size:
+        raise ValueError(f"saved buffer has {rows} rows, more than this run's buffer_size {buf.buffer_size}")
+    with np.load(path / "buffer.npz") as data:
+        for store, prefix in ((buf.observations, "obs."), (buf.next_observations, "next_obs.")):
+            for key in store:
+                store[key][:rows] = data[prefix + key]
+        for name in BUFFER_ARRAYS:
+            getattr(buf, name)[:rows] = data[name]
+    buf.pos, buf.full = progress["buffer"]["pos"], progress["buffer"]["full"]
+    buf._valid = None
+    model.num_timesteps = progress["num_timesteps"]
+    model._n_updates = progress["n_updates"]
+    model._episode_num = progress["episode_num"]
+    model._norm_pos = progress["norm_pos"]
+    model.normalizer = progress["normalizer"]
+    model.normalizer.apply(model.policy)
+    model.ep_info_buffer = progress["ep_info_buffer"]
+    model.ep_success_buffer = progress["ep_success_buffer"]
+    cur = callback.curriculum
+    if (cur is None) != (progress["curriculum"] is None):
+        raise ValueError("the saved state and this run disagree on whether there is a curriculum")
+    if cur is not None:
+        for key, value in progress["curriculum"].items():
+            setattr(cur, key, value)
+        model.env.env_method("set_task", cur.stage.task)
+        model.env.env_method("set_difficulty", cur.delta)
+    for key, value in progress["callback"].items():
+        setattr(callback, key, value)
+    np.random.set_state(progress["numpy_rng"])
+    th.set_rng_state(progress["torch_rng"])
+    model.env.seed(int(np.random.randint(0, 2**31 - 1)))  # fresh episodes, the same for the same state
+    return float(progress["elapsed_s"])
+
+
+class StopRequest:
+    """Set by SIGTERM or SIGINT while :func:`stop_on_signals` is active; training checks it at cycle starts."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+
+    def __bool__(self) -> bool:
+        return self.signal is not None
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[StopRequest]:
+    """Turn the first SIGTERM or SIGINT into a :class:`StopRequest` (a second one acts as usual), so the run
+    can stop at a cycle boundary and save itself. Outside the main thread nothing is installed."""
+    request = StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+    previous: dict[signal.Signals, Any] = {}
+
+    def handler(signum: int, frame: Any) -> None:
+        request.signal = signum
+        for sig, before in previous.items():  # the next signal is handled as before
+            signal.signal(sig, before)
+        print(f"signal {signum}: stopping at the next cycle to save the run's state", flush=True)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        yield request
+    finally:
+        for sig, before in previous.items():
+            signal.signal(sig, before)
+
+
+def clock(offset_s: float = 0.0) -> Callable[[], float]:
+    """Seconds since now, plus ``offset_s`` (what an earlier part of the run took)."""
+    start = time.time() - offset_s
+    return lambda: time.time() - start
+
+
+def remove(workdir: str | Path) -> None:
+    """Delete the saved state in ``workdir`` (a finished run needs it no more)."""
+    shutil.rmtree(state_dir(workdir), ignore_errors=True)

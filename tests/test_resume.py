@@ -1,0 +1,155 @@
+"""A run stopped by SIGTERM saves its state and resumes where it stopped: through the method, through
+``tatd train --resume`` and through the runner's trial worker."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import methods
+from methods import state
+from methods.base import Budget, TrainingInterrupted
+from methods.curriculum import TrainingCallback
+from protocols.evaluation import CheckpointEvaluator
+
+TINY = {"n_envs": 2, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 16, "buffer_size": 2_000}
+"""Two sub-envs (the buffer's env axis is saved too), one 150-step episode each per 300-step cycle."""
+BUDGET = Budget(1200, 300, {"A1": 600, "A2": 300, "T": 300})
+
+
+def sigterm_at(n: int, calls: list[int]) -> Callable[[int, Any, Any], None]:
+    """An ``on_checkpoint`` that records steps and sends this process SIGTERM at its ``n``-th call."""
+
+    def on_checkpoint(step: int, policy: Any, extras: Any) -> None:
+        calls.append(step)
+        if len(calls) == n:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return on_checkpoint
+
+
+def params(model: Any) -> dict[str, np.ndarray]:
+    return {k: v.detach().numpy().copy() for k, v in model.policy.state_dict().items()}
+
+
+def test_a_stopped_run_saves_everything_and_resumes_where_it_stopped(tmp_path: Path) -> None:
+    work = tmp_path / "work"
+    first, calls = methods.make_method("tatd_her", TINY), []
+    with pytest.raises(TrainingInterrupted) as stop:
+        first.train("T", BUDGET, 0, on_checkpoint=sigterm_at(2, calls), workdir=work)
+    assert calls == [300, 600] and stop.value.step == 600  # stopped at the next cycle start, step taken back
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone again
+    saved = state.saved_progress(work)
+    assert saved is not None and saved["step"] == 600 and saved["elapsed_s"] > 0
+
+    # the saved state, loaded into a fresh build, is the stopped run's state
+    fresh = methods.make_method("tatd_her", TINY)
+    model, curriculum = fresh.build("T", BUDGET, 0, work)
+    callback = TrainingCallback(BUDGET.eval_interval, None, curriculum, task="T")
+    state.load(model, callback, work)
+    old = first.model
+    assert all(np.array_equal(v, params(old)[k]) for k, v in params(model).items())
+    adam, old_adam = model.actor.optimizer.state_dict()["state"], old.actor.optimizer.state_dict()["state"]
+    assert adam[0]["step"] == old_adam[0]["step"] > 0
+    buf, old_buf = model.replay_buffer, old.replay_buffer
+    assert buf.pos == old_buf.pos == 300 and buf.valid_indices().tolist() == old_buf.valid_indices().tolist()
+    np.testing.assert_array_equal(buf.observations["observation"][:300], old_buf.observations["observation"][:300])
+    np.testing.assert_array_equal(model.normalizer.obs.sum, old.normalizer.obs.sum)
+    assert (model.num_timesteps, model._n_updates, model._episode_num) == (600, old._n_updates, old._episode_num)
+    assert curriculum is not None and curriculum.stage.task == "A2" and curriculum.stage_start == 600
+    assert model.env.get_attr("task") == ["A2", "A2"] and callback.next_eval == 900
+
+    # resuming twice from the same state gives the same run; it goes on with A2, then T, and cleans up
+    copy = tmp_path / "copy"
+    shutil.copytree(work, copy)
+    runs = []
+    for folder in (work, copy):
+        method, seen = methods.make_method("tatd_her", TINY), []
+        method.train(
+            "T", BUDGET, 0, on_checkpoint=lambda s, p, e, seen=seen: seen.append((s, e["stage"])), workdir=folder
+        )
+        runs.append(method)
+        assert seen == [(900, "A2"), (1200, "T")]
+        assert state.saved_progress(folder) is None
+        assert [h["step"] for h in method.history] == [300, 600, 900, 1200]  # the history goes on too
+    assert all(np.array_equal(v, params(runs[1].model)[k]) for k, v in params(runs[0].model).items())
+    assert runs[0].model.num_timesteps == 1200
+
+
+def test_tatd_train_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    from protocols.cli import main
+
+    score, calls = CheckpointEvaluator.__call__, []
+
+    def sigterm_at_the_second(self, policy, stage):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)  # as `timeout` does at the end of its time box
+        return score(self, policy, stage)
+
+    monkeypatch.setattr(CheckpointEvaluator, "__call__", sigterm_at_the_second)
+    tiny = [f"--set={k}={v}" for k, v in TINY.items()]
+    args = ["train", "her", "--task", "A1", *tiny, "--steps", "1200", "--eval-interval", "300", "--eval-episodes", "2"]
+    args += ["--out", str(tmp_path)]
+    assert main(args) == 3
+    assert "rerun the same command with --resume" in capsys.readouterr().out
+    assert pd.read_csv(tmp_path / "evals.csv")["step"].tolist() == [300, 600]
+    monkeypatch.setattr(CheckpointEvaluator, "__call__", score)
+
+    assert main(args) == 2  # without --resume the saved state is not overwritten
+    assert "pass --resume to continue it" in capsys.readouterr().err
+    assert main([*args, "--resume", "--seed", "1"]) == 2
+    assert "--resume with another seed than the saved run: 0 != 1" in capsys.readouterr().err
+    assert main([*args[:-2], "--resume"]) == 2
+    assert "--resume needs --out" in capsys.readouterr().err
+
+    assert main([*args, "--resume"]) == 0
+    evals = pd.read_csv(tmp_path / "evals.csv")
+    assert evals["step"].tolist() == [300, 600, 900, 1200] and evals["minutes"].is_monotonic_increasing
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert [r["at_step"] for r in run["resumes"]] == [600] and run["seed"] == 0
+    assert not (tmp_path / state.STATE).exists() and (tmp_path / "policy.pt").exists()
+    assert main([*args, "--resume"]) == 2
+    assert "no saved state" in capsys.readouterr().err
+    assert main(["train", "ppo", "--steps", "10", "--resume", "--out", str(tmp_path)]) == 2
+    assert "ppo cannot resume" in capsys.readouterr().err
+
+
+def test_the_runner_resumes_a_stopped_trial_from_its_state(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from protocols import store
+    from protocols.spec import load_protocol
+    from protocols.trials import expand
+    from protocols.worker import WORK, Job, run_trial
+
+    trial = next(t for t in expand(load_protocol("smoke")) if t.method == "tatd_her")
+    job = Job(trial=trial, folder=str(tmp_path))
+    score, calls = CheckpointEvaluator.__call__, []
+
+    def sigterm_at_the_second(self, policy, stage):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return score(self, policy, stage)
+
+    monkeypatch.setattr(CheckpointEvaluator, "__call__", sigterm_at_the_second)
+    assert run_trial(job) == "failed"
+    record = store.read_json(tmp_path / store.TRIAL_FILE) or {}
+    assert "TrainingInterrupted" in record["error"] and state.saved_progress(tmp_path / WORK) is not None
+    monkeypatch.setattr(CheckpointEvaluator, "__call__", score)
+
+    assert run_trial(job) == "done"
+    record = store.read_json(tmp_path / store.TRIAL_FILE) or {}
+    rows = store.read_evals(tmp_path / store.EVALS_FILE)
+    assert [int(r["step"]) for r in rows] == [150, 300, 450] and [r["stage"] for r in rows] == ["A1", "A2", "T"]
+    assert record["attempt"] == 2 and record["resumed_at_step"] == 300
+    assert record["wall_time_s"] >= float(rows[1]["wall_time_s"])
+    assert state.saved_progress(tmp_path / WORK) is None
