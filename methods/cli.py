@@ -90,7 +90,7 @@ def git_commit() -> str:
 
 
 SAME_ON_RESUME = ("method", "task", "seed", "config", "eval_task", "eval_interval", "eval_episodes")
-"""What a resumed run must share with the run it continues (``--steps`` may change: a run can be extended)."""
+"""What a resumed run must share with the run it continues; ``--steps`` may grow on ``--env`` tasks only."""
 
 
 def train(args: argparse.Namespace) -> int:
@@ -195,6 +195,13 @@ def _resumed(
     for key in SAME_ON_RESUME:
         if key in before and before[key] != meta[key]:
             raise ValueError(f"--resume with another {key} than the saved run: {before[key]!r} != {meta[key]!r}")
+    if args.steps <= saved["step"]:
+        raise ValueError(f"--steps {args.steps} is not beyond the saved run's step {saved['step']}: nothing to resume")
+    if args.env is None and before.get("steps", args.steps) != args.steps:  # a two-cube task: a curriculum
+        raise ValueError(
+            f"--steps must stay {before['steps']} on resume of a two-cube run (its stage budgets and δ schedule "
+            "follow from it); only runs on --env tasks can be extended"
+        )
     rows = [store.parse_row(r) for r in store.read_evals(out / "evals.csv")]
     resume = {k: meta[k] for k in ("command", "commit", "machine", "steps")} | {"at_step": saved["step"]}
     return {**before, "steps": args.steps, "resumes": [*before.get("resumes", []), resume]}, [

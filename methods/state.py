@@ -16,6 +16,7 @@ previous state): ``params.pt``, ``buffer.npz``, ``progress.pkl``.
 from __future__ import annotations
 
 import contextlib
+import os
 import pickle
 import shutil
 import signal
@@ -31,7 +32,7 @@ import torch as th
 STATE = "state"
 """Folder of the saved state inside a run's work folder."""
 
-BUFFER_ARRAYS = ("actions", "rewards", "dones", "timeouts", "ep_start", "ep_length", "_current_ep_start")
+BUFFER_ARRAYS = ("actions", "rewards", "dones", "timeouts", "ep_start", "ep_length")
 """The HER buffer's per-row arrays besides its observation dicts (SB3 ``HerReplayBuffer``)."""
 
 
@@ -40,20 +41,34 @@ def state_dir(workdir: str | Path) -> Path:
     return Path(workdir) / STATE
 
 
+def _siblings(workdir: str | Path) -> tuple[Path, Path, Path]:
+    final = state_dir(workdir)
+    return final, final.with_name(final.name + ".new"), final.with_name(final.name + ".old")
+
+
+def _saved(workdir: str | Path) -> Path | None:
+    """The complete saved state: ``state/``, or ``state.old/`` when a kill hit :func:`save` between its
+    two renames (``state.new/`` may be incomplete and is never read)."""
+    final, _, old = _siblings(workdir)
+    for path in (final, old):
+        if (path / "progress.pkl").exists():
+            return path
+    return None
+
+
 def saved_progress(workdir: str | Path) -> dict[str, Any] | None:
     """``{"step": ..., "elapsed_s": ...}`` of the state saved in ``workdir``, or ``None`` if there is none."""
-    path = state_dir(workdir) / "progress.pkl"
-    if not path.exists():
+    path = _saved(workdir)
+    if path is None:
         return None
-    with path.open("rb") as f:
+    with (path / "progress.pkl").open("rb") as f:
         progress = pickle.load(f)
     return {"step": int(progress["num_timesteps"]), "elapsed_s": float(progress["elapsed_s"])}
 
 
 def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Path:
     """Write the state of ``model`` (a :class:`~methods.core.HerDDPG`) and its ``TrainingCallback``."""
-    final = state_dir(workdir)
-    tmp = final.with_name(final.name + ".new")
+    final, tmp, old = _siblings(workdir)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     th.save(model.get_parameters(), tmp / "params.pt")
@@ -62,7 +77,7 @@ def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Pa
     arrays = {f"obs.{k}": v[:rows] for k, v in buf.observations.items()}
     arrays |= {f"next_obs.{k}": v[:rows] for k, v in buf.next_observations.items()}
     arrays |= {name: getattr(buf, name)[:rows] for name in BUFFER_ARRAYS}
-    np.savez(tmp / "buffer.npz", **arrays)
+    np.savez(tmp / "buffer.npz", current_ep_start=buf._current_ep_start, **arrays)  # that one is per env
     cur = callback.curriculum
     progress = {
         "num_timesteps": model.num_timesteps,
@@ -71,6 +86,8 @@ def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Pa
         "episode_num": model._episode_num,
         "norm_pos": model._norm_pos,
         "normalizer": model.normalizer,
+        "last_train_stats": model.last_train_stats,
+        "stages": None if cur is None else cur.stages,
         "buffer": {"pos": buf.pos, "full": buf.full, "rows": rows},
         "ep_info_buffer": model.ep_info_buffer,
         "ep_success_buffer": model.ep_success_buffer,
@@ -81,9 +98,10 @@ def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Pa
     }
     with (tmp / "progress.pkl").open("wb") as f:
         pickle.dump(progress, f)
-    old = final.with_name(final.name + ".old")
-    shutil.rmtree(old, ignore_errors=True)
+        f.flush()
+        os.fsync(f.fileno())
     if final.exists():
+        shutil.rmtree(old, ignore_errors=True)
         final.rename(old)
     tmp.rename(final)
     shutil.rmtree(old, ignore_errors=True)
@@ -93,33 +111,30 @@ def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Pa
 def load(model: Any, callback: Any, workdir: str | Path) -> float:
     """Restore a state written by :func:`save` into a freshly built ``model`` and ``callback`` of the same
     settings; returns the wall seconds the run had trained before. Sets the envs' task and delta."""
-    path = state_dir(workdir)
+    path = _saved(workdir)
+    if path is None:
+        raise FileNotFoundError(f"no saved training state in {workdir}")
     with (path / "progress.pkl").open("rb") as f:
         progress = pickle.load(f)
+    cur = callback.curriculum
+    if (cur is None) != (progress["curriculum"] is None):
+        raise ValueError("the saved state and this run disagree on whether there is a curriculum")
+    if cur is not None and progress["stages"] != cur.stages:
+        raise ValueError(
+            f"the curriculum's stages differ from the saved run's ({progress['stages']} != {cur.stages}): "
+            "resume with the same budget"
+        )
     model.set_parameters(th.load(path / "params.pt", weights_only=False), exact_match=True, device="cpu")
-    buf = model.replay_buffer
-    rows = progress["buffer"]["rows"]
-    if rows > buf.buffer_size:
-        raise ValueError(f"saved buffer has {rows} rows, more than this run's buffer_size {buf.buffer_size}")
-    with np.load(path / "buffer.npz") as data:
-        for store, prefix in ((buf.observations, "obs."), (buf.next_observations, "next_obs.")):
-            for key in store:
-                store[key][:rows] = data[prefix + key]
-        for name in BUFFER_ARRAYS:
-            getattr(buf, name)[:rows] = data[name]
-    buf.pos, buf.full = progress["buffer"]["pos"], progress["buffer"]["full"]
-    buf._valid = None
+    _load_buffer(model.replay_buffer, path / "buffer.npz", progress["buffer"])
     model.num_timesteps = progress["num_timesteps"]
     model._n_updates = progress["n_updates"]
     model._episode_num = progress["episode_num"]
     model._norm_pos = progress["norm_pos"]
     model.normalizer = progress["normalizer"]
     model.normalizer.apply(model.policy)
+    model.last_train_stats = progress["last_train_stats"]
     model.ep_info_buffer = progress["ep_info_buffer"]
     model.ep_success_buffer = progress["ep_success_buffer"]
-    cur = callback.curriculum
-    if (cur is None) != (progress["curriculum"] is None):
-        raise ValueError("the saved state and this run disagree on whether there is a curriculum")
     if cur is not None:
         for key, value in progress["curriculum"].items():
             setattr(cur, key, value)
@@ -131,6 +146,21 @@ def load(model: Any, callback: Any, workdir: str | Path) -> float:
     th.set_rng_state(progress["torch_rng"])
     model.env.seed(int(np.random.randint(0, 2**31 - 1)))  # fresh episodes, the same for the same state
     return float(progress["elapsed_s"])
+
+
+def _load_buffer(buf: Any, path: Path, meta: dict[str, Any]) -> None:
+    rows = meta["rows"]
+    if rows > buf.buffer_size:
+        raise ValueError(f"saved buffer has {rows} rows, more than this run's buffer_size {buf.buffer_size}")
+    with np.load(path) as data:
+        for store, prefix in ((buf.observations, "obs."), (buf.next_observations, "next_obs.")):
+            for key in store:
+                store[key][:rows] = data[prefix + key]
+        for name in BUFFER_ARRAYS:
+            getattr(buf, name)[:rows] = data[name]
+        buf._current_ep_start[:] = data["current_ep_start"]
+    buf.pos, buf.full = meta["pos"], meta["full"]
+    buf._valid = None
 
 
 class StopRequest:
@@ -157,7 +187,8 @@ def stop_on_signals() -> Iterator[StopRequest]:
         request.signal = signum
         for sig, before in previous.items():  # the next signal is handled as before
             signal.signal(sig, before)
-        print(f"signal {signum}: stopping at the next cycle to save the run's state", flush=True)
+        os.write(2, f"signal {signum}: stopping at the next cycle to save the run's state\n".encode())  # no print:
+        # a handler that prints while the interrupted code prints would raise "reentrant call"
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         previous[sig] = signal.signal(sig, handler)
@@ -175,5 +206,6 @@ def clock(offset_s: float = 0.0) -> Callable[[], float]:
 
 
 def remove(workdir: str | Path) -> None:
-    """Delete the saved state in ``workdir`` (a finished run needs it no more)."""
-    shutil.rmtree(state_dir(workdir), ignore_errors=True)
+    """Delete the saved state in ``workdir`` and any leftover of an interrupted save."""
+    for path in _siblings(workdir):
+        shutil.rmtree(path, ignore_errors=True)

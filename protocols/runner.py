@@ -17,8 +17,9 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -238,7 +239,35 @@ def _death(returncode: int) -> str:
     return f"trial process exited with code {returncode}"
 
 
+STOP_WAIT_S = 300.0
+"""How long an interrupted runner waits for its trials to stop (a DDPG+HER trial finishes its cycle, any
+due evaluation and saves its state) before it kills them."""
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Make SIGTERM (a scheduler's or ``timeout``'s stop) raise KeyboardInterrupt, as Ctrl-C does, so the
+    runner stops its trials cleanly instead of dying (their PDEATHSIG would then kill them unsaved)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _run_local(todo: Sequence[Trial], options: RunOptions, summary: Summary, progress: Progress) -> None:
+    with _sigterm_as_interrupt():
+        _run_pool(todo, options, summary, progress)
+
+
+def _run_pool(todo: Sequence[Trial], options: RunOptions, summary: Summary, progress: Progress) -> None:
     queue = list(todo)
     running: dict[str, tuple[Trial, subprocess.Popen[bytes], IO[bytes]]] = {}
     env = {**os.environ, **thread_env(options.threads)}
@@ -258,6 +287,7 @@ def _run_local(todo: Sequence[Trial], options: RunOptions, summary: Summary, pro
                     stderr=subprocess.STDOUT,
                     env=env,
                     preexec_fn=_set_pdeathsig if sys.platform.startswith("linux") else None,
+                    start_new_session=True,  # a terminal's Ctrl-C reaches the runner only; it stops the trials
                 )
                 assert process.stdin is not None
                 process.stdin.write(json.dumps(_job(trial, folder, options).to_json()).encode())
@@ -279,10 +309,13 @@ def _run_local(todo: Sequence[Trial], options: RunOptions, summary: Summary, pro
                 clean = returncode == 0 or record.get("status") == "failed"
                 _conclude(trial, folder, summary, progress, None if clean else _death(returncode))
     finally:
-        for _trial, process, trial_log in running.values():  # interrupted: stop the trials we started
+        # interrupted: SIGTERM every trial we started (a resumable one saves its state), then wait for them
+        for _trial, process, _log in running.values():
             process.terminate()
+        deadline = time.time() + STOP_WAIT_S
+        for _trial, process, trial_log in running.values():
             with contextlib.suppress(subprocess.TimeoutExpired):
-                process.wait(timeout=10)
+                process.wait(timeout=max(0.0, deadline - time.time()))
             if process.poll() is None:
                 process.kill()
             trial_log.close()

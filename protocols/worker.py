@@ -124,11 +124,11 @@ def cpu_description() -> str:
     return f"{model} ({os.cpu_count()} logical cores)"
 
 
-def _previous_attempt(folder: Path, trial_id: str) -> tuple[int, list[dict[str, Any]], float]:
+def _previous_attempt(folder: Path, trial_id: str) -> tuple[int, list[dict[str, Any]], dict[str, Any] | None]:
     """What an earlier attempt of this trial left: the number of this attempt, and, when that attempt saved
-    a training state (stopped by SIGTERM or SIGINT), its evaluation rows up to the state's step and its
-    training seconds, to resume from. Everything else it left is removed, and so is a state of other
-    settings."""
+    a training state (stopped by SIGTERM or SIGINT), its evaluation rows up to the state's step and the
+    state's step and training seconds (``saved_progress``), to resume from. Everything else it left is
+    removed, and so is a state of other settings."""
     from methods import state
 
     previous = store.read_json(folder / store.TRIAL_FILE) or {}
@@ -141,9 +141,9 @@ def _previous_attempt(folder: Path, trial_id: str) -> tuple[int, list[dict[str, 
             path.unlink()
     if saved is None:
         state.remove(folder / WORK)
-        return attempt, [], 0.0
+        return attempt, [], None
     store.atomic_write_text(folder / store.EVALS_FILE, store.evals_csv(rows))
-    return attempt, rows, saved["elapsed_s"]
+    return attempt, rows, saved
 
 
 def run_trial(job: Job) -> str:
@@ -152,8 +152,8 @@ def run_trial(job: Job) -> str:
     folder = Path(job.folder)
     folder.mkdir(parents=True, exist_ok=True)
     seed_everything(trial.seed, job.threads)
-    attempt, rows, trained_s = _previous_attempt(folder, trial.id)
-    started = time.time() - trained_s  # a resumed trial's clock goes on from its saved state
+    attempt, rows, saved = _previous_attempt(folder, trial.id)
+    started = time.time() - (saved["elapsed_s"] if saved else 0.0)  # a resumed trial's clock goes on
     record: dict[str, Any] = {
         "id": trial.id,
         "method": trial.method,
@@ -169,7 +169,7 @@ def run_trial(job: Job) -> str:
         "threads": job.threads,
         "versions": package_versions(),
         "started_at": _iso(time.time()),
-        "resumed_at_step": rows[-1]["step"] if rows else None,
+        "resumed_at_step": saved["step"] if saved else None,
         **dict(job.provenance),
     }
     store.atomic_write_json(folder / store.TRIAL_FILE, record)

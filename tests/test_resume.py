@@ -111,6 +111,9 @@ def test_tatd_train_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caps
     assert "--resume with another seed than the saved run: 0 != 1" in capsys.readouterr().err
     assert main([*args[:-2], "--resume"]) == 2
     assert "--resume needs --out" in capsys.readouterr().err
+    longer = [a if a != "1200" else "1500" for a in args]
+    assert main([*longer, "--resume"]) == 2  # its δ schedule follows from the budget: not extendable
+    assert "--steps must stay 1200" in capsys.readouterr().err
 
     assert main([*args, "--resume"]) == 0
     evals = pd.read_csv(tmp_path / "evals.csv")
@@ -153,3 +156,43 @@ def test_the_runner_resumes_a_stopped_trial_from_its_state(tmp_path: Path, monke
     assert record["attempt"] == 2 and record["resumed_at_step"] == 300
     assert record["wall_time_s"] >= float(rows[1]["wall_time_s"])
     assert state.saved_progress(tmp_path / WORK) is None
+
+
+def test_sigterm_to_the_runner_stops_its_trials_with_their_state_and_the_rerun_resumes(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+    import time
+
+    from protocols import store
+
+    protocol = (Path("protocols") / "smoke.toml").read_text()
+    old = "total_steps = 450\nstage_steps = { A1 = 150, A2 = 150, T = 150 }"
+    assert old in protocol
+    path = tmp_path / "long.toml"
+    longer = protocol.replace(old, "total_steps = 30000\nstage_steps = { A1 = 10000, A2 = 10000, T = 10000 }")
+    assert "interval = 150\n" in longer
+    path.write_text(longer.replace("interval = 150\n", "interval = 3000\n"))
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "protocols.cli", "run", str(path), "--methods", "tatd_her", "--out", str(out)]
+    env = {**os.environ, "TATD_METHODS_MODULE": "methods"}
+    runner = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    evals = out / "tatd_her" / "seed-0" / store.EVALS_FILE
+    deadline = time.time() + 300
+    while not store.read_evals(evals) and time.time() < deadline and runner.poll() is None:
+        time.sleep(0.5)
+    assert store.read_evals(evals), "no first checkpoint"
+    runner.send_signal(signal.SIGTERM)  # as a scheduler preempting the job does
+    output, _ = runner.communicate(timeout=300)
+    assert runner.returncode == 130, output
+    folder = evals.parent
+    saved = state.saved_progress(folder / "work")
+    assert saved is not None and saved["step"] >= 150, output
+    record = json.loads((folder / store.TRIAL_FILE).read_text())
+    assert "TrainingInterrupted" in record["error"]
+
+    rerun = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600, check=False)  # the same
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    record = json.loads((folder / store.TRIAL_FILE).read_text())
+    assert record["status"] == "done" and record["resumed_at_step"] == saved["step"] and record["attempt"] == 2
+    steps = [int(r["step"]) for r in store.read_evals(evals)]
+    assert steps == sorted(set(steps)) and steps[-1] == 30000
