@@ -4,6 +4,7 @@ the figure of them shown in the README, so anyone can compare their machine's cu
     python -m report.reference NAME RUN_DIR [RUN_DIR ...]   # writes results/reference/NAME.csv (+ .json)
     python -m report.reference --figure                      # results/reference/reference.png from all CSVs
     python -m report.reference --milestones NAME             # steps and minutes to 0.5 and 0.9, per run and stage
+    python -m report.reference --episodes ENV RUN_DIR        # the run's policy on its evaluation episodes, one row each
 """
 
 from __future__ import annotations
@@ -113,13 +114,62 @@ def figure(folder: Path = REFERENCE) -> Path:
     return path
 
 
+EVAL_SEED = 1_000_000
+"""First evaluation seed of ``tatd train`` (episode ``i`` is reset with ``EVAL_SEED + i``)."""
+
+
+def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int = EVAL_SEED) -> pd.DataFrame:
+    """One row per evaluation episode of a saved policy on a gymnasium-robotics Fetch task, on the episodes
+    ``tatd train`` scores: success at the last step, the goal's height above the object's start and its
+    distance on the table, the final distance, and how far the object moved. Tells which goals fail."""
+    import numpy as np
+
+    from methods.policy import SB3Policy
+    from protocols.evaluation import episode_success, make_env
+
+    policy, env, rows = SB3Policy.load(policy_file), make_env(env_id), []
+    for i in range(n):
+        obs, _ = env.reset(seed=seed + i)
+        start, goal = obs["achieved_goal"].copy(), obs["desired_goal"].copy()
+        done = False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(policy.act({k: v[None] for k, v in obs.items()})[0])
+            done = terminated or truncated
+        end = obs["achieved_goal"]
+        rows.append(
+            {
+                "episode": i,
+                "success": episode_success(info),
+                "goal_height": float(goal[2] - start[2]),
+                "goal_xy": float(np.linalg.norm(goal[:2] - start[:2])),
+                "final_distance": float(np.linalg.norm(end - goal)),
+                "moved": float(np.linalg.norm(end - start)),
+            }
+        )
+    env.close()
+    return pd.DataFrame(rows)
+
+
+def print_episodes(env_id: str, policy_file: Path) -> int:
+    table = episodes(env_id, policy_file)
+    print(table.round(3).to_string(index=False))
+    failed = sorted(table.goal_height[~table.success].round(3))
+    print(f"success {table.success.mean():.2f}; goal heights of the failed episodes (m): {failed}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m report.reference")
     parser.add_argument("name", nargs="?")
     parser.add_argument("runs", nargs="*", type=Path)
     parser.add_argument("--figure", action="store_true")
     parser.add_argument("--milestones", action="store_true", help="print NAME's milestones instead of collecting")
+    parser.add_argument("--episodes", action="store_true", help="NAME is a Fetch env id, RUNS one run folder")
     args = parser.parse_args(argv)
+    if args.episodes:
+        if not args.name or len(args.runs) != 1 or not (args.runs[0] / "policy.pt").is_file():
+            parser.error("--episodes needs ENV and one run folder holding policy.pt")
+        return print_episodes(args.name, args.runs[0] / "policy.pt")
     if args.milestones:
         if not args.name:
             parser.error("--milestones needs NAME (a CSV under results/reference/)")

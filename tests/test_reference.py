@@ -55,3 +55,17 @@ def test_milestones_find_the_first_evaluation_past_each_threshold_per_stage() ->
     assert (m["metric"] == "success_stage").all()
     plain = milestones(df.drop(columns="success_stage").assign(stage="FetchPush-v4"))
     assert plain["metric"].tolist() == ["success"] and pd.isna(plain["step_0.5"].iloc[0])
+
+
+def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path) -> None:
+    import methods
+    from methods.base import Budget
+    from report.reference import episodes
+
+    tiny = {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 16, "buffer_size": 500}
+    policy = methods.make_method("her", tiny).train("FetchReach-v4", Budget(100, 100), 0)
+    table = episodes("FetchReach-v4", policy.save(tmp_path / "policy.pt"), n=3)
+    assert table["episode"].tolist() == [0, 1, 2]
+    assert (table["success"] == (table["final_distance"] < 0.05)).all()  # FetchReach's own 5 cm threshold
+    assert (table[["goal_height", "goal_xy", "final_distance", "moved"]].abs() < 1.0).all().all()
+    assert (episodes("FetchReach-v4", tmp_path / "policy.pt", n=3) == table).all().all()  # the same episodes
