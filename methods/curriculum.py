@@ -144,9 +144,12 @@ class TrainingCallback(BaseCallback):
             self.stopped = True
             return False
         self._cycle_start = False
-        for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
-            if done and "moved_cube2" in info:
-                self.moved_cube2.append(info["moved_cube2"] > envs.MOVED)
+        dones = self.locals["dones"]
+        if dones.any():  # every step passes here: look at the infos only where an episode ended
+            for i in np.flatnonzero(dones):
+                info = self.locals["infos"][i]
+                if "moved_cube2" in info:
+                    self.moved_cube2.append(info["moved_cube2"] > envs.MOVED)
         if self.num_timesteps >= self.next_eval:
             self.checkpoint()
             while self.next_eval <= self.num_timesteps:
