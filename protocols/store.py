@@ -38,8 +38,25 @@ EVAL_COLUMNS = (
     "mean_return_stage",
     "eval_time_s",
 )
-"""Columns of ``evals.csv``: one row per checkpoint (success at the protocol's delta on its eval task,
+"""Scores of ``evals.csv``: one row per checkpoint (success at the protocol's delta on its eval task,
 success on the current stage at its current delta)."""
+
+_EVAL_DIAGNOSTICS = ("final_distance", "success_5cm", "dist_cube1", "dist_cube2", "moved_cube2")
+DIAGNOSTIC_COLUMNS = (
+    *_EVAL_DIAGNOSTICS,
+    *(f"{k}_stage" for k in _EVAL_DIAGNOSTICS),
+    "train_success",
+    "train_moved_cube2",
+    "critic_loss",
+    "actor_loss",
+    "q_mean",
+)
+"""Diagnostics that follow the scores in ``evals.csv``, never scores themselves: the evaluation's
+``protocols.evaluation.CHECKPOINT_KEYS`` beyond success and return (on the eval task, then ``_stage``), and
+the training side's last statistics (empty where a method has none)."""
+
+EVALS_HEADER = (*EVAL_COLUMNS, *DIAGNOSTIC_COLUMNS)
+"""The header of ``evals.csv``."""
 
 STATUSES = ("done", "running", "interrupted", "failed", "pending")
 
@@ -74,10 +91,10 @@ def atomic_write_json(path: Path, data: Mapping[str, Any]) -> None:
 def evals_csv(rows: Sequence[Mapping[str, Any]]) -> str:
     """The text of ``evals.csv`` for ``rows`` (missing values are empty cells)."""
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=EVAL_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    writer = csv.DictWriter(buffer, fieldnames=EVALS_HEADER, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
     for row in rows:
-        writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in EVAL_COLUMNS})
+        writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in EVALS_HEADER})
     return buffer.getvalue()
 
 

@@ -204,10 +204,13 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
     budget = Budget(trial.total_steps, trial.eval_interval, dict(trial.stage_steps))
     scorer = CheckpointEvaluator(trial.eval_task, trial.eval_episodes, trial.eval_seed, trial.eval_delta)
 
-    def score(step: int, policy: Any, stage: str | None, delta: float | None) -> dict[str, Any]:
+    def score(
+        step: int, policy: Any, stage: str | None, delta: float | None, extras: Mapping[str, Any] | None = None
+    ) -> dict[str, Any]:
         t0 = time.time()
         metrics = scorer(policy, stage)
         row: dict[str, Any] = {
+            **{k: v for k, v in {**metrics, **(extras or {})}.items() if k in store.DIAGNOSTIC_COLUMNS},
             "step": int(step),
             "wall_time_s": round(t0 - started, 3),
             "success": metrics["success"],
@@ -230,7 +233,7 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
     def on_checkpoint(step: int, policy: Any, extras: Mapping[str, Any]) -> dict[str, float]:
         stage = extras.get("stage")
         delta = extras.get("delta")
-        row = score(step, policy, None if stage is None else str(stage), None if delta is None else delta)
+        row = score(step, policy, None if stage is None else str(stage), None if delta is None else delta, extras)
         return {"success": row["success"], "success_stage": row["success_stage"]}
 
     try:

@@ -80,7 +80,7 @@ def load_store(root: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
             evals["status"] = state.status
             eval_frames.append(evals)
     trials = pd.DataFrame(trial_rows, columns=list(TRIAL_COLUMNS))
-    columns = ["method", "seed", *store.EVAL_COLUMNS, "status"]
+    columns = ["method", "seed", *store.EVALS_HEADER, "status"]
     evals_all = pd.concat(eval_frames, ignore_index=True) if eval_frames else pd.DataFrame(columns=columns)
     order = method_order(trials["method"].unique().tolist())
     trials["method"] = pd.Categorical(trials["method"], categories=order, ordered=True)

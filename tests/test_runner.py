@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from protocols import cli, store
-from protocols.evaluation import CUBE_KEYS, CheckpointEvaluator, Evaluator, evaluate
+from protocols.evaluation import CHECKPOINT_KEYS, CUBE_KEYS, CheckpointEvaluator, Evaluator, evaluate
 from protocols.runner import RunOptions, run
 from protocols.spec import load_protocol, registry_checker
 from protocols.trials import expand
@@ -156,6 +156,12 @@ def test_checkpoint_scores_the_stage_beside_the_evaluation_task() -> None:
 
 
 # --- local runs -------------------------------------------------------------------------------------
+
+
+def test_evals_csv_keeps_every_checkpoint_diagnostic() -> None:
+    diagnostics = {k for k in CHECKPOINT_KEYS if k not in ("success", "mean_return")}
+    assert diagnostics | {f"{k}_stage" for k in diagnostics} <= set(store.DIAGNOSTIC_COLUMNS)
+    assert not set(store.DIAGNOSTIC_COLUMNS) & set(store.EVAL_COLUMNS)
 
 
 def test_local_run_stores_everything_and_resume_skips(tmp_path: Path) -> None:
@@ -356,6 +362,10 @@ def test_smoke_protocol_end_to_end_with_the_real_methods(tmp_path: Path, monkeyp
     states = store.scan(out)
     assert sorted(s.method for s in states) == sorted(methods.REGISTRY)
     assert all(s.status == "done" and s.last_step >= 450 for s in states)
+    rows = store.read_evals(out / "tatd_her/seed-0/evals.csv")
+    assert list(rows[0]) == list(store.EVALS_HEADER)
+    assert all(0.0 <= float(r["moved_cube2"]) <= 1.0 and float(r["dist_cube1_stage"]) > 0 for r in rows)
+    assert any(r["critic_loss"] != "" for r in rows) and any(r["train_success"] != "" for r in rows)
     report = cli_process("report", str(out), "--reps", "200")
     output, _ = report.communicate(timeout=300)
     assert report.returncode == 0, output
