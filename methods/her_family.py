@@ -94,6 +94,10 @@ class HerConfig:
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
     """A stage ends early once the runner's success on it at the nominal delta reaches this."""
+    init_from: str = ""
+    """A saved training state to start from (a stopped run's ``state/`` folder or the folder holding it):
+    its networks, optimisers, normaliser and replay buffer, e.g. stage A2 from an A1-trained run. Step
+    counts, curriculum, checkpoints and random state start fresh. Empty: from scratch."""
 
 
 def _check(config: HerConfig) -> None:
@@ -252,6 +256,8 @@ class HerFamilyMethod(Method):
         model, curriculum = self.build(task, budget, seed, work)
         callback = TrainingCallback(budget.eval_interval, on_checkpoint, curriculum, task=task)
         resumed = work is not None and state.saved_progress(work) is not None
+        if not resumed and self.config.init_from:
+            state.warm_start(model, self.config.init_from)
         elapsed = state.clock(state.load(model, callback, work) if resumed and work is not None else 0.0)
         remaining = budget.total_steps - model.num_timesteps
         with state.stop_on_signals() if work is not None else contextlib.nullcontext() as stop:

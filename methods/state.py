@@ -148,6 +148,30 @@ def load(model: Any, callback: Any, workdir: str | Path) -> float:
     return float(progress["elapsed_s"])
 
 
+def warm_start(model: Any, source: str | Path) -> None:
+    """Start a freshly built ``model`` from the networks, optimisers, normaliser and replay buffer of the
+    state saved in ``source`` (a ``state/`` folder or the folder holding one); its counters, curriculum,
+    checkpoint schedule and random state stay the new run's. Rewards of the loaded transitions are
+    recomputed for the new run's task and delta when sampled, as for its own.
+
+    :raises FileNotFoundError: when ``source`` holds no saved state.
+    :raises ValueError: when the state does not fit the model (other networks, spaces or buffer size).
+    """
+    path = Path(source) if (Path(source) / "progress.pkl").exists() else _saved(source)
+    if path is None:
+        raise FileNotFoundError(f"no saved training state in {source} to start from")
+    with (path / "progress.pkl").open("rb") as f:
+        progress = pickle.load(f)
+    try:
+        model.set_parameters(th.load(path / "params.pt", weights_only=False), exact_match=True, device="cpu")
+        _load_buffer(model.replay_buffer, path / "buffer.npz", progress["buffer"])
+    except (RuntimeError, ValueError, KeyError) as error:
+        raise ValueError(f"the state in {path} does not fit this run: {error}") from error
+    model._norm_pos = progress["norm_pos"]
+    model.normalizer = progress["normalizer"]
+    model.normalizer.apply(model.policy)
+
+
 def _load_buffer(buf: Any, path: Path, meta: dict[str, Any]) -> None:
     rows = meta["rows"]
     if rows > buf.buffer_size:
