@@ -94,10 +94,13 @@ class HerConfig:
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
     """A stage ends early once the runner's success on it at the nominal delta reaches this."""
+    SET_ONLY: ClassVar[tuple[str, ...]] = ("init_from",)
+    """Fields added after committed results: part of a trial's settings (and id) only when not default."""
     init_from: str = ""
     """A saved training state to start from (a stopped run's ``state/`` folder or the folder holding it):
     its networks, optimisers, normaliser and replay buffer, e.g. stage A2 from an A1-trained run. Step
-    counts, curriculum, checkpoints and random state start fresh. Empty: from scratch."""
+    counts, curriculum, checkpoints and random state start fresh. A relative path is from the working
+    directory of the trial (the runner's). Empty: from scratch."""
 
 
 def _check(config: HerConfig) -> None:

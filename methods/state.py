@@ -167,6 +167,9 @@ def warm_start(model: Any, source: str | Path) -> None:
         _load_buffer(model.replay_buffer, path / "buffer.npz", progress["buffer"])
     except (RuntimeError, ValueError, KeyError) as error:
         raise ValueError(f"the state in {path} does not fit this run: {error}") from error
+    for optimizer, lr in ((model.actor.optimizer, model.actor_lr), (model.critic.optimizer, model.critic_lr)):
+        for group in optimizer.param_groups:  # the loaded optimiser state brought the source run's rates
+            group["lr"] = lr
     model._norm_pos = progress["norm_pos"]
     model.normalizer = progress["normalizer"]
     model.normalizer.apply(model.policy)
@@ -176,7 +179,11 @@ def _load_buffer(buf: Any, path: Path, meta: dict[str, Any]) -> None:
     rows = meta["rows"]
     if rows > buf.buffer_size:
         raise ValueError(f"saved buffer has {rows} rows, more than this run's buffer_size {buf.buffer_size}")
+    if meta["full"] and rows != buf.buffer_size:  # its wrapped episodes index modulo the saved size
+        raise ValueError(f"saved buffer is full at {rows} rows: this run's buffer_size must be the same")
     with np.load(path) as data:
+        if data["current_ep_start"].shape != buf._current_ep_start.shape:
+            raise ValueError(f"saved buffer has {data['current_ep_start'].shape[0]} envs, this run {buf.n_envs}")
         for store, prefix in ((buf.observations, "obs."), (buf.next_observations, "next_obs.")):
             for key in store:
                 store[key][:rows] = data[prefix + key]

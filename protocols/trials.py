@@ -95,7 +95,12 @@ def resolved_config(method: str, overrides: Mapping[str, Any], methods_module: s
     instance = module.make_method(method, dict(overrides))
     config = instance.config
     if dataclasses.is_dataclass(config) and not isinstance(config, type):
-        return _jsonable(dataclasses.asdict(config))
+        values = dataclasses.asdict(config)
+        defaults = {f.name: f.default for f in dataclasses.fields(config)}
+        for name in getattr(config, "SET_ONLY", ()):  # unset, they leave the ids of earlier commits alone
+            if values[name] == defaults[name]:
+                del values[name]
+        return _jsonable(values)
     return _jsonable(dict(vars(config)))
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -168,3 +169,15 @@ def test_expansion_and_ids(tmp_path: Path) -> None:
     assert [(t.method, t.seed) for t in subset] == [("fake_flat", 7)]
     with pytest.raises(ProtocolError, match="--methods: \\['her'\\] not in this protocol"):
         expand(protocol, ["her"], methods_module="fake_methods")
+
+
+def test_the_committed_quick_results_are_the_quick_protocol_s_trials() -> None:
+    """A new config field must not change the ids of trials that do not use it: the committed
+    ``results/quick`` would stop belonging to ``quick.toml`` (the runner refuses to mix them)."""
+    root = Path(__file__).resolve().parents[1]
+    trials = expand(load_protocol(root / "protocols/quick.toml"))
+    committed = {
+        (r["method"], r["seed"]): r["id"]
+        for r in (json.loads(p.read_text()) for p in (root / "results/quick").glob("*/seed-*/trial.json"))
+    }
+    assert len(committed) == len(trials) and committed == {(t.method, t.seed): t.id for t in trials}

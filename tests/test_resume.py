@@ -90,20 +90,27 @@ def test_a_run_starts_from_another_runs_saved_state(tmp_path: Path) -> None:
     a1 = methods.make_method("tatd_her", {**TINY, "stages": ("A1",)})
     with pytest.raises(TrainingInterrupted):  # an A1 run stopped after two cycles keeps its state
         a1.train("A1", Budget(1200, 300), 0, on_checkpoint=sigterm_at(2, []), workdir=work)
-    a2_settings = {**TINY, "stages": ("A2",), "init_from": str(work / state.STATE)}
+    a2_settings = {**TINY, "stages": ("A2",), "init_from": str(work / state.STATE), "actor_lr": 5e-4}
 
-    # the networks, optimisers, normaliser and buffer are the A1 run's; counters and curriculum are new
-    model, curriculum = methods.make_method("tatd_her", a2_settings).build("A2", Budget(600, 300), 1, None)
+    # the networks, optimisers, normaliser and buffer are the A1 run's; counters and learning rates are new
+    model, _ = methods.make_method("tatd_her", a2_settings).build("A2", Budget(600, 300), 1, None)
     state.warm_start(model, work)  # the folder holding state/ works too
     assert all(np.array_equal(v, params(a1.model)[k]) for k, v in params(model).items())
     assert model.critic.optimizer.state_dict()["state"][0]["step"] > 0
+    assert [g["lr"] for g in model.actor.optimizer.param_groups] == [5e-4] != [a1.model.actor_lr]
     assert model.replay_buffer.pos == 300 and model.num_timesteps == 0 and model._n_updates == 0
     np.testing.assert_array_equal(model.normalizer.obs.sum, a1.model.normalizer.obs.sum)
-    assert curriculum is not None and curriculum.stage.task == "A2" and curriculum.k == curriculum.cycle == 0
 
-    a2, seen = methods.make_method("tatd_her", a2_settings), []
-    a2.train("A2", Budget(600, 300), 1, on_checkpoint=lambda s, p, e: seen.append((s, e["stage"])))
-    assert seen == [(300, "A2"), (600, "A2")] and a2.model.replay_buffer.pos == 300 + 600 // 2
+    # it trains its own budget on A2 with its own checkpoints, and stops and resumes as any run does
+    a2_work, seen = tmp_path / "a2", []
+    with pytest.raises(TrainingInterrupted):
+        methods.make_method("tatd_her", a2_settings).train(
+            "A2", Budget(600, 300), 1, on_checkpoint=sigterm_at(1, seen), workdir=a2_work
+        )
+    a2 = methods.make_method("tatd_her", a2_settings)
+    a2.train("A2", Budget(600, 300), 1, on_checkpoint=lambda s, p, e: seen.append((s, e["stage"])), workdir=a2_work)
+    assert seen == [300, (600, "A2")] and a2.model.replay_buffer.pos == 300 + 600 // 2
+    assert a2.model.env.get_attr("task") == ["A2", "A2"]
     assert any(not np.array_equal(v, params(a1.model)[k]) for k, v in params(a2.model).items())  # it trained
 
     with pytest.raises(FileNotFoundError, match="no saved training state in"):
