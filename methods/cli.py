@@ -89,6 +89,9 @@ def git_commit() -> str:
         return "unknown"
 
 
+EVAL_SEED = 1_000_000
+"""First evaluation seed of ``tatd train`` (episode ``i`` is reset with ``EVAL_SEED + i``)."""
+
 SAME_ON_RESUME = ("method", "task", "seed", "config", "eval_task", "eval_interval", "eval_episodes")
 """What a resumed run must share with the run it continues; ``--steps`` may grow on ``--env`` tasks only."""
 
@@ -132,7 +135,7 @@ def train(args: argparse.Namespace) -> int:
             "pass --resume to continue it, or choose another --out"
         )
     clock = state.clock(saved["elapsed_s"] if args.resume and saved else 0.0)
-    scorer = CheckpointEvaluator(eval_env, args.eval_episodes, seed=1_000_000)
+    scorer = CheckpointEvaluator(eval_env, args.eval_episodes, seed=EVAL_SEED)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         store.atomic_write_json(out / "run.json", meta)

@@ -124,14 +124,10 @@ def load(model: Any, callback: Any, workdir: str | Path) -> float:
             f"the curriculum's stages differ from the saved run's ({progress['stages']} != {cur.stages}): "
             "resume with the same budget"
         )
-    model.set_parameters(th.load(path / "params.pt", weights_only=False), exact_match=True, device="cpu")
-    _load_buffer(model.replay_buffer, path / "buffer.npz", progress["buffer"])
+    _load_learner(model, path, progress)
     model.num_timesteps = progress["num_timesteps"]
     model._n_updates = progress["n_updates"]
     model._episode_num = progress["episode_num"]
-    model._norm_pos = progress["norm_pos"]
-    model.normalizer = progress["normalizer"]
-    model.normalizer.apply(model.policy)
     model.last_train_stats = progress["last_train_stats"]
     model.ep_info_buffer = progress["ep_info_buffer"]
     model.ep_success_buffer = progress["ep_success_buffer"]
@@ -163,13 +159,18 @@ def warm_start(model: Any, source: str | Path) -> None:
     with (path / "progress.pkl").open("rb") as f:
         progress = pickle.load(f)
     try:
-        model.set_parameters(th.load(path / "params.pt", weights_only=False), exact_match=True, device="cpu")
-        _load_buffer(model.replay_buffer, path / "buffer.npz", progress["buffer"])
+        _load_learner(model, path, progress)
     except (RuntimeError, ValueError, KeyError) as error:
         raise ValueError(f"the state in {path} does not fit this run: {error}") from error
     for optimizer, lr in ((model.actor.optimizer, model.actor_lr), (model.critic.optimizer, model.critic_lr)):
         for group in optimizer.param_groups:  # the loaded optimiser state brought the source run's rates
             group["lr"] = lr
+
+
+def _load_learner(model: Any, path: Path, progress: dict[str, Any]) -> None:
+    """What a resume and a warm start both restore: networks and optimisers, buffer rows, normaliser."""
+    model.set_parameters(th.load(path / "params.pt", weights_only=False), exact_match=True, device="cpu")
+    _load_buffer(model.replay_buffer, path / "buffer.npz", progress["buffer"])
     model._norm_pos = progress["norm_pos"]
     model.normalizer = progress["normalizer"]
     model.normalizer.apply(model.policy)

@@ -114,19 +114,17 @@ def figure(folder: Path = REFERENCE) -> Path:
     return path
 
 
-EVAL_SEED = 1_000_000
-"""First evaluation seed of ``tatd train`` (episode ``i`` is reset with ``EVAL_SEED + i``)."""
-
-
-def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int = EVAL_SEED) -> pd.DataFrame:
+def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = None) -> pd.DataFrame:
     """One row per evaluation episode of a saved policy on a gymnasium-robotics Fetch task, on the episodes
     ``tatd train`` scores: success at the last step, the goal's height above the object's start and its
     distance on the table, the final distance, and how far the object moved. Tells which goals fail."""
     import numpy as np
 
+    from methods.cli import EVAL_SEED
     from methods.policy import SB3Policy
     from protocols.evaluation import episode_success, make_env
 
+    seed = EVAL_SEED if seed is None else seed
     policy, env, rows = SB3Policy.load(policy_file), make_env(env_id), []
     for i in range(n):
         obs, _ = env.reset(seed=seed + i)
