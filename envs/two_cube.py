@@ -40,6 +40,9 @@ MIN_SEPARATION = 0.08
 """Least distance (m) between any two of the cubes and targets at reset: no overlap, and no cube starts
 within 5 cm of its target."""
 
+PLACED_START_TASKS = ("A2", "T")
+"""Tasks where ``placed_start`` applies: those with a second cube to place after the first."""
+
 MOVED = 0.01
 """A cube counts as moved (``info["moved_cube*"]``, metres from its start) beyond this: 1 cm."""
 
@@ -114,12 +117,19 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
 
     :param task: ``"T"``, ``"A1"`` or ``"A2"``; settable later with :meth:`set_task`.
     :param delta: success threshold in metres; settable later with :meth:`set_difficulty`.
+    :param placed_start: probability that an ``A2`` or ``T`` episode starts with cube 1 already resting on
+        its target, so only cube 2 is left to place: a reset to the midway state of a demonstration (after
+        Nair et al. 2018's resets to demo states), for training only. 0 (the default) keeps the standard
+        reset and its random draws exactly.
     :param kwargs: passed to the Fetch base (``render_mode``, ``width``, ``height``...).
     """
 
-    def __init__(self, task: str = "T", delta: float = NOMINAL_DELTA, **kwargs: Any) -> None:
+    def __init__(self, task: str = "T", delta: float = NOMINAL_DELTA, placed_start: float = 0.0, **kwargs: Any) -> None:
         self.task = check_task(task)
         self.delta = check_delta(delta)
+        if not 0.0 <= placed_start <= 1.0:
+            raise ValueError(f"placed_start must be a probability in [0, 1], got {placed_start!r}")
+        self.placed_start = float(placed_start)
         MujocoFetchEnv.__init__(
             self,
             model_path=str(MODEL_XML),
@@ -136,7 +146,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
             reward_type="sparse",
             **kwargs,
         )
-        EzPickle.__init__(self, task=task, delta=delta, **kwargs)
+        EzPickle.__init__(self, task=task, delta=delta, placed_start=placed_start, **kwargs)
 
     # Task and difficulty
     # ----------------------------
@@ -196,6 +206,8 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self.data.qpos[:] = self.initial_qpos
         self.data.qvel[:] = self.initial_qvel
         cubes, self.goal = self._sample_layout()
+        if self.placed_start > 0.0 and self.task in PLACED_START_TASKS and self.np_random.random() < self.placed_start:
+            cubes[0] = self.goal[:3]  # cube 1 starts on its target (the layout keeps it clear of the rest)
         for adr, pos in zip(self._cube_qpos, cubes, strict=True):
             self.data.qpos[adr : adr + 2] = pos[:2]
         mujoco.mj_forward(self.model, self.data)

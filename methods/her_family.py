@@ -94,13 +94,17 @@ class HerConfig:
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
     """A stage ends early once the runner's success on it at the nominal delta reaches this."""
-    SET_ONLY: ClassVar[tuple[str, ...]] = ("init_from",)
+    SET_ONLY: ClassVar[tuple[str, ...]] = ("init_from", "placed_start")
     """Fields added after committed results: part of a trial's settings (and id) only when not default."""
     init_from: str = ""
     """A saved training state to start from (a stopped run's ``state/`` folder or the folder holding it):
     its networks, optimisers, normaliser and replay buffer, e.g. stage A2 from an A1-trained run. Step
     counts, curriculum, checkpoints and random state start fresh. A relative path is from the working
     directory of the trial (the runner's). Empty: from scratch."""
+    placed_start: float = 0.0
+    """Probability that a training episode of A2 or T starts with cube 1 already on its target, leaving
+    only cube 2 to place (a reset to a demonstration's midway state, after Nair et al.'s resets to demo
+    states). Evaluation always uses the standard reset. 0: the standard reset only."""
 
 
 def _check(config: HerConfig) -> None:
@@ -157,12 +161,17 @@ class HerFamilyMethod(Method):
         stages = self.stages(task)
         two_cube = stages[-1] in envs.TASKS
         env_id = f"TwoCube-{stages[0]}-v0" if two_cube else stages[0]
+        env_kwargs: dict[str, Any] = {"task_or_env_id": env_id}
+        if cfg.placed_start:
+            if not two_cube:
+                raise ValueError(f"placed_start applies to the two-cube tasks only, not {env_id}")
+            env_kwargs["placed_start"] = cfg.placed_start
         vec_env = make_vec_env(
             envs.make_env,
             n_envs=cfg.n_envs,
             seed=seed,
             vec_env_cls=DummyVecEnv,
-            env_kwargs={"task_or_env_id": env_id},
+            env_kwargs=env_kwargs,
         )
         H = horizon(vec_env)
         gamma = cfg.gamma or 1.0 - 1.0 / H

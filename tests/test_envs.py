@@ -135,6 +135,27 @@ def test_layout(task: str) -> None:
         assert min(gaps) >= MIN_SEPARATION - 1e-6
 
 
+@pytest.mark.parametrize("task", TASKS)
+def test_placed_start(task: str) -> None:
+    """placed_start=1 puts cube 1 on its target in A2 and T (A1 is untouched); 0 keeps the standard layout."""
+    standard, placed = TwoCubeEnv(task=task), TwoCubeEnv(task=task, placed_start=1.0)
+    for seed in range(10):
+        obs, _ = standard.reset(seed=seed)
+        obs_p, _ = placed.reset(seed=seed)
+        cubes, goal = obs_p["achieved_goal"].reshape(2, 3), obs_p["desired_goal"].reshape(2, 3)
+        np.testing.assert_array_equal(obs_p["desired_goal"], obs["desired_goal"])
+        np.testing.assert_allclose(cubes[1], obs["achieved_goal"][3:], atol=1e-9)
+        if task == "A1":
+            np.testing.assert_allclose(obs_p["achieved_goal"], obs["achieved_goal"], atol=1e-9)
+        else:
+            assert np.linalg.norm(cubes[0] - goal[0]) < 1e-6
+            _, _, _, _, info = placed.step(np.zeros(4, dtype=np.float32))
+            assert info["dist_cube1"] < 0.005 and info["is_success_nominal"] == 0.0  # cube 2 is still to place
+    _assert_same(_rollout(TwoCubeEnv(task=task, placed_start=0.0), 3, 5), _rollout(standard, 3, 5))
+    with pytest.raises(ValueError, match="placed_start"):
+        TwoCubeEnv(task=task, placed_start=1.5)
+
+
 def test_set_task_and_difficulty_on_every_subprocess() -> None:
     vec = SubprocVecEnv([lambda: make_env("T") for _ in range(2)], start_method="fork")
     try:
