@@ -9,6 +9,7 @@ deterministically on a batch of env copies stepped in lockstep; episode ``i`` is
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -33,6 +34,30 @@ CUBE_KEYS = ("dist_cube1", "dist_cube2", "moved_cube2")
 """Two-cube diagnostics, NaN on other envs: the median last-step distance of each cube to its target, and
 the fraction of episodes that end with cube 2 moved (more than ``envs.MOVED``, 1 cm): this tells a policy
 that ignores cube 2 from one that moves it to the wrong place."""
+
+
+@dataclass
+class Episode:
+    """One evaluation episode, as :func:`_run_group` records it."""
+
+    seed: int
+    """Reset seed of the episode."""
+    first_obs: Any
+    """Observation after the reset (the goal and the object's start, on goal envs)."""
+    last_obs: Any = None
+    """Observation after the last step."""
+    last_info: dict[str, Any] = field(default_factory=dict)
+    """Info of the last step (success keys, and the per-cube distances on the two-cube envs)."""
+    success: float = 0.0
+    """Success at the last step (:func:`episode_success`)."""
+    total_return: float = 0.0
+    """Sum of rewards."""
+    length: int = 0
+    """Steps taken."""
+    distance: float = float("nan")
+    """Last-step goal distance (:func:`final_distance`); NaN on envs without goals."""
+    done: bool = False
+    """Whether the episode has ended."""
 
 
 def make_env(env_id: str, **kwargs: Any) -> gym.Env:
@@ -76,6 +101,27 @@ class Evaluator:
             self.envs.append(self.factory(self.env_id))
         return self.envs[:n]
 
+    def episodes(
+        self,
+        policy: Policy,
+        episodes: int,
+        seed: int,
+        *,
+        task: str | None = None,
+        delta: float = 0.005,
+        success_key: str = NOMINAL_KEY,
+    ) -> list[Episode]:
+        """Run ``episodes`` deterministic episodes seeded ``seed + i`` and return one record per episode."""
+        if episodes <= 0:
+            raise ValueError(f"episodes must be positive, got {episodes}")
+        records: list[Episode] = []
+        for start in range(0, episodes, self.batch):
+            group = self._copies(min(self.batch, episodes - start))
+            for env in group:
+                configure(env, task, delta)
+            records += _run_group(policy, group, [seed + start + i for i in range(len(group))], success_key)
+        return records
+
     def __call__(
         self,
         policy: Policy,
@@ -87,33 +133,17 @@ class Evaluator:
         success_key: str = NOMINAL_KEY,
     ) -> dict[str, float]:
         """Evaluate ``policy`` on ``episodes`` episodes seeded ``seed + i``; see :func:`evaluate`."""
-        if episodes <= 0:
-            raise ValueError(f"episodes must be positive, got {episodes}")
-        successes: list[float] = []
-        returns: list[float] = []
-        lengths: list[int] = []
-        distances: list[float] = []
-        cubes: list[dict[str, float]] = []
-        for start in range(0, episodes, self.batch):
-            group = self._copies(min(self.batch, episodes - start))
-            for env in group:
-                configure(env, task, delta)
-            seeds = [seed + start + i for i in range(len(group))]
-            ok, ret, length, dist, last = _run_group(policy, group, seeds, success_key)
-            successes += ok
-            returns += ret
-            lengths += length
-            distances += dist
-            cubes += last
+        records = self.episodes(policy, episodes, seed, task=task, delta=delta, success_key=success_key)
+        distances = np.array([e.distance for e in records])
         goals = not np.isnan(distances).any()  # NaN: an env without goals, where no distance exists
         return {
-            "success": float(np.mean(successes)),
-            "mean_return": float(np.mean(returns)),
-            "mean_length": float(np.mean(lengths)),
+            "success": float(np.mean([e.success for e in records])),
+            "mean_return": float(np.mean([e.total_return for e in records])),
+            "mean_length": float(np.mean([e.length for e in records])),
             "episodes": float(episodes),
             "final_distance": float(np.median(distances)),
-            "success_5cm": float(np.mean(np.asarray(distances) < LOOSE_DELTA)) if goals else float("nan"),
-            **cube_diagnostics(cubes),
+            "success_5cm": float(np.mean(distances < LOOSE_DELTA)) if goals else float("nan"),
+            **cube_diagnostics([e.last_info for e in records]),
         }
 
     def close(self) -> None:
@@ -217,33 +247,24 @@ def _stack(observations: list[Any]) -> Any:
     return np.stack([np.asarray(o) for o in observations])
 
 
-def _run_group(
-    policy: Policy, group: list[gym.Env], seeds: list[int], success_key: str
-) -> tuple[list[float], list[float], list[int], list[float], list[dict[str, float]]]:
-    """Run one episode in each env of ``group`` in lockstep; finished envs repeat their last observation.
-    Returns each episode's success, return, length, final distance and last-step info."""
+def _run_group(policy: Policy, group: list[gym.Env], seeds: list[int], success_key: str) -> list[Episode]:
+    """Run one episode in each env of ``group`` in lockstep; finished envs repeat their last observation."""
     observations = [env.reset(seed=s)[0] for env, s in zip(group, seeds, strict=True)]
-    n = len(group)
-    done = [False] * n
-    success = [0.0] * n
-    total = [0.0] * n
-    length = [0] * n
-    distance = [float("nan")] * n
-    last: list[dict[str, float]] = [{} for _ in range(n)]
-    while not all(done):
+    records = [Episode(seed=s, first_obs=obs) for s, obs in zip(seeds, observations, strict=True)]
+    while not all(e.done for e in records):
         actions = np.asarray(policy.act(_stack(observations), deterministic=True))
         if actions.ndim == 1:
             actions = actions[None]
-        for i, env in enumerate(group):
-            if done[i]:
+        for i, (env, record) in enumerate(zip(group, records, strict=True)):
+            if record.done:
                 continue
             obs, reward, terminated, truncated, info = env.step(actions[i])
             observations[i] = obs
-            total[i] += float(reward)
-            length[i] += 1
+            record.total_return += float(reward)
+            record.length += 1
             if terminated or truncated:
-                done[i] = True
-                success[i] = float(episode_success(info, success_key))
-                distance[i] = final_distance(info, obs)
-                last[i] = dict(info)
-    return success, total, length, distance, last
+                record.done = True
+                record.success = float(episode_success(info, success_key))
+                record.distance = final_distance(info, obs)
+                record.last_obs, record.last_info = obs, dict(info)
+    return records

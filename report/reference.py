@@ -122,29 +122,26 @@ def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = Non
 
     from methods.cli import EVAL_SEED
     from methods.policy import SB3Policy
-    from protocols.evaluation import episode_success, make_env
+    from protocols.evaluation import Evaluator
 
-    seed = EVAL_SEED if seed is None else seed
-    policy, env, rows = SB3Policy.load(policy_file), make_env(env_id), []
-    for i in range(n):
-        obs, _ = env.reset(seed=seed + i)
-        start, goal = obs["achieved_goal"].copy(), obs["desired_goal"].copy()
-        done = False
-        while not done:
-            obs, _, terminated, truncated, info = env.step(policy.act({k: v[None] for k, v in obs.items()})[0])
-            done = terminated or truncated
-        end = obs["achieved_goal"]
+    evaluator = Evaluator(env_id)
+    try:
+        records = evaluator.episodes(SB3Policy.load(policy_file), n, EVAL_SEED if seed is None else seed)
+    finally:
+        evaluator.close()
+    rows = []
+    for i, e in enumerate(records):
+        start, goal, end = e.first_obs["achieved_goal"], e.first_obs["desired_goal"], e.last_obs["achieved_goal"]
         rows.append(
             {
                 "episode": i,
-                "success": episode_success(info),
+                "success": bool(e.success),
                 "goal_height": float(goal[2] - start[2]),
                 "goal_xy": float(np.linalg.norm(goal[:2] - start[:2])),
                 "final_distance": float(np.linalg.norm(end - goal)),
                 "moved": float(np.linalg.norm(end - start)),
             }
         )
-    env.close()
     return pd.DataFrame(rows)
 
 

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pandas as pd
+import pytest
 
 from report.reference import collect, figure, milestones
 
@@ -60,6 +61,8 @@ def test_milestones_find_the_first_evaluation_past_each_threshold_per_stage() ->
 def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path) -> None:
     import methods
     from methods.base import Budget
+    from methods.cli import EVAL_SEED
+    from protocols.evaluation import evaluate
     from report.reference import episodes
 
     tiny = {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 16, "buffer_size": 500}
@@ -69,3 +72,6 @@ def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path
     assert (table["success"] == (table["final_distance"] < 0.05)).all()  # FetchReach's own 5 cm threshold
     assert (table[["goal_height", "goal_xy", "final_distance", "moved"]].abs() < 1.0).all().all()
     assert (episodes("FetchReach-v4", tmp_path / "policy.pt", n=3) == table).all().all()  # the same episodes
+    scored = evaluate(policy, "FetchReach-v4", 3, EVAL_SEED)  # the episodes `tatd train` scores, the same way
+    assert scored["success"] == table["success"].mean()
+    assert scored["final_distance"] == pytest.approx(table["final_distance"].median())
