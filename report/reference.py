@@ -5,6 +5,7 @@ the figure of them shown in the README, so anyone can compare their machine's cu
     python -m report.reference --figure                      # results/reference/reference.png from all CSVs
     python -m report.reference --milestones NAME             # steps and minutes to 0.5 and 0.9, per run and stage
     python -m report.reference --episodes ENV RUN_DIR        # the run's policy on its evaluation episodes, one row each
+    python -m report.reference --placed TASK RUN_DIR [...]   # the runs' policies from starts with cube 1 placed
 """
 
 from __future__ import annotations
@@ -13,8 +14,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pandas as pd
+
+if TYPE_CHECKING:
+    from methods.base import Policy
 
 REFERENCE = Path("results/reference")
 COLUMNS = [
@@ -145,6 +150,38 @@ def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = Non
     return pd.DataFrame(rows)
 
 
+def placed_start(task: str, policy: Policy, n: int = 50, seed: int | None = None) -> dict[str, float]:
+    """A policy scored by the evaluation routine on ``task`` (A2 or T) from starts with cube 1 already
+    on its target (``placed_start=1``), on the episodes ``tatd train`` scores: the cube-2 skill on its own,
+    the part of the task that ``--set placed_start`` trains. A diagnostic, never a score."""
+    from functools import partial
+
+    from envs import make_env
+    from envs.two_cube import PLACED_START_TASKS
+    from methods.cli import EVAL_SEED
+    from protocols.evaluation import Evaluator
+
+    if task not in PLACED_START_TASKS:
+        raise ValueError(f"placed starts exist on {PLACED_START_TASKS} only, not {task!r}")
+    evaluator = Evaluator(task, factory=partial(make_env, placed_start=1.0))
+    try:
+        return evaluator(policy, n, EVAL_SEED if seed is None else seed)
+    finally:
+        evaluator.close()
+
+
+def print_placed(task: str, runs: list[Path]) -> int:
+    from methods.policy import SB3Policy
+
+    for run in runs:
+        m = placed_start(task, SB3Policy.load(run / "policy.pt"))
+        print(
+            run.name,
+            " ".join(f"{k} {m[k]:.3f}" for k in ("success", "success_5cm", "dist_cube1", "dist_cube2", "moved_cube2")),
+        )
+    return 0
+
+
 def print_episodes(env_id: str, policy_file: Path) -> int:
     table = episodes(env_id, policy_file)
     print(table.round(3).to_string(index=False))
@@ -160,7 +197,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--figure", action="store_true")
     parser.add_argument("--milestones", action="store_true", help="print NAME's milestones instead of collecting")
     parser.add_argument("--episodes", action="store_true", help="NAME is a Fetch env id, RUNS one run folder")
+    parser.add_argument("--placed", action="store_true", help="NAME is A2 or T, RUNS run folders with policy.pt")
     args = parser.parse_args(argv)
+    if args.placed:
+        if args.name not in ("A2", "T") or not args.runs or not all((r / "policy.pt").is_file() for r in args.runs):
+            parser.error("--placed needs A2 or T and run folders holding policy.pt")
+        return print_placed(args.name, args.runs)
     if args.episodes:
         if not args.name or len(args.runs) != 1 or not (args.runs[0] / "policy.pt").is_file():
             parser.error("--episodes needs ENV and one run folder holding policy.pt")

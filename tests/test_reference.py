@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -75,3 +76,21 @@ def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path
     scored = evaluate(policy, "FetchReach-v4", 3, EVAL_SEED)  # the episodes `tatd train` scores, the same way
     assert scored["success"] == table["success"].mean()
     assert scored["final_distance"] == pytest.approx(table["final_distance"].median())
+
+
+class _Still:
+    """A policy that never moves: the arm holds its pose and the fingers their opening."""
+
+    def act(self, obs: dict, deterministic: bool = True) -> np.ndarray:
+        return np.zeros((len(obs["observation"]), 4), dtype=np.float32)
+
+
+def test_placed_start_scores_the_cube_2_part_alone() -> None:
+    from report.reference import placed_start
+
+    m = placed_start("A2", _Still(), n=12)
+    assert m["dist_cube1"] < 1e-3  # cube 1 starts, and stays, on its target
+    assert m["dist_cube2"] > 0.08 and m["moved_cube2"] == 0.0  # cube 2 waits at least 8 cm away
+    assert m["success"] == 0.0 and m["episodes"] == 12
+    with pytest.raises(ValueError, match="placed starts"):
+        placed_start("A1", _Still(), n=2)
