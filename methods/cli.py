@@ -180,6 +180,17 @@ def train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _comparable(key: str, value: Any, config: Any) -> Any:
+    """A saved or new ``run.json`` entry as a resume compares it: a config without the ``SET_ONLY`` fields
+    left at their defaults, so runs saved before such a field existed still resume."""
+    if key != "config" or not isinstance(value, dict):
+        return value
+    import dataclasses
+
+    defaults = {f.name: f.default for f in dataclasses.fields(config)}
+    return {k: v for k, v in value.items() if not (k in getattr(config, "SET_ONLY", ()) and v == defaults[k])}
+
+
 def _resumed(
     args: argparse.Namespace, method: Any, meta: dict[str, Any], saved: dict[str, Any] | None
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
@@ -196,7 +207,7 @@ def _resumed(
         raise ValueError(f"no saved state in {out}: nothing to resume (run without --resume)")
     before = store.read_json(out / "run.json") or {}
     for key in SAME_ON_RESUME:
-        if key in before and before[key] != meta[key]:
+        if key in before and _comparable(key, before[key], method.config) != _comparable(key, meta[key], method.config):
             raise ValueError(f"--resume with another {key} than the saved run: {before[key]!r} != {meta[key]!r}")
     if args.steps <= saved["step"]:
         raise ValueError(f"--steps {args.steps} is not beyond the saved run's step {saved['step']}: nothing to resume")

@@ -117,6 +117,8 @@ def _check(config: HerConfig) -> None:
         raise ValueError("stage_shares must have one entry per stage")
     if not 0 < config.delta_end <= config.delta_start:
         raise ValueError("need 0 < delta_end <= delta_start")
+    if not 0.0 <= config.placed_start <= 1.0:
+        raise ValueError(f"placed_start must be a probability in [0, 1], got {config.placed_start}")
 
 
 def staged_potential(gamma: float, scale: float) -> ShapingFn:
@@ -265,12 +267,14 @@ class HerFamilyMethod(Method):
         and SIGTERM or SIGINT makes it stop at the next cycle, save its state there and raise
         :class:`TrainingInterrupted`; a run that ends its budget deletes the state."""
         work = Path(workdir) if workdir is not None else None
+        setup = state.clock()  # the run's clock counts its setup too, as the caller's (`tatd train`'s) does
         model, curriculum = self.build(task, budget, seed, work)
         callback = TrainingCallback(budget.eval_interval, on_checkpoint, curriculum, task=task)
         resumed = work is not None and state.saved_progress(work) is not None
         if not resumed and self.config.init_from:
             state.warm_start(model, self.config.init_from)
-        elapsed = state.clock(state.load(model, callback, work) if resumed and work is not None else 0.0)
+        before = state.load(model, callback, work) if resumed and work is not None else 0.0
+        elapsed = state.clock(before + setup())
         remaining = budget.total_steps - model.num_timesteps
         with state.stop_on_signals() if work is not None else contextlib.nullcontext() as stop:
             callback.stop = stop

@@ -200,7 +200,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--placed", action="store_true", help="NAME is A2 or T, RUNS run folders with policy.pt")
     args = parser.parse_args(argv)
     if args.placed:
-        if args.name not in ("A2", "T") or not args.runs or not all((r / "policy.pt").is_file() for r in args.runs):
+        from envs.two_cube import PLACED_START_TASKS
+
+        runs_ok = bool(args.runs) and all((r / "policy.pt").is_file() for r in args.runs)
+        if args.name not in PLACED_START_TASKS or not runs_ok:
             parser.error("--placed needs A2 or T and run folders holding policy.pt")
         return print_placed(args.name, args.runs)
     if args.episodes:

@@ -150,6 +150,13 @@ def test_tatd_train_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caps
     assert main([*longer, "--resume"]) == 2  # its δ schedule follows from the budget: not extendable
     assert "--steps must stay 1200" in capsys.readouterr().err
 
+    assert main([*args, "--resume", "--set=placed_start=0.5"]) == 2
+    assert "--resume with another config" in capsys.readouterr().err
+    saved = json.loads((tmp_path / "run.json").read_text())
+    for name in methods.HerConfig.SET_ONLY:  # as in a run saved before these fields existed: it still resumes
+        del saved["config"][name]
+    (tmp_path / "run.json").write_text(json.dumps(saved))
+
     assert main([*args, "--resume"]) == 0
     evals = pd.read_csv(tmp_path / "evals.csv")
     assert evals["step"].tolist() == [300, 600, 900, 1200] and evals["minutes"].is_monotonic_increasing
