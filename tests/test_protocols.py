@@ -78,6 +78,14 @@ def test_paper_and_working_share_everything_but_the_ddpg_setting() -> None:
         assert dict(work.overrides) == {"actor_lr": 1e-3, "critic_lr": 1e-3, "gradient_steps": 120}
 
 
+def test_quick_is_the_paper_table_at_a_short_budget() -> None:
+    """The quick table compares the methods at paper.toml's settings: equal learning rates for every
+    DDPG-based method, not each method's registry defaults."""
+    paper, quick = load_protocol("paper"), load_protocol("quick")
+    assert [(m.name, dict(m.overrides)) for m in quick.methods] == [(m.name, dict(m.overrides)) for m in paper.methods]
+    assert quick.eval.task == paper.eval.task and quick.eval.delta == paper.eval.delta
+
+
 def test_shipped_protocols_pass_the_real_registry_when_it_exists() -> None:
     methods = pytest.importorskip("methods")
     if not hasattr(methods, "REGISTRY"):
