@@ -5,7 +5,7 @@ the figure of them shown in the README, so anyone can compare their machine's cu
     python -m report.reference --figure                      # results/reference/reference.png from all CSVs
     python -m report.reference --milestones NAME             # steps and minutes to 0.5 and 0.9, per run and stage
     python -m report.reference --episodes ENV RUN_DIR        # the run's policy on its evaluation episodes, one row each
-    python -m report.reference --placed TASK RUN_DIR [...]   # the runs' policies from starts with cube 1 placed
+    python -m report.reference --probe RUN_DIR [...]         # two-cube policies on A1 goals, A2 goals, placed starts
 """
 
 from __future__ import annotations
@@ -150,35 +150,57 @@ def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = Non
     return pd.DataFrame(rows)
 
 
-def placed_start(task: str, policy: Policy, n: int = 50, seed: int | None = None) -> dict[str, float]:
-    """A policy scored by the evaluation routine on ``task`` (A2 or T) from starts with cube 1 already
-    on its target (``placed_start=1``), on the episodes ``tatd train`` scores: the cube-2 skill on its own,
-    the part of the task that ``--set placed_start`` trains. A diagnostic, never a score."""
+PROBES = (("A1 goals", "A1", 0.0), ("A2 goals", "A2", 0.0), ("A2, cube 1 placed", "A2", 1.0))
+"""The probe's conditions: (name, task, placed_start). The A1 and A2 episodes share cube layouts and cube 1's
+target (a seed draws one layout for every task); only cube 2's target differs: its start in A1."""
+
+HELD = 0.03
+"""Cube 1 counts as held at the end when it is within 3 cm of the grip point with the fingers closed on it."""
+
+
+def probe(policy: Policy, n: int = 50, seed: int | None = None) -> pd.DataFrame:
+    """A two-cube policy on the same episodes under :data:`PROBES`, through the evaluation routine, one row
+    each: success at 0.5 cm, cube 1 on its target (< 0.5 cm) and held at the last step, cube 2's median final
+    distance and share moved. Tells whether a policy that leaves cube 1 off its target on A2 goals has lost
+    the skill (it fails on A1 goals too) or withholds it when cube 2 has to move. A diagnostic, never a score."""
     from functools import partial
 
-    from envs import make_env
-    from envs.two_cube import PLACED_START_TASKS
+    import numpy as np
+
+    from envs import NOMINAL_DELTA, make_env
+    from envs.two_cube import MOVED, OBS_CUBE1_REL_POS, OBS_GRIPPER_STATE
     from methods.cli import EVAL_SEED
     from protocols.evaluation import Evaluator
 
-    if task not in PLACED_START_TASKS:
-        raise ValueError(f"placed starts exist on {PLACED_START_TASKS} only, not {task!r}")
-    evaluator = Evaluator(task, factory=partial(make_env, placed_start=1.0))
-    try:
-        return evaluator(policy, n, EVAL_SEED if seed is None else seed)
-    finally:
-        evaluator.close()
+    rows = []
+    for name, task, placed in PROBES:
+        evaluator = Evaluator(task, factory=partial(make_env, placed_start=placed))
+        try:
+            records = evaluator.episodes(policy, n, EVAL_SEED if seed is None else seed)
+        finally:
+            evaluator.close()
+        obs = np.stack([e.last_obs["observation"] for e in records])
+        width = obs[:, OBS_GRIPPER_STATE].sum(axis=1)  # ~5 cm when closed on a 5 cm cube, ~10 cm open
+        held = (np.linalg.norm(obs[:, OBS_CUBE1_REL_POS], axis=1) < HELD) & (width > 0.02) & (width < 0.06)
+        info = [e.last_info for e in records]
+        rows.append(
+            {
+                "probe": name,
+                "success": float(np.mean([e.success for e in records])),
+                "cube1_placed": float(np.mean([i["dist_cube1"] < NOMINAL_DELTA for i in info])),
+                "cube1_held": float(held.mean()),
+                "dist_cube2": float(np.median([i["dist_cube2"] for i in info])),
+                "moved_cube2": float(np.mean([i["moved_cube2"] > MOVED for i in info])),
+            }
+        )
+    return pd.DataFrame(rows)
 
 
-def print_placed(task: str, runs: list[Path]) -> int:
+def print_probe(runs: list[Path]) -> int:
     from methods.policy import SB3Policy
 
     for run in runs:
-        m = placed_start(task, SB3Policy.load(run / "policy.pt"))
-        print(
-            run.name,
-            " ".join(f"{k} {m[k]:.3f}" for k in ("success", "success_5cm", "dist_cube1", "dist_cube2", "moved_cube2")),
-        )
+        print(f"{run.name}:\n{probe(SB3Policy.load(run / 'policy.pt')).round(3).to_string(index=False)}")
     return 0
 
 
@@ -197,15 +219,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--figure", action="store_true")
     parser.add_argument("--milestones", action="store_true", help="print NAME's milestones instead of collecting")
     parser.add_argument("--episodes", action="store_true", help="NAME is a Fetch env id, RUNS one run folder")
-    parser.add_argument("--placed", action="store_true", help="NAME is A2 or T, RUNS run folders with policy.pt")
+    parser.add_argument("--probe", action="store_true", help="NAME and RUNS are two-cube run folders with policy.pt")
     args = parser.parse_args(argv)
-    if args.placed:
-        from envs.two_cube import PLACED_START_TASKS
-
-        runs_ok = bool(args.runs) and all((r / "policy.pt").is_file() for r in args.runs)
-        if args.name not in PLACED_START_TASKS or not runs_ok:
-            parser.error("--placed needs A2 or T and run folders holding policy.pt")
-        return print_placed(args.name, args.runs)
+    if args.probe:
+        runs = [Path(args.name), *args.runs] if args.name else []
+        if not runs or not all((r / "policy.pt").is_file() for r in runs):
+            parser.error("--probe needs two-cube run folders holding policy.pt")
+        return print_probe(runs)
     if args.episodes:
         if not args.name or len(args.runs) != 1 or not (args.runs[0] / "policy.pt").is_file():
             parser.error("--episodes needs ENV and one run folder holding policy.pt")

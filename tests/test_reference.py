@@ -85,12 +85,13 @@ class _Still:
         return np.zeros((len(obs["observation"]), 4), dtype=np.float32)
 
 
-def test_placed_start_scores_the_cube_2_part_alone() -> None:
-    from report.reference import placed_start
+def test_probe_tells_the_three_conditions_apart() -> None:
+    from report.reference import PROBES, probe
 
-    m = placed_start("A2", _Still(), n=12)
-    assert m["dist_cube1"] < 1e-3  # cube 1 starts, and stays, on its target
-    assert m["dist_cube2"] > 0.08 and m["moved_cube2"] == 0.0  # cube 2 waits at least 8 cm away
-    assert m["success"] == 0.0 and m["episodes"] == 12
-    with pytest.raises(ValueError, match="placed starts"):
-        placed_start("A1", _Still(), n=2)
+    table = probe(_Still(), n=12).set_index("probe")
+    assert table.index.tolist() == [name for name, _, _ in PROBES]
+    assert (table["success"] == 0.0).all() and (table["cube1_held"] == 0.0).all()
+    assert (table["moved_cube2"] == 0.0).all()  # a still arm touches nothing
+    assert table.loc["A2, cube 1 placed", "cube1_placed"] == 1.0  # placed, and left there
+    assert table.loc["A1 goals", "cube1_placed"] == table.loc["A2 goals", "cube1_placed"] == 0.0  # 8 cm away
+    assert table.loc["A1 goals", "dist_cube2"] < 1e-6 and table.loc["A2 goals", "dist_cube2"] > 0.08
