@@ -117,8 +117,6 @@ def _check(config: HerConfig) -> None:
         raise ValueError("stage_shares must have one entry per stage")
     if not 0 < config.delta_end <= config.delta_start:
         raise ValueError("need 0 < delta_end <= delta_start")
-    if not 0.0 <= config.placed_start <= 1.0:
-        raise ValueError(f"placed_start must be a probability in [0, 1], got {config.placed_start}")
 
 
 def staged_potential(gamma: float, scale: float) -> ShapingFn:

@@ -122,35 +122,26 @@ class Evaluator:
             records += _run_group(policy, group, [seed + start + i for i in range(len(group))], success_key)
         return records
 
-    def __call__(
-        self,
-        policy: Policy,
-        episodes: int,
-        seed: int,
-        *,
-        task: str | None = None,
-        delta: float = 0.005,
-        success_key: str = NOMINAL_KEY,
-    ) -> dict[str, float]:
-        """Evaluate ``policy`` on ``episodes`` episodes seeded ``seed + i``; see :func:`evaluate`."""
-        records = self.episodes(policy, episodes, seed, task=task, delta=delta, success_key=success_key)
-        distances = np.array([e.distance for e in records])
-        goals = not np.isnan(distances).any()  # NaN: an env without goals, where no distance exists
-        return {
-            "success": float(np.mean([e.success for e in records])),
-            "mean_return": float(np.mean([e.total_return for e in records])),
-            "mean_length": float(np.mean([e.length for e in records])),
-            "episodes": float(episodes),
-            "final_distance": float(np.median(distances)),
-            "success_5cm": float(np.mean(distances < LOOSE_DELTA)) if goals else float("nan"),
-            **cube_diagnostics([e.last_info for e in records]),
-        }
-
     def close(self) -> None:
         """Close every copy."""
         for env in self.envs:
             env.close()
         self.envs = []
+
+
+def summarise(records: list[Episode]) -> dict[str, float]:
+    """The scores of a set of episodes (see :func:`evaluate`), a pure function of their records."""
+    distances = np.array([e.distance for e in records])
+    goals = not np.isnan(distances).any()  # NaN: an env without goals, where no distance exists
+    return {
+        "success": float(np.mean([e.success for e in records])),
+        "mean_return": float(np.mean([e.total_return for e in records])),
+        "mean_length": float(np.mean([e.length for e in records])),
+        "episodes": float(len(records)),
+        "final_distance": float(np.median(distances)),
+        "success_5cm": float(np.mean(distances < LOOSE_DELTA)) if goals else float("nan"),
+        **cube_diagnostics([e.last_info for e in records]),
+    }
 
 
 CHECKPOINT_KEYS = ("success", "mean_return", "final_distance", "success_5cm", *CUBE_KEYS)
@@ -169,10 +160,10 @@ class CheckpointEvaluator:
     def __call__(self, policy: Policy, stage: str | None) -> dict[str, float]:
         """:data:`CHECKPOINT_KEYS` on the evaluation task, and their ``_stage`` twins for ``stage`` (the same
         when it is the evaluation task or ``None``)."""
-        main = self.main(policy, self.episodes, self.seed, task=None, delta=self.delta)
+        main = summarise(self.main.episodes(policy, self.episodes, self.seed, task=None, delta=self.delta))
         on_stage = main
         if stage not in (None, self.eval_task):
-            on_stage = self.staged(policy, self.episodes, self.seed, task=stage, delta=self.delta)
+            on_stage = summarise(self.staged.episodes(policy, self.episodes, self.seed, task=stage, delta=self.delta))
         return {k: main[k] for k in CHECKPOINT_KEYS} | {f"{k}_stage": on_stage[k] for k in CHECKPOINT_KEYS}
 
     def close(self) -> None:
@@ -206,7 +197,7 @@ def evaluate(
     """
     evaluator = Evaluator(env_id)
     try:
-        return evaluator(policy, episodes, seed, task=task, delta=delta, success_key=success_key)
+        return summarise(evaluator.episodes(policy, episodes, seed, task=task, delta=delta, success_key=success_key))
     finally:
         evaluator.close()
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from protocols import cli, store
-from protocols.evaluation import CHECKPOINT_KEYS, CUBE_KEYS, CheckpointEvaluator, Evaluator, evaluate
+from protocols.evaluation import CHECKPOINT_KEYS, CUBE_KEYS, CheckpointEvaluator, Evaluator, evaluate, summarise
 from protocols.runner import RunOptions, run
 from protocols.spec import load_protocol, registry_checker
 from protocols.trials import expand
@@ -83,13 +83,13 @@ def test_evaluate_counts_nominal_success_at_the_last_step() -> None:
 
 def test_evaluate_same_seeded_episodes_whatever_the_batch() -> None:
     policy = GainPolicy(0.35)
-    one = Evaluator(ENV_ID, batch=1)(policy, 13, seed=100)
-    many = Evaluator(ENV_ID, batch=5)(policy, 13, seed=100)
+    one = summarise(Evaluator(ENV_ID, batch=1).episodes(policy, 13, seed=100))
+    many = summarise(Evaluator(ENV_ID, batch=5).episodes(policy, 13, seed=100))
     assert one == pytest.approx(many, rel=0, abs=0, nan_ok=True)  # equal, NaN cube keys included
     assert 0.0 < one["success"] < 1.0
     # episode i is reset with seed + i: 13 episodes from 100 contain the 12 from 101
-    later = Evaluator(ENV_ID)(policy, 12, seed=101)
-    ok_first = Evaluator(ENV_ID)(policy, 1, seed=100)["success"]
+    later = summarise(Evaluator(ENV_ID).episodes(policy, 12, seed=101))
+    ok_first = summarise(Evaluator(ENV_ID).episodes(policy, 1, seed=100))["success"]
     assert one["success"] * 13 == pytest.approx(ok_first + later["success"] * 12)
 
 
@@ -126,7 +126,9 @@ class Scripted(GainPolicy):
 
 def test_final_distance_counts_the_cubes_the_task_needs() -> None:
     for task in ("A1", "A2"):
-        solved = Evaluator(task, batch=1)(Scripted(task), 1, seed=3)  # the script acts on one env copy
+        solved = summarise(
+            Evaluator(task, batch=1).episodes(Scripted(task), 1, seed=3)
+        )  # the script acts on one env copy
         assert solved["success"] == 1.0 and solved["final_distance"] < 0.005 and solved["success_5cm"] == 1.0
         assert solved["dist_cube1"] < 0.005
         # A1's cube-2 target is its start: solving A1 leaves it there; A2 needs it moved to its target
@@ -137,7 +139,7 @@ def test_final_distance_counts_the_cubes_the_task_needs() -> None:
         def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
             return np.zeros((len(obs["observation"]), 4), dtype=np.float32)
 
-    still = Evaluator("A1")(Still(0.0), 4, seed=3)
+    still = summarise(Evaluator("A1").episodes(Still(0.0), 4, seed=3))
     assert still["final_distance"] >= 0.08 and still["success_5cm"] == 0.0
     assert still["dist_cube1"] >= 0.08 and still["moved_cube2"] == 0.0
 
