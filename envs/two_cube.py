@@ -43,6 +43,10 @@ within 5 cm of its target."""
 PLACED_START_TASKS = ("A2", "T")
 """Tasks where ``placed_start`` applies: those with a second cube to place after the first."""
 
+REWARDS = ("sparse", "per_cube")
+"""Reward kinds: ``"sparse"`` is the paper's eq. (5)/(6); ``"per_cube"`` is a working variant (not the paper's)
+that pays each required cube's share, so cube 1 alone placed earns -0.5 on ``A2`` and ``T``."""
+
 MOVED = 0.01
 """A cube counts as moved (``info["moved_cube*"]``, metres from its start) beyond this: 1 cm."""
 
@@ -112,6 +116,26 @@ def sparse_reward(achieved_goal: np.ndarray, desired_goal: np.ndarray, task: str
     return success(achieved_goal, desired_goal, task, delta).astype(np.float32) - np.float32(1.0)
 
 
+def per_cube_reward(achieved_goal: np.ndarray, desired_goal: np.ndarray, task: str, delta: float) -> np.ndarray:
+    """A working variant of eq. (6), not the paper's: minus the share of the task's required cubes farther
+    than ``delta`` from their targets (``A2``/``T``: -1, -0.5 or 0; ``A1``: eq. (5) exactly). Success is
+    unchanged (0 only when every required cube is placed). Returns float32 over the batch shape."""
+    dist = cube_distances(achieved_goal, desired_goal)
+    if check_task(task) == "A1":
+        dist = dist[..., :1]
+    return -np.mean(dist >= check_delta(delta), axis=-1).astype(np.float32)
+
+
+def check_reward(kind: str) -> str:
+    """Return ``kind`` if it names a reward of :data:`REWARDS`.
+
+    :raises ValueError: for any other name.
+    """
+    if kind not in REWARDS:
+        raise ValueError(f"unknown reward {kind!r}: expected one of {REWARDS}")
+    return kind
+
+
 class TwoCubeEnv(MujocoFetchEnv, EzPickle):
     """Fetch arm (mocap control, 20 substeps, 4-D action) with two 5 cm cubes and two targets.
 
@@ -121,11 +145,21 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         its target, so only cube 2 is left to place: a reset to the midway state of a demonstration (after
         Nair et al. 2018's resets to demo states), for training only. 0 (the default) keeps the standard
         reset and its random draws exactly.
+    :param reward: ``"sparse"`` (the paper's, the default) or ``"per_cube"`` (a working variant, see
+        :func:`per_cube_reward`); success and ``info["is_success"]`` are the same under both.
     :param kwargs: passed to the Fetch base (``render_mode``, ``width``, ``height``...).
     """
 
-    def __init__(self, task: str = "T", delta: float = NOMINAL_DELTA, placed_start: float = 0.0, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        task: str = "T",
+        delta: float = NOMINAL_DELTA,
+        placed_start: float = 0.0,
+        reward: str = "sparse",
+        **kwargs: Any,
+    ) -> None:
         self.task = check_task(task)
+        self.reward_kind = check_reward(reward)
         self.delta = check_delta(delta)
         if not 0.0 <= placed_start <= 1.0:
             raise ValueError(f"placed_start must be a probability in [0, 1], got {placed_start!r}")
@@ -146,7 +180,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
             reward_type="sparse",
             **kwargs,
         )
-        EzPickle.__init__(self, task=task, delta=delta, placed_start=placed_start, **kwargs)
+        EzPickle.__init__(self, task=task, delta=delta, placed_start=placed_start, reward=reward, **kwargs)
 
     # Task and difficulty
     # ----------------------------
@@ -162,8 +196,9 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self.distance_threshold = self.delta
 
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
-        """Sparse reward under the current task and ``delta``, vectorised over any leading batch shape."""
-        return sparse_reward(achieved_goal, desired_goal, self.task, self.delta)
+        """The env's reward under the current task and ``delta``, vectorised over any leading batch shape."""
+        reward = sparse_reward if self.reward_kind == "sparse" else per_cube_reward
+        return reward(achieved_goal, desired_goal, self.task, self.delta)
 
     def _is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         return success(achieved_goal, desired_goal, self.task, self.delta).astype(np.float32)

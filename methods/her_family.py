@@ -94,7 +94,7 @@ class HerConfig:
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
     """A stage ends early once the runner's success on it at the nominal delta reaches this."""
-    SET_ONLY: ClassVar[tuple[str, ...]] = ("init_from", "placed_start")
+    SET_ONLY: ClassVar[tuple[str, ...]] = ("init_from", "placed_start", "reward")
     """Fields added after committed results: part of a trial's settings (and id) only when not default."""
     init_from: str = ""
     """A saved training state to start from (a stopped run's ``state/`` folder or the folder holding it):
@@ -105,6 +105,10 @@ class HerConfig:
     """Probability that a training episode of A2 or T starts with cube 1 already on its target, leaving
     only cube 2 to place (a reset to a demonstration's midway state, after Nair et al.'s resets to demo
     states). Evaluation always uses the standard reset. 0: the standard reset only."""
+    reward: str = "sparse"
+    """Training reward of the two-cube tasks: "sparse", the paper's eq. (5)/(6); or "per_cube", a working
+    variant (not the paper's) that pays each required cube's share, so placing cube 1 alone earns -0.5 on
+    A2 and T. Evaluation scores success at 0.5 cm either way."""
 
 
 def _check(config: HerConfig) -> None:
@@ -117,6 +121,7 @@ def _check(config: HerConfig) -> None:
         raise ValueError("stage_shares must have one entry per stage")
     if not 0 < config.delta_end <= config.delta_start:
         raise ValueError("need 0 < delta_end <= delta_start")
+    envs.check_reward(config.reward)
 
 
 def staged_potential(gamma: float, scale: float) -> ShapingFn:
@@ -162,10 +167,11 @@ class HerFamilyMethod(Method):
         two_cube = stages[-1] in envs.TASKS
         env_id = f"TwoCube-{stages[0]}-v0" if two_cube else stages[0]
         env_kwargs: dict[str, Any] = {"task_or_env_id": env_id}
-        if cfg.placed_start:
-            if not two_cube:
-                raise ValueError(f"placed_start applies to the two-cube tasks only, not {env_id}")
-            env_kwargs["placed_start"] = cfg.placed_start
+        for field in ("placed_start", "reward"):
+            if getattr(cfg, field) != getattr(HerConfig, field):
+                if not two_cube:
+                    raise ValueError(f"{field} applies to the two-cube tasks only, not {env_id}")
+                env_kwargs[field] = getattr(cfg, field)
         vec_env = make_vec_env(
             envs.make_env,
             n_envs=cfg.n_envs,

@@ -10,7 +10,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from envs import ENV_IDS, NOMINAL_DELTA, OBS_CUBE1_POS, OBS_CUBE2_POS, OBS_DIM, TASKS, make_env, render_frames
-from envs.two_cube import AIR_HEIGHT, MIN_SEPARATION, TwoCubeEnv, sparse_reward, success
+from envs.two_cube import AIR_HEIGHT, MIN_SEPARATION, TwoCubeEnv, per_cube_reward, sparse_reward, success
 
 
 def _two_cube(env: gym.Env) -> TwoCubeEnv:
@@ -111,6 +111,34 @@ def test_sparse_reward_counts_the_right_cubes() -> None:
     assert sparse_reward(both, desired, "T", 0.005) == 0.0
     assert sparse_reward(both, desired, "T", 0.004) == -1.0  # success needs distance < delta
     assert success(np.stack([only_cube1, both]), np.zeros((2, 6)), "A2", 0.005).tolist() == [False, True]
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_per_cube_reward_pays_each_required_cube_and_keeps_success(task: str) -> None:
+    """The working variant: -1 / -0.5 / 0 by cubes placed on A2 and T, eq. (5) on A1; 0 exactly on success."""
+    desired = np.zeros((4, 6))
+    near, far = 0.004, 0.2
+    achieved = np.array(
+        [[far, 0, 0, far, 0, 0], [near, 0, 0, far, 0, 0], [far, 0, 0, 0, near, 0], [0, near, 0, near, 0, 0]]
+    )
+    reward = per_cube_reward(achieved, desired, task, 0.005)
+    expected = [-1.0, 0.0, -1.0, 0.0] if task == "A1" else [-1.0, -0.5, -0.5, 0.0]
+    assert reward.dtype == np.float32 and reward.tolist() == expected
+    np.testing.assert_array_equal(reward == 0.0, success(achieved, desired, task, 0.005))
+    assert per_cube_reward(achieved, desired, task, 0.004)[3] == -1.0  # success needs distance < delta
+    env = TwoCubeEnv(task=task, reward="per_cube")
+    obs, _ = env.reset(seed=1)
+    _, reward_step, _, _, info = env.step(np.zeros(4, dtype=np.float32))
+    assert reward_step == per_cube_reward(env._get_obs()["achieved_goal"], obs["desired_goal"], task, env.delta)
+    assert info["is_success"] == float(reward_step == 0.0)
+    np.testing.assert_array_equal(
+        env.compute_reward(achieved, desired, None), per_cube_reward(achieved, desired, task, env.delta)
+    )
+    np.testing.assert_array_equal(
+        TwoCubeEnv(task=task).compute_reward(achieved, desired, None), sparse_reward(achieved, desired, task, env.delta)
+    )
+    with pytest.raises(ValueError, match="unknown reward 'dense'"):
+        TwoCubeEnv(task=task, reward="dense")
 
 
 @pytest.mark.parametrize("task", TASKS)
