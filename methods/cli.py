@@ -183,12 +183,9 @@ def train(args: argparse.Namespace) -> int:
 def _comparable(key: str, value: Any, config: Any) -> Any:
     """A saved or new ``run.json`` entry as a resume compares it: a config without the ``SET_ONLY`` fields
     left at their defaults, so runs saved before such a field existed still resume."""
-    if key != "config" or not isinstance(value, dict):
-        return value
-    import dataclasses
+    from protocols.trials import without_unset
 
-    defaults = {f.name: f.default for f in dataclasses.fields(config)}
-    return {k: v for k, v in value.items() if not (k in getattr(config, "SET_ONLY", ()) and v == defaults[k])}
+    return without_unset(value, config) if key == "config" and isinstance(value, dict) else value
 
 
 def _resumed(

@@ -95,13 +95,16 @@ def resolved_config(method: str, overrides: Mapping[str, Any], methods_module: s
     instance = module.make_method(method, dict(overrides))
     config = instance.config
     if dataclasses.is_dataclass(config) and not isinstance(config, type):
-        values = dataclasses.asdict(config)
-        defaults = {f.name: f.default for f in dataclasses.fields(config)}
-        for name in getattr(config, "SET_ONLY", ()):  # unset, they leave the ids of earlier commits alone
-            if values[name] == defaults[name]:
-                del values[name]
-        return _jsonable(values)
+        return _jsonable(without_unset(dataclasses.asdict(config), config))
     return _jsonable(dict(vars(config)))
+
+
+def without_unset(values: Mapping[str, Any], config: Any) -> dict[str, Any]:
+    """``values`` (a dataclass ``config`` as a dict) without its ``SET_ONLY`` fields left at their defaults:
+    fields added after committed results, so that unset they leave earlier trial ids and saved runs alone."""
+    defaults = {f.name: f.default for f in dataclasses.fields(config)}
+    unset = {name for name in getattr(config, "SET_ONLY", ()) if values.get(name, defaults[name]) == defaults[name]}
+    return {k: v for k, v in values.items() if k not in unset}
 
 
 def expand(
