@@ -43,10 +43,6 @@ within 5 cm of its target."""
 PLACED_START_TASKS = ("A2", "T")
 """Tasks where ``placed_start`` applies: those with a second cube to place after the first."""
 
-REWARDS = ("sparse", "per_cube")
-"""Reward kinds: ``"sparse"`` is the paper's eq. (5)/(6); ``"per_cube"`` is a working variant (not the paper's)
-that pays each required cube's share, so cube 1 alone placed earns -0.5 on ``A2`` and ``T``."""
-
 MOVED = 0.01
 """A cube counts as moved (``info["moved_cube*"]``, metres from its start) beyond this: 1 cm."""
 
@@ -126,13 +122,18 @@ def per_cube_reward(achieved_goal: np.ndarray, desired_goal: np.ndarray, task: s
     return -np.mean(dist >= check_delta(delta), axis=-1).astype(np.float32)
 
 
+REWARDS = {"sparse": sparse_reward, "per_cube": per_cube_reward}
+"""Reward kinds: ``"sparse"`` is the paper's eq. (5)/(6); ``"per_cube"`` is a working variant (not the paper's)
+that pays each required cube's share, so cube 1 alone placed earns -0.5 on ``A2`` and ``T``."""
+
+
 def check_reward(kind: str) -> str:
     """Return ``kind`` if it names a reward of :data:`REWARDS`.
 
     :raises ValueError: for any other name.
     """
     if kind not in REWARDS:
-        raise ValueError(f"unknown reward {kind!r}: expected one of {REWARDS}")
+        raise ValueError(f"unknown reward {kind!r}: expected one of {tuple(REWARDS)}")
     return kind
 
 
@@ -197,8 +198,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
 
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
         """The env's reward under the current task and ``delta``, vectorised over any leading batch shape."""
-        reward = sparse_reward if self.reward_kind == "sparse" else per_cube_reward
-        return reward(achieved_goal, desired_goal, self.task, self.delta)
+        return REWARDS[self.reward_kind](achieved_goal, desired_goal, self.task, self.delta)
 
     def _is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         return success(achieved_goal, desired_goal, self.task, self.delta).astype(np.float32)

@@ -121,7 +121,6 @@ def _check(config: HerConfig) -> None:
         raise ValueError("stage_shares must have one entry per stage")
     if not 0 < config.delta_end <= config.delta_start:
         raise ValueError("need 0 < delta_end <= delta_start")
-    envs.check_reward(config.reward)
 
 
 def staged_potential(gamma: float, scale: float) -> ShapingFn:
