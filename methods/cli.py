@@ -134,6 +134,9 @@ def train(args: argparse.Namespace) -> int:
             f"{out} holds the saved state of a stopped run (step {saved['step']}); "
             "pass --resume to continue it, or choose another --out"
         )
+    init_from = getattr(method.config, "init_from", "")
+    if init_from and not args.resume:  # a resume keeps the run.json entry of its first start
+        meta["warm_start"] = state.lineage(init_from)
     clock = state.clock(saved["elapsed_s"] if args.resume and saved else 0.0)
     scorer = CheckpointEvaluator(eval_env, args.eval_episodes, seed=EVAL_SEED)
     if out is not None:

@@ -112,6 +112,7 @@ class HerDDPG(DDPG):
         nets = [self.actor.mu, self.actor_target.mu, self.critic.q_networks[0], self.critic_target.q_networks[0]]
         self._split = {id(net): _split_head(net) for net in nets}
         self.last_train_stats: dict[str, float] = {}
+        self.lineage: list[dict[str, Any]] = []  # the saved states a warm start came from (methods.state)
 
     # -- exploration ----------------------------------------------------------------------------------
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:

@@ -16,6 +16,7 @@ previous state): ``params.pt``, ``buffer.npz``, ``progress.pkl``.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import pickle
 import shutil
@@ -95,6 +96,7 @@ def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Pa
         "callback": {k: getattr(callback, k) for k in ("next_eval", "last_eval_step", "history", "moved_cube2")},
         "numpy_rng": np.random.get_state(),
         "torch_rng": th.get_rng_state(),
+        "lineage": model.lineage,
     }
     with (tmp / "progress.pkl").open("wb") as f:
         pickle.dump(progress, f)
@@ -131,6 +133,7 @@ def load(model: Any, callback: Any, workdir: str | Path) -> float:
     model.last_train_stats = progress["last_train_stats"]
     model.ep_info_buffer = progress["ep_info_buffer"]
     model.ep_success_buffer = progress["ep_success_buffer"]
+    model.lineage = progress.get("lineage", [])  # states saved before lineage was kept have none
     if cur is not None:
         for key, value in progress["curriculum"].items():
             setattr(cur, key, value)
@@ -153,11 +156,7 @@ def warm_start(model: Any, source: str | Path) -> None:
     :raises FileNotFoundError: when ``source`` holds no saved state.
     :raises ValueError: when the state does not fit the model (other networks, spaces or buffer size).
     """
-    path = Path(source) if (Path(source) / "progress.pkl").exists() else _saved(source)
-    if path is None:
-        raise FileNotFoundError(f"no saved training state in {source} to start from")
-    with (path / "progress.pkl").open("rb") as f:
-        progress = pickle.load(f)
+    path, progress = _source(source)
     try:
         _load_learner(model, path, progress)
     except (RuntimeError, ValueError, KeyError) as error:
@@ -165,6 +164,37 @@ def warm_start(model: Any, source: str | Path) -> None:
     for optimizer, lr in ((model.actor.optimizer, model.actor_lr), (model.critic.optimizer, model.critic_lr)):
         for group in optimizer.param_groups:  # the loaded optimiser state brought the source run's rates
             group["lr"] = lr
+    model.lineage = _lineage(path, progress)
+
+
+def _source(source: str | Path) -> tuple[Path, dict[str, Any]]:
+    """The saved state in ``source`` (a ``state/`` folder or the folder holding one) and its progress."""
+    path = Path(source) if (Path(source) / "progress.pkl").exists() else _saved(source)
+    if path is None:
+        raise FileNotFoundError(f"no saved training state in {source} to start from")
+    with (path / "progress.pkl").open("rb") as f:
+        return path, pickle.load(f)
+
+
+def lineage(source: str | Path) -> list[dict[str, Any]]:
+    """The saved states a warm start from ``source`` descends from, oldest first, ending with ``source``'s
+    own: each one's path, step and, where its run folder still holds a ``run.json``, that run's command and
+    commit. A run started from it keeps the list in its own state, so a chain of warm starts (A1 -> A2 ->
+    a variant of A2) stays traceable from its last run.
+
+    :raises FileNotFoundError: when ``source`` holds no saved state.
+    """
+    return _lineage(*_source(source))
+
+
+def _lineage(path: Path, progress: dict[str, Any]) -> list[dict[str, Any]]:
+    entry: dict[str, Any] = {"state": str(path.resolve()), "step": int(progress["num_timesteps"])}
+    run = path.parent / "run.json"
+    if run.exists():
+        with contextlib.suppress(ValueError, OSError):
+            meta = json.loads(run.read_text())
+            entry |= {k: meta[k] for k in ("command", "commit") if k in meta}
+    return [*progress.get("lineage", []), entry]
 
 
 def _load_learner(model: Any, path: Path, progress: dict[str, Any]) -> None:

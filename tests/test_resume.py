@@ -107,6 +107,18 @@ def test_a_run_starts_from_another_runs_saved_state(tmp_path: Path) -> None:
         methods.make_method("tatd_her", a2_settings).train(
             "A2", Budget(600, 300), 1, on_checkpoint=sigterm_at(1, seen), workdir=a2_work
         )
+    # its state records where it came from, with the command of the run that saved the source, so a
+    # chain of warm starts (A1 -> A2 -> a variant) stays traceable from its last run
+    (a2_work / "run.json").write_text(json.dumps({"command": "tatd train tatd_her --task A2", "commit": "abc"}))
+    chain = state.lineage(a2_work)
+    assert [(e["state"], e["step"]) for e in chain] == [
+        (str((work / state.STATE).resolve()), 600),
+        (str(state.state_dir(a2_work).resolve()), 300),
+    ]
+    assert "command" not in chain[0] and chain[1]["command"] == "tatd train tatd_her --task A2"
+    variant, _ = methods.make_method("tatd_her", a2_settings).build("A2", Budget(600, 300), 2, None)
+    state.warm_start(variant, a2_work)
+    assert variant.lineage == chain
     a2 = methods.make_method("tatd_her", a2_settings)
     a2.train("A2", Budget(600, 300), 1, on_checkpoint=lambda s, p, e: seen.append((s, e["stage"])), workdir=a2_work)
     assert seen == [300, (600, "A2")] and a2.model.replay_buffer.pos == 300 + 600 // 2
@@ -139,6 +151,14 @@ def test_tatd_train_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caps
     assert "rerun the same command with --resume" in capsys.readouterr().out
     assert pd.read_csv(tmp_path / "evals.csv")["step"].tolist() == [300, 600]
     monkeypatch.setattr(CheckpointEvaluator, "__call__", score)
+
+    # a run warm-started from the stopped one names it in its run.json: path, step, the source's command
+    warm = [*args[:-4], "--steps", "300", "--set", f"init_from={tmp_path}", "--out", str(tmp_path / "warm")]
+    assert main(warm) == 0
+    (source,) = json.loads((tmp_path / "warm" / "run.json").read_text())["warm_start"]
+    assert source["step"] == 600 and source["command"] == json.loads((tmp_path / "run.json").read_text())["command"]
+    assert main([*warm[:-1], str(tmp_path / "cold"), "--set", f"init_from={tmp_path / 'none'}"]) == 2
+    assert "no saved training state in" in capsys.readouterr().err
 
     assert main(args) == 2  # without --resume the saved state is not overwritten
     assert "pass --resume to continue it" in capsys.readouterr().err
