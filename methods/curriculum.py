@@ -7,7 +7,7 @@ pattern), and only at cycle boundaries, so no episode mixes two tasks.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -103,7 +103,11 @@ class TrainingCallback(BaseCallback):
         """Truthy when training should stop at the next cycle start (a :class:`methods.state.StopRequest`)."""
         self.stopped = False
         """Whether training stopped on :attr:`stop`, at a cycle boundary, before the budget ended."""
+        self.on_stage_end: Callable[[str], object] | None = None
+        """Called with a finished stage's task at the start of the next cycle, once the last cycle's updates
+        are done (where a saved state is whole), e.g. to keep a snapshot of the state at the switch."""
         self._cycle_start = True
+        self._finished: str | None = None
 
     def _apply(self) -> None:
         if self.curriculum is not None:
@@ -156,10 +160,17 @@ class TrainingCallback(BaseCallback):
                 self.next_eval += self.eval_interval
         return True
 
+    def _on_rollout_start(self) -> None:
+        if self._finished is not None and self.on_stage_end is not None:
+            self.on_stage_end(self._finished)
+        self._finished = None
+
     def _on_rollout_end(self) -> None:
         self._cycle_start = True
         if self.curriculum is not None:
-            self.curriculum.end_cycle(self.num_timesteps)
+            task = self.curriculum.stage.task
+            if self.curriculum.end_cycle(self.num_timesteps):
+                self._finished = task
             self._apply()
 
     def _on_training_end(self) -> None:

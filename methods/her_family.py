@@ -94,7 +94,7 @@ class HerConfig:
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
     """A stage ends early once the runner's success on it at the nominal delta reaches this."""
-    SET_ONLY: ClassVar[tuple[str, ...]] = ("init_from", "placed_start", "reward")
+    SET_ONLY: ClassVar[tuple[str, ...]] = ("init_from", "placed_start", "reward", "stage_snapshots")
     """Fields added after committed results: part of a trial's settings (and id) only when not default."""
     init_from: str = ""
     """A saved training state to start from (a stopped run's ``state/`` folder or the folder holding it):
@@ -109,6 +109,10 @@ class HerConfig:
     """Training reward of the two-cube tasks: "sparse", the paper's eq. (5)/(6); or "per_cube", a working
     variant (not the paper's) that pays each required cube's share, so placing cube 1 alone earns -0.5 on
     A2 and T. Evaluation scores success at 0.5 cm either way."""
+    stage_snapshots: bool = False
+    """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's
+    end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
+    Needs a workdir (``tatd train --out``); each copy holds the replay buffer (up to ~1 GB)."""
 
 
 def _check(config: HerConfig) -> None:
@@ -270,6 +274,8 @@ class HerFamilyMethod(Method):
         and SIGTERM or SIGINT makes it stop at the next cycle, save its state there and raise
         :class:`TrainingInterrupted`; a run that ends its budget deletes the state."""
         work = Path(workdir) if workdir is not None else None
+        if work is None and self.config.stage_snapshots:
+            raise ValueError("stage_snapshots needs a workdir (tatd train --out) to keep the snapshots in")
         setup = state.clock()  # the run's clock counts its setup too, as the caller's (`tatd train`'s) does
         model, curriculum = self.build(task, budget, seed, work)
         callback = TrainingCallback(budget.eval_interval, on_checkpoint, curriculum, task=task)
@@ -278,6 +284,8 @@ class HerFamilyMethod(Method):
             state.warm_start(model, self.config.init_from)
         before = state.load(model, callback, work) if resumed and work is not None else 0.0
         elapsed = state.clock(before + setup())
+        if work is not None and self.config.stage_snapshots:
+            callback.on_stage_end = lambda stage: state.snapshot(model, callback, work, stage, elapsed())
         remaining = budget.total_steps - model.num_timesteps
         with state.stop_on_signals() if work is not None else contextlib.nullcontext() as stop:
             callback.stop = stop
@@ -288,5 +296,7 @@ class HerFamilyMethod(Method):
             if callback.stopped:
                 path = state.save(model, callback, work, elapsed())
                 raise TrainingInterrupted(model.num_timesteps, path)
+            if self.config.stage_snapshots:
+                state.snapshot(model, callback, work, curriculum.stage.task if curriculum else task, elapsed())
             state.remove(work)
         return SB3Policy(model.policy)

@@ -110,6 +110,15 @@ def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Pa
     return final
 
 
+SNAPSHOTS = "stages"
+"""Folder, inside a run's work folder, of the states kept at the end of each stage (``stage_snapshots``)."""
+
+
+def snapshot(model: Any, callback: Any, workdir: str | Path, stage: str, elapsed_s: float) -> Path:
+    """Keep the state at the end of ``stage`` in ``<workdir>/stages/<stage>/state``, beside the run's own."""
+    return save(model, callback, Path(workdir) / SNAPSHOTS / stage, elapsed_s)
+
+
 def load(model: Any, callback: Any, workdir: str | Path) -> float:
     """Restore a state written by :func:`save` into a freshly built ``model`` and ``callback`` of the same
     settings; returns the wall seconds the run had trained before. Sets the envs' task and delta."""
@@ -188,8 +197,11 @@ def lineage(source: str | Path) -> list[dict[str, Any]]:
 
 
 def _lineage(path: Path, progress: dict[str, Any]) -> list[dict[str, Any]]:
-    entry: dict[str, Any] = {"state": str(path.resolve()), "step": int(progress["num_timesteps"])}
-    run = path.parent / "run.json"
+    path = path.resolve()
+    entry: dict[str, Any] = {"state": str(path), "step": int(progress["num_timesteps"])}
+    run = path.parent / "run.json"  # beside the run's own state, <out>/state
+    if path.parent.parent.name == SNAPSHOTS:  # a stage's snapshot, <out>/stages/<task>/state
+        run = path.parents[2] / "run.json"
     if run.exists():
         with contextlib.suppress(ValueError, OSError):
             meta = json.loads(run.read_text())

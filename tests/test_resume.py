@@ -132,6 +132,25 @@ def test_a_run_starts_from_another_runs_saved_state(tmp_path: Path) -> None:
         state.warm_start(small[0], work)
 
 
+def test_stage_snapshots_keep_the_state_at_each_stage_end_to_start_other_runs_from(tmp_path: Path) -> None:
+    work, settings = tmp_path / "run", {**TINY, "stages": ("A1", "A2"), "stage_snapshots": True}
+    budget = Budget(900, 300, {"A1": 600, "A2": 300})
+    methods.make_method("tatd_her", settings).train("A2", budget, 0, workdir=work)
+    snapshots = work / state.SNAPSHOTS
+    assert sorted(p.name for p in snapshots.iterdir()) == ["A1", "A2"]
+    steps = {task: (state.saved_progress(snapshots / task) or {}).get("step") for task in ("A1", "A2")}
+    assert steps == {"A1": 600, "A2": 900}  # at the switch, after A1's last updates; at the budget's end
+    assert state.saved_progress(work) is None  # the run's own state goes at the budget's end, as before
+
+    (work / "run.json").write_text(json.dumps({"command": "tatd train tatd_her --task A2 --out run"}))
+    model, _ = methods.make_method("tatd_her", {**TINY, "stages": ("A2",)}).build("A2", Budget(300, 300), 1, None)
+    state.warm_start(model, snapshots / "A1")  # A2 variants start from A1's end without rerunning A1
+    assert model.replay_buffer.pos == 600 // 2 and model.lineage[-1]["step"] == 600
+    assert model.lineage[-1]["command"] == "tatd train tatd_her --task A2 --out run"
+    with pytest.raises(ValueError, match="stage_snapshots needs a workdir"):
+        methods.make_method("tatd_her", settings).train("A2", budget, 0)
+
+
 def test_tatd_train_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     from protocols.cli import main
 
