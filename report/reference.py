@@ -48,13 +48,21 @@ COLUMNS = [
 
 def collect(name: str, runs: list[Path], out: Path = REFERENCE) -> Path:
     """Concatenate the runs' ``evals.csv`` (the reference columns only) into ``out/NAME.csv`` and record
-    each run's command, commit and machine (from its ``run.json``) in ``out/NAME.json``."""
+    each run's command, commit and machine (from its ``run.json``) in ``out/NAME.json``, with the step and
+    commit of each resume and, for a warm-started run, the chain of states it started from."""
     frames, meta = [], []
     for run in runs:
         df = pd.read_csv(run / "evals.csv").assign(run=run.name)
         frames.append(df[[c for c in COLUMNS if c in df.columns]])
         info = json.loads((run / "run.json").read_text())
-        meta.append({k: info.get(k) for k in ("command", "commit", "machine", "method", "task", "seed", "steps")})
+        entry = {"run": run.name} | {
+            k: info.get(k) for k in ("command", "commit", "machine", "method", "task", "seed", "steps")
+        }
+        if info.get("resumes"):
+            entry["resumes"] = [{k: r.get(k) for k in ("at_step", "commit")} for r in info["resumes"]]
+        if info.get("warm_start"):
+            entry["warm_start"] = info["warm_start"]
+        meta.append(entry)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}.csv"
     pd.concat(frames).to_csv(path, index=False, float_format="%.4g")

@@ -25,7 +25,13 @@ def _run(folder: Path, seed: int) -> Path:
             "q_mean": [-1.0, -2.0],
         }
     ).to_csv(folder / "evals.csv", index=False)
-    (folder / "run.json").write_text(json.dumps({"command": f"tatd train her --seed {seed}", "commit": "abc"}))
+    info = {"command": f"tatd train her --seed {seed}", "commit": "abc"}
+    if seed:  # a resumed run, warm-started from another's state
+        info |= {
+            "resumes": [{"command": "...", "commit": "def", "at_step": 20}],
+            "warm_start": [{"state": "s", "step": 9}],
+        }
+    (folder / "run.json").write_text(json.dumps(info))
     return folder
 
 
@@ -37,6 +43,10 @@ def test_collect_keeps_the_reference_columns_and_provenance(tmp_path: Path) -> N
     assert df["run"].tolist() == ["a", "a", "b", "b"] and df["success"].tolist() == [0.0, 0.5, 0.0, 0.5]
     meta = json.loads((tmp_path / "ref" / "demo.json").read_text())
     assert [m["command"] for m in meta] == ["tatd train her --seed 0", "tatd train her --seed 1"]
+    assert [m["run"] for m in meta] == ["a", "b"] and "resumes" not in meta[0] and "warm_start" not in meta[0]
+    assert meta[1]["resumes"] == [{"at_step": 20, "commit": "def"}] and meta[1]["warm_start"] == [
+        {"state": "s", "step": 9}
+    ]
     assert figure(tmp_path / "ref").read_bytes().startswith(b"\x89PNG")
 
 
