@@ -369,7 +369,7 @@ def test_smoke_protocol_end_to_end_with_the_real_methods(tmp_path: Path, monkeyp
     assert all(0.0 <= float(r["moved_cube2"]) <= 1.0 and float(r["dist_cube1_stage"]) > 0 for r in rows)
     assert any(r["critic_loss"] != "" for r in rows) and any(r["train_success"] != "" for r in rows)
     report = cli_process("report", str(out), "--reps", "200")
-    output, _ = report.communicate(timeout=300)
+    output, _ = report.communicate(timeout=600)  # a hang guard, as the run's: 300 s failed on a saturated machine
     assert report.returncode == 0, output
     text = (out / "report.html").read_text()
     assert text.count("<img alt=") >= 3 and "SHORT BUDGET" in text
