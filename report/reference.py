@@ -109,18 +109,24 @@ def figure(folder: Path = REFERENCE) -> Path:
     for ax, csv in zip(axes.flat, csvs, strict=False):
         df = pd.read_csv(csv)
         two_cube = "delta" in df and df["delta"].notna().any()
+        twins: set[str] = set()  # the dotted and dashed twins take their run's colour, named once per panel
         for run, rows in df.groupby("run"):
             (line,) = ax.plot(rows["minutes"], rows["success"], marker=".", label=str(run))
             if two_cube and "success_5cm" in rows and rows["success_5cm"].notna().any():
-                ax.plot(rows["minutes"], rows["success_5cm"], ls=":", color=line.get_color(), label=f"{run} (5 cm)")
+                ax.plot(rows["minutes"], rows["success_5cm"], ls=":", color=line.get_color())
+                twins.add(":")
             if "stage" in rows and rows["stage"].nunique() > 1:  # a curriculum: success on its current stage
-                ax.plot(rows["minutes"], rows["success_stage"], ls="--", color=line.get_color(), label=f"{run} (stage)")
+                ax.plot(rows["minutes"], rows["success_stage"], ls="--", color=line.get_color())
+                twins.add("--")
                 for _, first in rows.drop_duplicates("stage").iloc[1:].iterrows():
                     ax.axvline(first["minutes"], color="grey", lw=0.6)
                     ax.text(first["minutes"], 0.5, f" {first['stage']}", fontsize=7, color="grey")
         ax.axhline(0.9, color="grey", lw=0.8, ls="--")
         ax.set(title=csv.stem, xlabel="wall minutes (2-core machine)", ylabel="eval success", ylim=(-0.03, 1.03))
-        ax.legend(fontsize=7)
+        for ls, what in ((":", "dotted: within 5 cm"), ("--", "dashed: on the stage")):
+            if ls in twins:
+                ax.plot([], [], ls=ls, color="grey", label=what)
+        ax.legend(fontsize=6 if df["run"].nunique() > 6 else 7, ncol=2 if df["run"].nunique() > 6 else 1)
     fig.tight_layout()
     path = folder / "reference.png"
     fig.savefig(path, dpi=110)
