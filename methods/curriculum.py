@@ -117,10 +117,15 @@ class TrainingCallback(BaseCallback):
     def _on_training_start(self) -> None:
         self._apply()
 
+    @property
+    def stage(self) -> str:
+        """The task being trained: the curriculum's current stage, else the run's task."""
+        return self.curriculum.stage.task if self.curriculum else self.task
+
     def extras(self) -> dict[str, Any]:
         model: Any = self.model
         out: dict[str, Any] = {
-            "stage": self.curriculum.stage.task if self.curriculum else self.task,
+            "stage": self.stage,
             "delta": self.curriculum.delta if self.curriculum else None,
         }
         if len(model.ep_success_buffer):
@@ -168,7 +173,7 @@ class TrainingCallback(BaseCallback):
     def _on_rollout_end(self) -> None:
         self._cycle_start = True
         if self.curriculum is not None:
-            task = self.curriculum.stage.task
+            task = self.stage
             if self.curriculum.end_cycle(self.num_timesteps):
                 self._finished = task
             self._apply()

@@ -297,6 +297,6 @@ class HerFamilyMethod(Method):
                 path = state.save(model, callback, work, elapsed())
                 raise TrainingInterrupted(model.num_timesteps, path)
             if self.config.stage_snapshots:
-                state.snapshot(model, callback, work, curriculum.stage.task if curriculum else task, elapsed())
+                state.snapshot(model, callback, work, callback.stage, elapsed())
             state.remove(work)
         return SB3Policy(model.policy)
