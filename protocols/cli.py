@@ -6,6 +6,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from protocols import store
+
 
 def build_parser() -> argparse.ArgumentParser:
     from envs import cli as envs_cli
@@ -27,7 +29,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, KeyError) as exc:  # bad input: one clear line, exit code 2
+    except (ValueError, FileNotFoundError, KeyError, store.FolderBusy) as exc:  # one clear line, exit code 2
         print(f"tatd {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

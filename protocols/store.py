@@ -190,11 +190,16 @@ def scan(root: Path) -> list[TrialState]:
     return sorted(states, key=lambda s: (s.method, s.seed))
 
 
+class FolderBusy(RuntimeError):
+    """Another live ``tatd`` process holds the folder's lock."""
+
+
 @contextlib.contextmanager
 def run_lock(root: Path) -> Iterator[None]:
-    """Hold an exclusive lock on a results root for one run (released by the kernel even on ``kill -9``).
+    """Hold an exclusive lock on a run's folder (a results root of ``tatd run``, the ``--out`` of ``tatd
+    train``) while the run writes there; the kernel releases it when the process ends, even on ``kill -9``.
 
-    :raises RuntimeError: when another run holds it.
+    :raises FolderBusy: when another process holds it.
     """
     root.mkdir(parents=True, exist_ok=True)
     handle = (root / LOCK_FILE).open("w")
@@ -202,7 +207,9 @@ def run_lock(root: Path) -> Iterator[None]:
         try:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise RuntimeError(f"{root}: another `tatd run` is writing here (lock {root / LOCK_FILE})") from None
+            raise FolderBusy(
+                f"{root}: another run is writing here (lock {root / LOCK_FILE}); wait for it or choose another folder"
+            ) from None
         handle.write(f"{socket.gethostname()} {os.getpid()}\n")
         handle.flush()
         yield

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from protocols import cli
+from protocols import cli, store
 from protocols.spec import ProtocolError, load_protocol, registry_checker
 from protocols.trials import expand
 
@@ -148,6 +148,17 @@ def test_cli_bad_protocol_exits_2_and_writes_nothing(
     assert cli.main(["run", str(tmp_path / "missing.toml")]) == 2
     assert "no such protocol file" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_cli_refuses_a_results_folder_another_run_is_writing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setenv("TATD_METHODS_MODULE", "fake_methods")
+    out = tmp_path / "results"
+    with store.run_lock(out):
+        assert cli.main(["run", str(write(tmp_path, GOOD)), "--out", str(out)]) == 2
+    assert f"tatd run: error: {out}: another run is writing here" in capsys.readouterr().err
+    assert not list(out.glob("*/seed-*"))
 
 
 def test_expansion_and_ids(tmp_path: Path) -> None:

@@ -19,6 +19,7 @@ import methods
 from methods import state
 from methods.base import Budget, TrainingInterrupted
 from methods.curriculum import TrainingCallback
+from protocols import store
 from protocols.evaluation import CheckpointEvaluator
 
 TINY = {"n_envs": 2, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 16, "buffer_size": 2_000}
@@ -179,6 +180,9 @@ def test_tatd_train_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caps
     assert main([*warm[:-1], str(tmp_path / "cold"), "--set", f"init_from={tmp_path / 'none'}"]) == 2
     assert "no saved training state in" in capsys.readouterr().err
 
+    with store.run_lock(tmp_path):  # a run still writing there: a second run on its --out is refused
+        assert main([*args, "--resume"]) == 2
+    assert "another run is writing here" in capsys.readouterr().err
     assert main(args) == 2  # without --resume the saved state is not overwritten
     assert "pass --resume to continue it" in capsys.readouterr().err
     assert main([*args, "--resume", "--seed", "1"]) == 2
