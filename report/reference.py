@@ -94,7 +94,8 @@ def milestones(df: pd.DataFrame, thresholds: tuple[float, ...] = (0.5, 0.9)) -> 
 def figure(folder: Path = REFERENCE) -> Path:
     """One panel per reference CSV: success at the nominal threshold against wall minutes, one line per run;
     on two-cube runs (a ``delta`` column) a dotted twin shows the 5 cm diagnostic where it was recorded, and
-    on curriculum runs a dashed twin the success on the current stage, with a grey line at each switch."""
+    on curriculum runs a dashed twin the success on the current stage, with a grey line at each switch.
+    A run warm-started from another's state is marked ``*``: its minutes and steps count from its own start."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -110,8 +111,10 @@ def figure(folder: Path = REFERENCE) -> Path:
         df = pd.read_csv(csv)
         two_cube = "delta" in df and df["delta"].notna().any()
         twins: set[str] = set()  # the dotted and dashed twins take their run's colour, named once per panel
+        warm = warm_started(csv.with_suffix(".json"))
         for run, rows in df.groupby("run"):
-            (line,) = ax.plot(rows["minutes"], rows["success"], marker=".", label=str(run))
+            label = f"{run} *" if run in warm else str(run)
+            (line,) = ax.plot(rows["minutes"], rows["success"], marker=".", label=label)
             if two_cube and "success_5cm" in rows and rows["success_5cm"].notna().any():
                 ax.plot(rows["minutes"], rows["success_5cm"], ls=":", color=line.get_color())
                 twins.add(":")
@@ -122,7 +125,8 @@ def figure(folder: Path = REFERENCE) -> Path:
                     ax.axvline(first["minutes"], color="grey", lw=0.6)
                     ax.text(first["minutes"], 0.5, f" {first['stage']}", fontsize=7, color="grey")
         ax.axhline(0.9, color="grey", lw=0.8, ls="--")
-        ax.set(title=csv.stem, xlabel="wall minutes (2-core machine)", ylabel="eval success", ylim=(-0.03, 1.03))
+        xlabel = "wall minutes (2-core machine)" + ("; * from a warm start" if warm & set(df["run"]) else "")
+        ax.set(title=csv.stem, xlabel=xlabel, ylabel="eval success", ylim=(-0.03, 1.03))
         for ls, what in ((":", "dotted: within 5 cm"), ("--", "dashed: on the stage")):
             if ls in twins:
                 ax.plot([], [], ls=ls, color="grey", label=what)
@@ -131,6 +135,12 @@ def figure(folder: Path = REFERENCE) -> Path:
     path = folder / "reference.png"
     fig.savefig(path, dpi=110)
     return path
+
+
+def warm_started(meta: Path) -> set[str]:
+    """The runs of a reference ``.json`` that started from another run's saved state (``init_from``)."""
+    entries = json.loads(meta.read_text()) if meta.exists() else []
+    return {e["run"] for e in entries if e.get("warm_start") or "init_from=" in str(e.get("command", ""))}
 
 
 def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = None) -> pd.DataFrame:

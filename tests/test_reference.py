@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from report.reference import collect, figure, milestones
+from report.reference import collect, figure, milestones, warm_started
 
 
 def _run(folder: Path, seed: int) -> Path:
@@ -48,6 +48,7 @@ def test_collect_keeps_the_reference_columns_and_provenance(tmp_path: Path) -> N
         {"state": "s", "step": 9}
     ]
     assert figure(tmp_path / "ref").read_bytes().startswith(b"\x89PNG")
+    assert warm_started(tmp_path / "ref" / "demo.json") == {"b"}  # marked * in the figure
 
 
 def test_milestones_find_the_first_evaluation_past_each_threshold_per_stage() -> None:
