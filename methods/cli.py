@@ -97,7 +97,25 @@ SAME_ON_RESUME = ("method", "task", "seed", "config", "eval_task", "eval_interva
 
 
 def train(args: argparse.Namespace) -> int:
-    import contextlib
+    """``tatd train``. A run with ``--out`` holds that folder's lock from its first read of it to its end, so
+    a second run on the same folder is refused; a folder this run created and left empty is removed."""
+    import shutil
+
+    from protocols import store
+
+    out: Path | None = args.out
+    if out is None:
+        return _train(args)
+    created = not out.exists()
+    try:
+        with store.run_lock(out):
+            return _train(args)
+    finally:
+        if created and out.is_dir() and [p.name for p in out.iterdir()] == [store.LOCK_FILE]:  # wrote nothing
+            shutil.rmtree(out)
+
+
+def _train(args: argparse.Namespace) -> int:
     import dataclasses
 
     from tqdm import tqdm
@@ -139,50 +157,48 @@ def train(args: argparse.Namespace) -> int:
     if init_from and not args.resume:  # a resume keeps the run.json entry of its first start
         meta["warm_start"] = state.lineage(init_from)
     clock = state.clock(saved["elapsed_s"] if args.resume and saved else 0.0)
-    # from here on the run writes in --out: it holds the folder's lock, so a second run on it is refused
-    with store.run_lock(out) if out is not None else contextlib.nullcontext():
-        if out is not None:
-            store.atomic_write_json(out / "run.json", meta)
-        scorer = CheckpointEvaluator(eval_env, args.eval_episodes, seed=EVAL_SEED)
-        done = rows[-1]["step"] if rows else 0
-        bar = tqdm(total=args.steps, initial=done, desc=args.method, unit="step", dynamic_ncols=True)
+    if out is not None:
+        store.atomic_write_json(out / "run.json", meta)
+    scorer = CheckpointEvaluator(eval_env, args.eval_episodes, seed=EVAL_SEED)
+    done = rows[-1]["step"] if rows else 0
+    bar = tqdm(total=args.steps, initial=done, desc=args.method, unit="step", dynamic_ncols=True)
 
-        def on_checkpoint(step: int, policy: Policy, extras: Any) -> dict[str, float]:
-            stage = extras.get("stage")
-            metrics = scorer(policy, stage)
-            row = {
-                "step": step,
-                "minutes": round(clock() / 60, 3),
-                **metrics,
-                "seed": args.seed,
-                **{k: v for k, v in extras.items()},
-            }
-            rows.append(row)
-            bar.update(step - bar.n)
-            bar.set_postfix(success=f"{metrics['success']:.2f}", stage=stage, delta=extras.get("delta"))
-            if out is not None:
-                write_csv(out / "evals.csv", rows)
-                policy.save(out / "policy.pt")  # the latest checkpoint's: a run cut by a time box keeps it
-            return metrics
-
-        try:
-            policy = method.train(
-                task, Budget(args.steps, args.eval_interval), args.seed, on_checkpoint=on_checkpoint, workdir=out
-            )
-        except TrainingInterrupted as stop:
-            print(f"\n{args.method}: {stop}; rerun the same command with --resume to continue", flush=True)
-            return 3
-        finally:
-            bar.close()
-            scorer.close()
+    def on_checkpoint(step: int, policy: Policy, extras: Any) -> dict[str, float]:
+        stage = extras.get("stage")
+        metrics = scorer(policy, stage)
+        row = {
+            "step": step,
+            "minutes": round(clock() / 60, 3),
+            **metrics,
+            "seed": args.seed,
+            **{k: v for k, v in extras.items()},
+        }
+        rows.append(row)
+        bar.update(step - bar.n)
+        bar.set_postfix(success=f"{metrics['success']:.2f}", stage=stage, delta=extras.get("delta"))
         if out is not None:
-            policy.save(out / "policy.pt")
-        final = rows[-1]["success"] if rows else float("nan")
-        print(
-            f"{args.method} on {eval_env}: success {final:.3f} at the nominal threshold after {args.steps} steps "
-            f"({clock() / 60:.1f} min, {args.eval_episodes} episodes)"
+            write_csv(out / "evals.csv", rows)
+            policy.save(out / "policy.pt")  # the latest checkpoint's: a run cut by a time box keeps it
+        return metrics
+
+    try:
+        policy = method.train(
+            task, Budget(args.steps, args.eval_interval), args.seed, on_checkpoint=on_checkpoint, workdir=out
         )
-        return 0
+    except TrainingInterrupted as stop:
+        print(f"\n{args.method}: {stop}; rerun the same command with --resume to continue", flush=True)
+        return 3
+    finally:
+        bar.close()
+        scorer.close()
+    if out is not None:
+        policy.save(out / "policy.pt")
+    final = rows[-1]["success"] if rows else float("nan")
+    print(
+        f"{args.method} on {eval_env}: success {final:.3f} at the nominal threshold after {args.steps} steps "
+        f"({clock() / 60:.1f} min, {args.eval_episodes} episodes)"
+    )
+    return 0
 
 
 def _comparable(key: str, value: Any, config: Any) -> Any:

@@ -202,14 +202,17 @@ def run_lock(root: Path) -> Iterator[None]:
     :raises FolderBusy: when another process holds it.
     """
     root.mkdir(parents=True, exist_ok=True)
-    handle = (root / LOCK_FILE).open("w")
+    handle = (root / LOCK_FILE).open("a+")  # not "w": the holder's "host pid" line stays while it runs
     try:
         try:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "unknown"
             raise FolderBusy(
-                f"{root}: another run is writing here (lock {root / LOCK_FILE}); wait for it or choose another folder"
+                f"{root}: another run (host pid: {holder}) is writing here; wait for it or choose another folder"
             ) from None
+        handle.truncate(0)
         handle.write(f"{socket.gethostname()} {os.getpid()}\n")
         handle.flush()
         yield

@@ -140,7 +140,7 @@ def figure(folder: Path = REFERENCE) -> Path:
 def warm_started(meta: Path) -> set[str]:
     """The runs of a reference ``.json`` that started from another run's saved state (``init_from``)."""
     entries = json.loads(meta.read_text()) if meta.exists() else []
-    return {e["run"] for e in entries if e.get("warm_start") or "init_from=" in str(e.get("command", ""))}
+    return {e.get("run", "") for e in entries if e.get("warm_start") or "init_from=" in str(e.get("command", ""))}
 
 
 def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = None) -> pd.DataFrame:

@@ -157,7 +157,7 @@ def test_cli_refuses_a_results_folder_another_run_is_writing(
     out = tmp_path / "results"
     with store.run_lock(out):
         assert cli.main(["run", str(write(tmp_path, GOOD)), "--out", str(out)]) == 2
-    assert f"tatd run: error: {out}: another run is writing here" in capsys.readouterr().err
+    assert f"tatd run: error: {out}: another run (host pid: " in capsys.readouterr().err
     assert not list(out.glob("*/seed-*"))
 
 

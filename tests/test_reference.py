@@ -49,6 +49,9 @@ def test_collect_keeps_the_reference_columns_and_provenance(tmp_path: Path) -> N
     ]
     assert figure(tmp_path / "ref").read_bytes().startswith(b"\x89PNG")
     assert warm_started(tmp_path / "ref" / "demo.json") == {"b"}  # marked * in the figure
+    older = tmp_path / "older.json"  # a run from before the lineage was recorded: its command names the state
+    older.write_text(json.dumps([{"run": "c", "command": "tatd train tatd_her --set init_from=runs/x"}, {"run": "d"}]))
+    assert warm_started(older) == {"c"} and warm_started(tmp_path / "none.json") == set()
 
 
 def test_milestones_find_the_first_evaluation_past_each_threshold_per_stage() -> None:

@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -159,6 +160,9 @@ def test_tatd_train_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caps
 
     def sigterm_at_the_second(self, policy, stage):  # type: ignore[no-untyped-def]
         calls.append(1)
+        with pytest.raises(store.FolderBusy):  # the run holds its --out's lock while it trains
+            with store.run_lock(tmp_path):
+                pass
         if len(calls) == 2:
             os.kill(os.getpid(), signal.SIGTERM)  # as `timeout` does at the end of its time box
         return score(self, policy, stage)
@@ -180,9 +184,15 @@ def test_tatd_train_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caps
     assert main([*warm[:-1], str(tmp_path / "cold"), "--set", f"init_from={tmp_path / 'none'}"]) == 2
     assert "no saved training state in" in capsys.readouterr().err
 
-    with store.run_lock(tmp_path):  # a run still writing there: a second run on its --out is refused
+    before = {f: (tmp_path / f).read_bytes() for f in ("run.json", "evals.csv")}
+    with store.run_lock(tmp_path):  # a run still writing there: a second run on its --out is refused, touching nothing
         assert main([*args, "--resume"]) == 2
-    assert "another run is writing here" in capsys.readouterr().err
+        assert main(args) == 2
+    assert capsys.readouterr().err.count(f"pid: {socket.gethostname()} {os.getpid()}) is writing here") == 2
+    assert {f: (tmp_path / f).read_bytes() for f in before} == before
+    assert main([*args[:-1], str(tmp_path / "new"), "--resume"]) == 2  # nothing to resume: no folder left behind
+    assert not (tmp_path / "new").exists()
+    capsys.readouterr()
     assert main(args) == 2  # without --resume the saved state is not overwritten
     assert "pass --resume to continue it" in capsys.readouterr().err
     assert main([*args, "--resume", "--seed", "1"]) == 2
@@ -224,6 +234,9 @@ def test_the_runner_resumes_a_stopped_trial_from_its_state(tmp_path: Path, monke
 
     def sigterm_at_the_second(self, policy, stage):  # type: ignore[no-untyped-def]
         calls.append(1)
+        with pytest.raises(store.FolderBusy):  # the run holds its --out's lock while it trains
+            with store.run_lock(tmp_path):
+                pass
         if len(calls) == 2:
             os.kill(os.getpid(), signal.SIGTERM)
         return score(self, policy, stage)
