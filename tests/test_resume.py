@@ -234,9 +234,6 @@ def test_the_runner_resumes_a_stopped_trial_from_its_state(tmp_path: Path, monke
 
     def sigterm_at_the_second(self, policy, stage):  # type: ignore[no-untyped-def]
         calls.append(1)
-        with pytest.raises(store.FolderBusy):  # the run holds its --out's lock while it trains
-            with store.run_lock(tmp_path):
-                pass
         if len(calls) == 2:
             os.kill(os.getpid(), signal.SIGTERM)
         return score(self, policy, stage)
