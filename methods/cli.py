@@ -98,21 +98,13 @@ SAME_ON_RESUME = ("method", "task", "seed", "config", "eval_task", "eval_interva
 
 def train(args: argparse.Namespace) -> int:
     """``tatd train``. A run with ``--out`` holds that folder's lock from its first read of it to its end, so
-    a second run on the same folder is refused; a folder this run created and left empty is removed."""
-    import shutil
+    a second run on the same folder is refused."""
+    import contextlib
 
     from protocols import store
 
-    out: Path | None = args.out
-    if out is None:
+    with store.run_lock(args.out) if args.out is not None else contextlib.nullcontext():
         return _train(args)
-    created = not out.exists()
-    try:
-        with store.run_lock(out):
-            return _train(args)
-    finally:
-        if created and out.is_dir() and [p.name for p in out.iterdir()] == [store.LOCK_FILE]:  # wrote nothing
-            shutil.rmtree(out)
 
 
 def _train(args: argparse.Namespace) -> int:

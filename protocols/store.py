@@ -199,13 +199,18 @@ def run_lock(root: Path) -> Iterator[None]:
     """Hold an exclusive lock on a run's folder (a results root of ``tatd run``, the ``--out`` of ``tatd
     train``) while the run writes there; the kernel releases it when the process ends, even on ``kill -9``.
 
+    A folder the lock created and the run left empty (a run refused on bad input) is removed again.
+
     :raises FolderBusy: when another process holds it.
     """
+    created = not root.exists()
     root.mkdir(parents=True, exist_ok=True)
     handle = (root / LOCK_FILE).open("a+")  # not "w": the holder's "host pid" line stays while it runs
+    held = False
     try:
         try:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            held = True
         except BlockingIOError:
             handle.seek(0)
             holder = handle.read().strip() or "unknown"
@@ -217,4 +222,7 @@ def run_lock(root: Path) -> Iterator[None]:
         handle.flush()
         yield
     finally:
+        if held and created and [p.name for p in root.iterdir()] == [LOCK_FILE]:
+            (root / LOCK_FILE).unlink()
+            root.rmdir()
         handle.close()
