@@ -26,6 +26,7 @@ farama_notifications.notifications.pop("gymnasium_robotics", None)
 import gymnasium_robotics  # noqa: E402
 
 from envs.two_cube import (  # noqa: E402
+    LAYOUTS,
     MOVED,
     NOMINAL_DELTA,
     OBS_CUBE1_POS,
@@ -56,6 +57,7 @@ for _task, _env_id in zip(("T", "A1", "A2"), ENV_IDS, strict=True):
 
 __all__ = [
     "ENV_IDS",
+    "LAYOUTS",
     "MAX_EPISODE_STEPS",
     "MOVED",
     "NOMINAL_DELTA",

@@ -40,6 +40,13 @@ MIN_SEPARATION = 0.08
 """Least distance (m) between any two of the cubes and targets at reset: no overlap, and no cube starts
 within 5 cm of its target."""
 
+LAYOUTS = ("separated", "fetch")
+"""How cubes and targets are drawn at reset. ``"separated"`` (the default): every cube and target at least
+:data:`MIN_SEPARATION` from every other, so no cube starts near its target. ``"fetch"``: as
+gymnasium-robotics' Fetch tasks draw them, targets independent of the cubes; only the two cubes and the
+two targets are kept :data:`MIN_SEPARATION` apart (no overlap), so a cube can start on or near its own
+target (free starts at a coarse delta) or on the other cube's."""
+
 PLACED_START_TASKS = ("A2", "T")
 """Tasks where ``placed_start`` applies: those with a second cube to place after the first."""
 
@@ -54,6 +61,11 @@ _INITIAL_QPOS = {
     "object0:joint": [1.25, 0.53, 0.4, 1.0, 0.0, 0.0, 0.0],
     "object1:joint": [1.25, 0.97, 0.4, 1.0, 0.0, 0.0, 0.0],
 }
+
+
+_FETCH_PAIRS = {3: (np.array([0]), np.array([1])), 4: (np.array([0, 2]), np.array([1, 3]))}
+"""Index pairs (rows, columns) kept apart in the ``"fetch"`` layout, by the number of points drawn: cube 1 -
+cube 2 and target 1 - target 2 (A1 draws cube 1, cube 2, target 1: only the cubes are kept apart)."""
 
 
 def check_task(task: str) -> str:
@@ -148,6 +160,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         reset and its random draws exactly.
     :param reward: ``"sparse"`` (the paper's, the default) or ``"per_cube"`` (a working variant, see
         :func:`per_cube_reward`); success and ``info["is_success"]`` are the same under both.
+    :param layout: one of :data:`LAYOUTS` (``"separated"``, the default, keeps its random draws exactly).
     :param kwargs: passed to the Fetch base (``render_mode``, ``width``, ``height``...).
     """
 
@@ -157,8 +170,12 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         delta: float = NOMINAL_DELTA,
         placed_start: float = 0.0,
         reward: str = "sparse",
+        layout: str = "separated",
         **kwargs: Any,
     ) -> None:
+        if layout not in LAYOUTS:
+            raise ValueError(f"unknown layout {layout!r}: expected one of {LAYOUTS}")
+        self.layout = layout
         self.task = check_task(task)
         self.reward_kind = check_reward(reward)
         self.delta = check_delta(delta)
@@ -181,7 +198,9 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
             reward_type="sparse",
             **kwargs,
         )
-        EzPickle.__init__(self, task=task, delta=delta, placed_start=placed_start, reward=reward, **kwargs)
+        EzPickle.__init__(
+            self, task=task, delta=delta, placed_start=placed_start, reward=reward, layout=layout, **kwargs
+        )
 
     # Task and difficulty
     # ----------------------------
@@ -242,7 +261,8 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self.data.qvel[:] = self.initial_qvel
         cubes, self.goal = self._sample_layout()
         if self.placed_start > 0.0 and self.task in PLACED_START_TASKS and self.np_random.random() < self.placed_start:
-            cubes[0] = self.goal[:3]  # cube 1 starts on its target (the layout keeps it clear of the rest)
+            if np.linalg.norm(cubes[1] - self.goal[:3]) >= MIN_SEPARATION:  # always so in "separated"
+                cubes[0] = self.goal[:3]  # cube 1 starts on its target
         for adr, pos in zip(self._cube_qpos, cubes, strict=True):
             self.data.qpos[adr : adr + 2] = pos[:2]
         mujoco.mj_forward(self.model, self.data)
@@ -268,7 +288,8 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
                 target2[:] = cube2
                 points = points[:3]
             gaps = np.linalg.norm(points[:, None] - points[None], axis=-1)
-            if np.all(gaps[np.triu_indices(len(points), 1)] >= MIN_SEPARATION):
+            pairs = np.triu_indices(len(points), 1) if self.layout == "separated" else _FETCH_PAIRS[len(points)]
+            if np.all(gaps[pairs] >= MIN_SEPARATION):
                 return np.stack([cube1, cube2]), np.concatenate([target1, target2])
 
     def _sample_goal(self) -> np.ndarray:

@@ -37,6 +37,11 @@ class CurriculumHerBuffer(HerReplayBuffer):
     :param compute_reward: reward of a batch; set by the algorithm (``None`` falls back to sub-env 0).
     :param shaping: optional potential-based shaping term.
     :param obs_dtype: storage dtype of floating-point observations (float32; ``None``: the space's dtype).
+    :param goal_slices: ``1`` (HER): a relabelled sample's whole goal comes from one future achieved goal.
+        ``n > 1``: multi-criteria relabelling (Lanier et al. 2019): the goal is cut into ``n`` equal slices
+        (one per object) and each slice of a relabelled sample independently keeps the real desired slice
+        with probability ``keep_real``, else takes the future achieved slice (one future index per sample).
+    :param keep_real: that probability (Lanier et al.: 0.5).
     Other parameters are ``HerReplayBuffer``'s; ``n_sampled_goal=0`` disables relabelling.
     """
 
@@ -46,9 +51,15 @@ class CurriculumHerBuffer(HerReplayBuffer):
         compute_reward: RewardFn | None = None,
         shaping: ShapingFn | None = None,
         obs_dtype: type | None = np.float32,
+        goal_slices: int = 1,
+        keep_real: float = 0.5,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
+        if goal_slices < 1 or not 0.0 <= keep_real <= 1.0:
+            raise ValueError(f"need goal_slices >= 1 and keep_real in [0, 1], got {goal_slices}, {keep_real}")
+        self.goal_slices = goal_slices
+        self.keep_real = keep_real
         self.compute_reward = compute_reward
         self.shaping = shaping
         if obs_dtype is not None:  # np.zeros pages are not touched yet: replacing them costs no memory
@@ -122,7 +133,8 @@ class CurriculumHerBuffer(HerReplayBuffer):
         n_virtual = int(self.her_ratio * batch_size)
         goals = obs["desired_goal"]
         if n_virtual > 0:
-            goals[:n_virtual] = self._sample_goals(batch_idx[:n_virtual], env_idx[:n_virtual])
+            future = self._sample_goals(batch_idx[:n_virtual], env_idx[:n_virtual])
+            goals[:n_virtual] = self.mix_slices(goals[:n_virtual], future)
             next_obs["desired_goal"] = goals.copy()
         rewards = self._reward(next_obs["achieved_goal"], goals)
         if self.shaping is not None:
@@ -135,6 +147,17 @@ class CurriculumHerBuffer(HerReplayBuffer):
             dones=self._tensor(dones).reshape(-1, 1),
             rewards=self._tensor(rewards.astype(np.float32, copy=False)).reshape(-1, 1),
         )
+
+    def mix_slices(self, real: np.ndarray, future: np.ndarray) -> np.ndarray:
+        """The relabelled goals: ``future`` whole (HER), or per slice ``real`` or ``future`` (multi-criteria)."""
+        if self.goal_slices == 1:
+            return future
+        n, dim = future.shape
+        if dim % self.goal_slices:
+            raise ValueError(f"goal of size {dim} does not split into {self.goal_slices} slices")
+        keep = np.random.random_sample((n, self.goal_slices)) < self.keep_real
+        keep = np.repeat(keep, dim // self.goal_slices, axis=1)
+        return np.where(keep, real, future).astype(future.dtype, copy=False)
 
     def add_episode(self, episode: dict[str, np.ndarray]) -> None:
         """Add one stored episode (``obs, achieved_goal, desired_goal`` of length H+1, ``actions``, ``rewards``

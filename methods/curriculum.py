@@ -1,7 +1,9 @@
 """TATD's curriculum (the paper's Algorithm 1 and eq. 1) and the callbacks that wire training to the runner.
 
 Task and delta change on every sub-env at once, through ``env_method`` (SB3's recommended curriculum
-pattern), and only at cycle boundaries, so no episode mixes two tasks.
+pattern), and only at cycle boundaries, after the cycle's updates: no episode mixes two tasks, the first
+episodes of a stage are drawn under its task, and every update runs under the task and delta its cycle's
+data was collected with.
 """
 
 from __future__ import annotations
@@ -107,7 +109,8 @@ class TrainingCallback(BaseCallback):
         """Called with a finished stage's task at the start of the next cycle, once the last cycle's updates
         are done (where a saved state is whole), e.g. to keep a snapshot of the state at the switch."""
         self._cycle_start = True
-        self._finished: str | None = None
+        self._collected = False
+        """Whether a cycle was collected since the last curriculum step (none yet after a (re)start)."""
 
     def _apply(self) -> None:
         if self.curriculum is not None:
@@ -166,17 +169,24 @@ class TrainingCallback(BaseCallback):
         return True
 
     def _on_rollout_start(self) -> None:
-        if self._finished is not None and self.on_stage_end is not None:
-            self.on_stage_end(self._finished)
-        self._finished = None
+        # A cycle ends here, after its gradient steps (SB3 trains between a rollout's end and the next
+        # one's start), so every update runs under the task and delta its data was collected with.
+        if self._collected and self.curriculum is not None:
+            task = self.stage
+            if self.curriculum.end_cycle(self.num_timesteps):
+                if self.on_stage_end is not None:
+                    self.on_stage_end(task)
+                self._apply()
+                # the vec env auto-reset its envs inside the cycle's last step, under the old task: draw
+                # the next episodes again, so the new stage's first episodes are the new task's
+                self.model._last_obs = self.training_env.reset()  # type: ignore[attr-defined]
+            else:
+                self._apply()
+        self._collected = False
 
     def _on_rollout_end(self) -> None:
         self._cycle_start = True
-        if self.curriculum is not None:
-            task = self.stage
-            if self.curriculum.end_cycle(self.num_timesteps):
-                self._finished = task
-            self._apply()
+        self._collected = True
 
     def _on_training_end(self) -> None:
         if not self.stopped and self.last_eval_step != self.num_timesteps:

@@ -94,7 +94,14 @@ class HerConfig:
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
     """A stage ends early once the runner's success on it at the nominal delta reaches this."""
-    SET_ONLY: ClassVar[tuple[str, ...]] = ("init_from", "placed_start", "reward", "stage_snapshots")
+    SET_ONLY: ClassVar[tuple[str, ...]] = (
+        "init_from",
+        "placed_start",
+        "reward",
+        "stage_snapshots",
+        "relabel",
+        "layout",
+    )
     """Fields added after committed results: part of a trial's settings (and id) only when not default."""
     init_from: str = ""
     """A saved training state to start from (a stopped run's ``state/`` folder or the folder holding it):
@@ -109,6 +116,16 @@ class HerConfig:
     """Training reward of the two-cube tasks: "sparse", the paper's eq. (5)/(6); or "per_cube", a working
     variant (not the paper's) that pays each required cube's share, so placing cube 1 alone earns -0.5 on
     A2 and T. Evaluation scores success at 0.5 cm either way."""
+    relabel: str = "joint"
+    """A lever (not the paper's): "joint" is HER's 'future' relabelling, the whole goal from one future
+    achieved goal; "per_cube" is multi-criteria HER (Lanier et al. 2019): each cube's goal slice of a
+    relabelled sample independently keeps its real target (probability 1/2) or takes that cube's future
+    position, so "cube 1 on its real target, cube 2 wherever it went" becomes a rewarded goal."""
+    layout: str = "separated"
+    """A lever (not the paper's): how training episodes draw cubes and targets (``envs.LAYOUTS``):
+    "separated" keeps all four apart by 8 cm; "fetch" draws targets independently of the cubes, as
+    gymnasium-robotics' Fetch tasks do, so a cube may start near its own target. Evaluation always uses
+    the standard ("separated") reset."""
     stage_snapshots: bool = False
     """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's
     end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
@@ -125,6 +142,10 @@ def _check(config: HerConfig) -> None:
         raise ValueError("stage_shares must have one entry per stage")
     if not 0 < config.delta_end <= config.delta_start:
         raise ValueError("need 0 < delta_end <= delta_start")
+    if config.relabel not in ("joint", "per_cube"):
+        raise ValueError(f"relabel must be 'joint' or 'per_cube', got {config.relabel!r}")
+    if config.layout not in envs.LAYOUTS:
+        raise ValueError(f"layout must be one of {envs.LAYOUTS}, got {config.layout!r}")
 
 
 def staged_potential(gamma: float, scale: float) -> ShapingFn:
@@ -170,7 +191,7 @@ class HerFamilyMethod(Method):
         two_cube = stages[-1] in envs.TASKS
         env_id = f"TwoCube-{stages[0]}-v0" if two_cube else stages[0]
         env_kwargs: dict[str, Any] = {"task_or_env_id": env_id}
-        for field in ("placed_start", "reward"):
+        for field in ("placed_start", "reward", "layout"):
             if getattr(cfg, field) != getattr(HerConfig, field):
                 if not two_cube:
                     raise ValueError(f"{field} applies to the two-cube tasks only, not {env_id}")
@@ -192,6 +213,10 @@ class HerFamilyMethod(Method):
             "compute_reward": lambda ag, g: reward_env.compute_reward(ag, g, None),
             "shaping": staged_potential(gamma, cfg.shaping_scale) if cfg.shaping_scale > 0 else None,
         }
+        if cfg.relabel == "per_cube":
+            if not two_cube:
+                raise ValueError(f"relabel='per_cube' applies to the two-cube tasks only, not {env_id}")
+            buffer_kwargs["goal_slices"] = 2
         demo_buffer = self.demo_buffer(vec_env, stages[-1], seed, buffer_kwargs) if cfg.demos > 0 else None
         model = HerDDPG(
             "MultiInputPolicy",

@@ -26,6 +26,9 @@ default)::
     [methods.tatd_her]                        # one table per method, in the figure's order
     [methods.her]
     her_k = 4                                 # overrides of the method's Config
+    [methods.her_per_cube]                    # an arm: a registered method under its own label
+    method = "her"
+    relabel = "per_cube"
 
 Every problem is reported as one line ``FILE: KEY: PROBLEM`` by :class:`ProtocolError`.
 """
@@ -88,9 +91,17 @@ class MethodSpec:
     """One method of a protocol."""
 
     name: str
-    """Registry name (``methods.REGISTRY``)."""
+    """Name of the row in results and figures: the registry name, or an arm's own label."""
     overrides: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     """Settings that replace the method's ``Config`` defaults."""
+    base: str = ""
+    """Registry name (``methods.REGISTRY``) of an arm, a table ``[methods.LABEL]`` with ``method = "NAME"``
+    (e.g. one method with a lever switched on, beside the method as it is); empty: ``name`` is it."""
+
+    @property
+    def registry_name(self) -> str:
+        """The registry name of the method the row runs."""
+        return self.base or self.name
 
 
 @dataclass(frozen=True)
@@ -248,16 +259,20 @@ def _parse_methods(
     if not raw:
         raise ProtocolError(path, "methods", "no method: add at least one [methods.NAME] table")
     methods: list[MethodSpec] = []
-    for name, overrides in raw.items():
+    for name, table in raw.items():
         key = f"methods.{name}"
-        if not isinstance(overrides, dict):
-            raise ProtocolError(path, key, f"must be a table of setting overrides, got {overrides!r}")
+        if not isinstance(table, dict):
+            raise ProtocolError(path, key, f"must be a table of setting overrides, got {table!r}")
+        overrides = dict(table)
+        base = overrides.pop("method", "")
+        if not isinstance(base, str) or (("method" in table) and not base):
+            raise ProtocolError(path, f"{key}.method", f"must name a registered method, got {base!r}")
         if check_method is not None:
             try:
-                check_method(name, overrides)
+                check_method(base or name, overrides)
             except (ValueError, KeyError, TypeError) as exc:
                 raise ProtocolError(path, key, _one_line(exc)) from None
-        methods.append(MethodSpec(name, MappingProxyType(dict(overrides))))
+        methods.append(MethodSpec(name, MappingProxyType(overrides), base if base != name else ""))
     return tuple(methods)
 
 

@@ -44,12 +44,21 @@ class Trial:
     """First seed of the evaluation episodes."""
     protocol: str
     """Name of the protocol it came from (not part of the id)."""
+    base: str = ""
+    """Registry name when :attr:`method` is an arm's label (see ``protocols.spec.MethodSpec``); empty
+    otherwise (and then not part of the id, so earlier ids stand)."""
+
+    @property
+    def registry_name(self) -> str:
+        """The registry name ``make_method`` is called with."""
+        return self.base or self.method
 
     @property
     def settings(self) -> dict[str, Any]:
         """Everything that determines the trial's result, the seed included (hashed into :attr:`id`)."""
         return {
             "method": self.method,
+            **({"base": self.base} if self.base else {}),
             "seed": self.seed,
             "config": _jsonable(self.config),
             "task": self.task,
@@ -132,11 +141,12 @@ def expand(
     trials = []
     for name in chosen:
         spec = protocol.method(name)
-        config = resolved_config(name, spec.overrides, methods_module)
+        config = resolved_config(spec.registry_name, spec.overrides, methods_module)
         for seed in seed_list:
             trials.append(
                 Trial(
                     method=name,
+                    base=spec.base,
                     seed=seed,
                     config=config,
                     overrides=_jsonable(spec.overrides),

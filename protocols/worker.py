@@ -198,7 +198,7 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
 
     trial = job.trial
     module = importlib.import_module(job.methods_module)
-    method = module.make_method(trial.method, dict(trial.overrides))
+    method = module.make_method(trial.registry_name, dict(trial.overrides))
     if job.tensorboard:
         method.tensorboard_log = str(folder / "tensorboard")
     budget = Budget(trial.total_steps, trial.eval_interval, dict(trial.stage_steps))
