@@ -43,7 +43,20 @@ from envs.two_cube import (  # noqa: E402
 )
 
 MAX_EPISODE_STEPS = 150
-ENV_IDS = tuple(f"TwoCube-{task}-v0" for task in ("T", "A1", "A2"))
+
+
+def env_id(task: str) -> str:
+    """The gymnasium id of a task of the family (``"TwoCube-A1-v0"`` for ``"A1"``)."""
+    return f"TwoCube-{task}-v0"
+
+
+ENV_IDS = tuple(env_id(task) for task in ("T", "A1", "A2"))
+
+
+def task_of(name: str) -> str | None:
+    """The task of the family that ``name`` names, as a task or as its env id; ``None`` for any other."""
+    return name if name in TASKS else next((t for t in TASKS if env_id(t) == name), None)
+
 
 gym.register_envs(gymnasium_robotics)
 for _task, _env_id in zip(("T", "A1", "A2"), ENV_IDS, strict=True):
@@ -68,12 +81,14 @@ __all__ = [
     "REWARDS",
     "TASKS",
     "TwoCubeEnv",
+    "env_id",
     "make_env",
     "per_cube_reward",
     "render_frames",
     "sparse_reward",
     "success",
     "task_distance",
+    "task_of",
 ]
 
 

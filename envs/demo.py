@@ -176,7 +176,8 @@ class ScriptedDemonstrator:
 
 
 def collect_demos(task: str, episodes: int, seed: int) -> dict[str, np.ndarray]:
-    """Run the demonstrator for ``episodes`` full episodes (reset seeds ``seed``, ``seed + 1``, ...).
+    """Run the demonstrator for ``episodes`` full episodes (reset seeds ``seed``, ``seed + 1``, ...; a
+    method's demonstrations take theirs from :func:`envs.seeds.demo_seeds`).
 
     :returns: ``obs (E, H+1, 40)``, ``achieved_goal (E, H+1, 6)``, ``desired_goal (E, H+1, 6)``,
         ``actions (E, H, 4)``, ``rewards (E, H)`` and ``success (E,)`` (at 0.5 cm, after the last step).

@@ -32,10 +32,18 @@ _METHODS: list[type[Method]] = [
         "Nair et al. 2018: DDPG+HER + 100 scripted demos, BC loss with Q-filter",
         {"demos": 100, "batch_per_env": 128},
     ),
-    _her_method("her", "HER (DDPG + 'future' relabelling, k=4) directly on T at 0.5 cm", {}),
+    _her_method(
+        "her",
+        "HER as published (baselines' settings: lr 1e-3, 40 updates per cycle, 'future' k=4) on T at 0.5 cm",
+        {},
+    ),
     _her_method("ddpg", "DDPG on T at 0.5 cm, the same core without relabelling", {"her_k": 0}),
     PPOMethod,
-    _her_method("tatd_her_no_tatd", "Ablation: TATD-HER's settings, no curriculum (T at 0.5 cm throughout)", _PAPER_LR),
+    _her_method(
+        "tatd_her_no_tatd",
+        "Ablation: TATD-HER's settings (learning rates and updates) without the curriculum: T at 0.5 cm throughout",
+        _PAPER_LR,
+    ),
     _her_method("tatd_her_no_her", "Ablation: TATD-HER's curriculum without HER relabelling", {**_TATD, "her_k": 0}),
     _her_method(
         "tatd_her_no_ta",

@@ -12,6 +12,8 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from envs import seeds
+
 
 def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
     """Add ``methods`` and ``train`` to ``tatd``."""
@@ -89,7 +91,7 @@ def git_commit() -> str:
         return "unknown"
 
 
-EVAL_SEED = 1_000_000
+EVAL_SEED = seeds.TRAIN_CLI_EVAL
 """First evaluation seed of ``tatd train`` (episode ``i`` is reset with ``EVAL_SEED + i``)."""
 
 SAME_ON_RESUME = ("method", "task", "seed", "config", "eval_task", "eval_interval", "eval_episodes")

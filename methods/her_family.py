@@ -18,6 +18,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import envs
+from envs import seeds
 from methods import state
 from methods.base import Budget, CheckpointFn, Method, Policy, TrainingInterrupted
 from methods.buffer import CurriculumHerBuffer, ShapingFn
@@ -180,16 +181,23 @@ class HerFamilyMethod(Method):
     config: HerConfig
 
     def stages(self, task: str) -> tuple[str, ...]:
-        """Curriculum stages for a run on ``task``: the configured ones on two-cube tasks, else the task."""
-        return self.config.stages if task in envs.TASKS or task in envs.ENV_IDS else (task,)
+        """Curriculum stages for a run on ``task`` (the method's contract: it trains for the task it is
+        given): the configured stages up to and including ``task``; a two-cube task the curriculum does not
+        hold is trained alone (HER on A1 trains A1), and any other env id is trained alone."""
+        name = envs.task_of(task)
+        if name is None:
+            return (task,)
+        configured = self.config.stages
+        return configured[: configured.index(name) + 1] if name in configured else (name,)
 
     def build(self, task: str, budget: Budget, seed: int, workdir: Path | None) -> tuple[HerDDPG, Curriculum | None]:
         cfg = self.config
         _check(cfg)
+        seeds.check_train(seed, cfg.n_envs)
         th.set_num_threads(cfg.torch_threads)
         stages = self.stages(task)
         two_cube = stages[-1] in envs.TASKS
-        env_id = f"TwoCube-{stages[0]}-v0" if two_cube else stages[0]
+        env_id = envs.env_id(stages[0]) if two_cube else stages[0]
         env_kwargs: dict[str, Any] = {"task_or_env_id": env_id}
         for field in ("placed_start", "reward", "layout"):
             if getattr(cfg, field) != getattr(HerConfig, field):
@@ -272,7 +280,8 @@ class HerFamilyMethod(Method):
     def demo_buffer(self, vec_env: VecEnv, task: str, seed: int, kwargs: dict[str, Any]) -> CurriculumHerBuffer:
         from envs.demo import collect_demos
 
-        demos = collect_demos(task, self.config.demos, seed=10_000 + seed)
+        first = seeds.demo_seeds(seed, self.config.demos).start
+        demos = collect_demos(task, self.config.demos, seed=first)
         buffer = CurriculumHerBuffer(
             buffer_size=demos["actions"].shape[0] * demos["actions"].shape[1] + 1,
             observation_space=vec_env.observation_space,

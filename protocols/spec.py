@@ -249,7 +249,13 @@ def _parse_eval(raw: Mapping[str, Any], total: int, path: str | Path) -> EvalSpe
     delta = _get(raw, "delta", float, path, "eval.", default=NOMINAL_DELTA)
     if not delta > 0:
         raise ProtocolError(path, "eval.delta", f"must be positive (metres), got {delta}")
-    seed = _get(raw, "seed", int, path, "eval.", default=10_000)
+    from envs import seeds as seed_ranges
+
+    seed = _get(raw, "seed", int, path, "eval.", default=seed_ranges.PROTOCOL_EVAL)
+    try:
+        seed_ranges.check_eval(seed, episodes)
+    except ValueError as exc:
+        raise ProtocolError(path, "eval.seed", str(exc)) from None
     return EvalSpec(interval, episodes, task, float(delta), seed)
 
 
@@ -283,9 +289,16 @@ def check_seeds(seeds: tuple[int, ...], path: str | Path, key: str) -> None:
     duplicates = sorted({s for s in seeds if seeds.count(s) > 1})
     if duplicates:
         raise ProtocolError(path, key, f"duplicate seeds {duplicates}")
-    negative = [s for s in seeds if s < 0]
-    if negative:
-        raise ProtocolError(path, key, f"seeds must be non-negative, got {negative}")
+    from envs import seeds as seed_ranges
+
+    outside = [s for s in seeds if s not in seed_ranges.TRAIN]
+    if outside:
+        raise ProtocolError(
+            path,
+            key,
+            f"training seeds must lie in [{seed_ranges.TRAIN.start}, {seed_ranges.TRAIN.stop}), got {outside} "
+            "(the others are evaluation and demonstration seeds)",
+        )
 
 
 def _one_line(exc: BaseException) -> str:

@@ -66,12 +66,13 @@ def test_shipped_protocols_have_every_method_in_paper_order(name: str) -> None:
 
 
 def test_paper_and_working_share_everything_but_the_ddpg_setting() -> None:
-    """The faithful protocol gives every DDPG-based method the paper's learning rates; the working one
-    gives them all one other setting; PPO, budgets, seeds and evaluation are the same in both."""
+    """The faithful protocol gives every DDPG-based method but HER (as published) the paper's learning
+    rates; the working one gives them all one other setting; PPO, HER, budgets, seeds and evaluation are
+    the same in both."""
     paper, working = load_protocol("paper"), load_protocol("paper_working")
     assert (paper.budget, paper.seeds, paper.eval) == (working.budget, working.seeds, working.eval)
     for faithful, work in zip(paper.methods, working.methods, strict=True):
-        if faithful.name == "ppo":
+        if faithful.name in ("ppo", "her"):
             assert dict(faithful.overrides) == dict(work.overrides) == {}
             continue
         assert dict(faithful.overrides) == {"actor_lr": 3e-4, "critic_lr": 1e-4}

@@ -1,0 +1,141 @@
+"""Issue #18's levers: each is off by default (the paper as written), and does what its docstring says."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import envs
+import methods
+from envs.two_cube import MIN_SEPARATION, TwoCubeEnv
+from methods.base import Budget
+from methods.buffer import CurriculumHerBuffer
+from protocols.trials import resolved_config
+
+TINY_HER = {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 1, "batch_per_env": 32, "buffer_size": 2_000}
+H = 20
+
+
+def _indexed_buffer(goal_slices: int) -> CurriculumHerBuffer:
+    """A buffer of one episode whose achieved goal at step t is (t, t, t, 1000 + t, ...): a relabelled
+    slice tells which future index it came from; the real desired goal is -1 everywhere."""
+    env = envs.make_env("A2")
+    buf = CurriculumHerBuffer(
+        100,
+        env.observation_space,
+        env.action_space,
+        env=None,
+        n_sampled_goal=4,  # type: ignore[arg-type]
+        goal_selection_strategy="future",
+        compute_reward=lambda ag, g: np.zeros(len(ag), dtype=np.float32),
+        goal_slices=goal_slices,
+    )
+    t = np.arange(H + 1, dtype=np.float64)[:, None]
+    buf.add_episode(
+        {
+            "obs": np.zeros((H + 1, envs.OBS_DIM)),
+            "achieved_goal": np.hstack([np.repeat(t, 3, 1), np.repeat(1000 + t, 3, 1)]),
+            "desired_goal": -np.ones((H + 1, 6)),
+            "actions": np.zeros((H, 4)),
+            "rewards": -np.ones(H),
+        }
+    )
+    return buf
+
+
+@pytest.mark.parametrize("slices", [1, 2])
+def test_relabelling_takes_each_goal_slice_from_the_real_goal_or_one_future_index(slices: int) -> None:
+    np.random.seed(0)
+    buf = _indexed_buffer(slices)
+    batch = buf.sample(4000)
+    step = batch.observations["achieved_goal"].numpy()[:, 0]
+    goal = batch.observations["desired_goal"].numpy()
+    relabelled = goal[: int(buf.her_ratio * 4000)]
+    cube1, cube2 = relabelled[:, 0:3], relabelled[:, 3:6]
+    assert np.all(cube1 == cube1[:, :1]) and np.all(cube2 == cube2[:, :1])  # a slice moves as a whole
+    real1, real2 = cube1[:, 0] == -1, cube2[:, 0] == -1
+    if slices == 1:  # HER: the whole goal from one future achieved goal
+        assert not real1.any() and not real2.any()
+        np.testing.assert_array_equal(cube2[:, 0] - 1000, cube1[:, 0])
+    else:  # each slice keeps the real target with probability 1/2, independently
+        assert 0.45 < real1.mean() < 0.55 and 0.45 < real2.mean() < 0.55
+        assert abs(np.mean(real1 & real2) - 0.25) < 0.04
+        both = ~real1 & ~real2
+        np.testing.assert_array_equal(cube2[both, 0] - 1000, cube1[both, 0])  # one future index per sample
+    future1 = ~real1
+    assert np.all(cube1[future1, 0] >= step[: len(relabelled)][future1])  # 'future': never the past
+    np.testing.assert_array_equal(goal[len(relabelled) :], -1)  # the rest of the batch is real
+
+
+def test_per_cube_relabelling_rewards_cube_1_placed_with_cube_2_anywhere() -> None:
+    """The A2 goal the issue names: cube 1's real target with cube 2's slice relabelled. An episode holds
+    cube 1 1 cm from its target (placed at delta = 5 cm) while cube 2 drifts 4 cm: joint relabelling never
+    shows the network cube 1's real target (it relabels cube 1's slice too), per-cube relabelling does, and
+    those goals are rewarded."""
+    rewards = {}
+    for relabel in ("joint", "per_cube"):
+        method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["A2"], "relabel": relabel})
+        model, _ = method.build("A2", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
+        model.get_env().env_method("set_difficulty", 0.05)
+        buf = model.replay_buffer
+        t = np.linspace(0, 1, H + 1)[:, None]
+        target = np.array([1.3, 0.7, 0.42, 1.2, 0.9, 0.42])
+        cube1 = np.repeat(target[None, :3] + [0.01, 0, 0], H + 1, 0)
+        achieved = np.hstack([cube1, target[3:] + 0.2 + 0.04 * t * [1, 0, 0]])
+        buf.add_episode(
+            {
+                "obs": np.zeros((H + 1, envs.OBS_DIM)),
+                "achieved_goal": achieved,
+                "desired_goal": np.repeat(target[None], H + 1, 0),
+                "actions": np.zeros((H, 4)),
+                "rewards": -np.ones(H),
+            }
+        )
+        np.random.seed(1)
+        batch = buf.sample(2000)
+        kept1 = np.all(batch.observations["desired_goal"].numpy()[:, :3] == target[:3].astype(np.float32), axis=1)
+        moved2 = np.linalg.norm(batch.observations["desired_goal"].numpy()[:, 3:] - target[3:], axis=1) > 0.01
+        rewards[relabel] = batch.rewards.numpy()[kept1 & moved2, 0]
+    assert len(rewards["joint"]) == 0
+    assert len(rewards["per_cube"]) > 300 and np.all(rewards["per_cube"] == 0)
+
+
+def test_per_cube_relabelling_needs_the_two_cube_goal() -> None:
+    with pytest.raises(ValueError, match="two-cube tasks only"):
+        methods.make_method("her", {**TINY_HER, "relabel": "per_cube"}).train("FetchPush-v4", Budget(300, 150), 0)
+    with pytest.raises(ValueError, match="relabel must be"):
+        methods.make_method("her", {"relabel": "slices"}).train("A2", Budget(300, 150), 0)
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_fetch_layout_draws_targets_independently_of_the_cubes(task: str) -> None:
+    standard, fetch = TwoCubeEnv(task=task), TwoCubeEnv(task=task, layout="fetch")
+    near, separated_near = 0, 0
+    for seed in range(300):
+        obs, _ = fetch.reset(seed=seed)
+        cubes, goals = obs["achieved_goal"].reshape(2, 3), obs["desired_goal"].reshape(2, 3)
+        assert np.linalg.norm(cubes[0] - cubes[1]) >= MIN_SEPARATION - 1e-6  # no overlap
+        if task != "A1":
+            assert np.linalg.norm(goals[0] - goals[1]) >= MIN_SEPARATION - 1e-6
+        else:
+            np.testing.assert_array_equal(goals[1], cubes[1])
+        near += np.linalg.norm(cubes[0] - goals[0]) < 0.05
+        obs_s, _ = standard.reset(seed=seed)
+        separated_near += np.linalg.norm(obs_s["achieved_goal"][:3] - obs_s["desired_goal"][:3]) < 0.05
+    assert separated_near == 0 and 5 <= near <= 40  # ~3-6% of episodes start with cube 1 within 5 cm
+    with pytest.raises(ValueError, match="unknown layout"):
+        TwoCubeEnv(task=task, layout="grid")
+
+
+def test_fetch_layout_reaches_the_training_envs_only() -> None:
+    method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["A2"], "layout": "fetch"})
+    model, _ = method.build("A2", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
+    assert model.get_env().get_attr("layout") == ["fetch"]
+    assert envs.make_env("A2").unwrapped.layout == "separated"  # what every evaluation builds
+
+
+def test_levers_unset_leave_trial_ids_alone_and_set_change_them() -> None:
+    plain = resolved_config("tatd_her", {})
+    assert "relabel" not in plain and "layout" not in plain
+    assert resolved_config("tatd_her", {"relabel": "per_cube"})["relabel"] == "per_cube"
+    assert resolved_config("tatd_her", {"layout": "fetch"})["layout"] == "fetch"
