@@ -26,6 +26,8 @@ farama_notifications.notifications.pop("gymnasium_robotics", None)
 import gymnasium_robotics  # noqa: E402
 
 from envs.two_cube import (  # noqa: E402
+    CUBE_SWAP_GOAL,
+    CUBE_SWAP_OBS,
     LAYOUTS,
     MOVED,
     NOMINAL_DELTA,
@@ -34,6 +36,7 @@ from envs.two_cube import (  # noqa: E402
     OBS_DIM,
     OBS_GRIP_POS,
     REWARDS,
+    SYMMETRIC_TASKS,
     TASKS,
     TwoCubeEnv,
     per_cube_reward,
@@ -69,6 +72,8 @@ for _task, _env_id in zip(("T", "A1", "A2"), ENV_IDS, strict=True):
         )
 
 __all__ = [
+    "CUBE_SWAP_GOAL",
+    "CUBE_SWAP_OBS",
     "ENV_IDS",
     "LAYOUTS",
     "MAX_EPISODE_STEPS",
@@ -79,6 +84,7 @@ __all__ = [
     "OBS_DIM",
     "OBS_GRIP_POS",
     "REWARDS",
+    "SYMMETRIC_TASKS",
     "TASKS",
     "TwoCubeEnv",
     "env_id",

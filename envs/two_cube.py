@@ -29,6 +29,25 @@ OBS_CUBE2_REL_POS = slice(12, 15)
 OBS_GRIPPER_STATE = slice(15, 17)
 OBS_DIM = 40
 
+
+def _cube_swap_obs() -> np.ndarray:
+    index = np.arange(OBS_DIM)
+    # cube positions, positions relative to the gripper, rotations, linear and angular velocities: 3 each
+    for first in (3, 9, 17, 23, 29):
+        index[first : first + 3], index[first + 3 : first + 6] = (
+            index[first + 3 : first + 6],
+            index[first : first + 3].copy(),
+        )
+    return index
+
+
+CUBE_SWAP_OBS = _cube_swap_obs()
+"""Permutation of the observation's entries that exchanges cube 1 and cube 2 (``obs[CUBE_SWAP_OBS]``)."""
+CUBE_SWAP_GOAL = np.array([3, 4, 5, 0, 1, 2])
+"""Permutation of a goal (achieved or desired) that exchanges the two cubes' slices."""
+SYMMETRIC_TASKS = ("A2", "T")
+"""Tasks whose reward (eq. 6) is unchanged when both cubes and both targets exchange slots."""
+
 MODEL_XML = Path(__file__).parent / "assets" / "two_cube.xml"
 FETCH_ASSETS = Path(gymnasium_robotics.__file__).parent / "envs" / "assets" / "fetch"
 

@@ -42,6 +42,9 @@ class CurriculumHerBuffer(HerReplayBuffer):
         (one per object) and each slice of a relabelled sample independently keeps the real desired slice
         with probability ``keep_real``, else takes the future achieved slice (one future index per sample).
     :param keep_real: that probability (Lanier et al.: 0.5).
+    :param swap: ``(probability, obs_permutation, goal_permutation, when)``: each sampled transition, with
+        that probability and while ``when()`` holds, has its observations and goals permuted (the two cubes'
+        slots exchanged), before its reward is computed; ``None``: no swapping.
     Other parameters are ``HerReplayBuffer``'s; ``n_sampled_goal=0`` disables relabelling.
     """
 
@@ -53,6 +56,7 @@ class CurriculumHerBuffer(HerReplayBuffer):
         obs_dtype: type | None = np.float32,
         goal_slices: int = 1,
         keep_real: float = 0.5,
+        swap: tuple[float, np.ndarray, np.ndarray, Callable[[], bool]] | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
@@ -60,6 +64,7 @@ class CurriculumHerBuffer(HerReplayBuffer):
             raise ValueError(f"need goal_slices >= 1 and keep_real in [0, 1], got {goal_slices}, {keep_real}")
         self.goal_slices = goal_slices
         self.keep_real = keep_real
+        self.swap = swap
         self.compute_reward = compute_reward
         self.shaping = shaping
         if obs_dtype is not None:  # np.zeros pages are not touched yet: replacing them costs no memory
@@ -136,6 +141,8 @@ class CurriculumHerBuffer(HerReplayBuffer):
             future = self._sample_goals(batch_idx[:n_virtual], env_idx[:n_virtual])
             goals[:n_virtual] = self.mix_slices(goals[:n_virtual], future)
             next_obs["desired_goal"] = goals.copy()
+        if self.swap is not None:
+            self._swap(obs, next_obs)
         rewards = self._reward(next_obs["achieved_goal"], goals)
         if self.shaping is not None:
             rewards = rewards + self.shaping(obs["observation"], next_obs["observation"], goals)
@@ -147,6 +154,18 @@ class CurriculumHerBuffer(HerReplayBuffer):
             dones=self._tensor(dones).reshape(-1, 1),
             rewards=self._tensor(rewards.astype(np.float32, copy=False)).reshape(-1, 1),
         )
+
+    def _swap(self, obs: dict[str, np.ndarray], next_obs: dict[str, np.ndarray]) -> None:
+        """Exchange the cubes' slots of a random share of the batch, in place (the arrays are fresh gathers)."""
+        assert self.swap is not None
+        probability, obs_perm, goal_perm, when = self.swap
+        if probability <= 0.0 or not when():
+            return
+        rows = np.flatnonzero(np.random.random_sample(len(obs["observation"])) < probability)
+        for batch in (obs, next_obs):
+            batch["observation"][rows] = batch["observation"][rows][:, obs_perm]
+            for key in ("achieved_goal", "desired_goal"):
+                batch[key][rows] = batch[key][rows][:, goal_perm]
 
     def mix_slices(self, real: np.ndarray, future: np.ndarray) -> np.ndarray:
         """The relabelled goals: ``future`` whole (HER), or per slice ``real`` or ``future`` (multi-criteria)."""

@@ -102,6 +102,7 @@ class HerConfig:
         "stage_snapshots",
         "relabel",
         "layout",
+        "swap_cubes",
     )
     """Fields added after committed results: part of a trial's settings (and id) only when not default."""
     init_from: str = ""
@@ -127,6 +128,11 @@ class HerConfig:
     "separated" keeps all four apart by 8 cm; "fetch" draws targets independently of the cubes, as
     gymnasium-robotics' Fetch tasks do, so a cube may start near its own target. Evaluation always uses
     the standard ("separated") reset."""
+    swap_cubes: float = 0.0
+    """A lever (not the paper's): probability that a sampled transition of A2 or T has its two cubes
+    exchanged, in the observation and in both goals, before its reward is computed (eq. 6 is symmetric in
+    the cubes), so what the flat network learns of one cube's slots it learns of the other's (A1's reward
+    counts cube 1 only, so A1 batches are left alone). 0: off."""
     stage_snapshots: bool = False
     """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's
     end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
@@ -145,6 +151,8 @@ def _check(config: HerConfig) -> None:
         raise ValueError("need 0 < delta_end <= delta_start")
     if config.relabel not in ("joint", "per_cube"):
         raise ValueError(f"relabel must be 'joint' or 'per_cube', got {config.relabel!r}")
+    if not 0.0 <= config.swap_cubes <= 1.0:
+        raise ValueError(f"swap_cubes must be a probability in [0, 1], got {config.swap_cubes!r}")
     if config.layout not in envs.LAYOUTS:
         raise ValueError(f"layout must be one of {envs.LAYOUTS}, got {config.layout!r}")
 
@@ -221,6 +229,11 @@ class HerFamilyMethod(Method):
             "compute_reward": lambda ag, g: reward_env.compute_reward(ag, g, None),
             "shaping": staged_potential(gamma, cfg.shaping_scale) if cfg.shaping_scale > 0 else None,
         }
+        if cfg.swap_cubes > 0.0:
+            if not two_cube:
+                raise ValueError(f"swap_cubes applies to the two-cube tasks only, not {env_id}")
+            symmetric = lambda: reward_env.task in envs.SYMMETRIC_TASKS  # noqa: E731
+            buffer_kwargs["swap"] = (cfg.swap_cubes, envs.CUBE_SWAP_OBS, envs.CUBE_SWAP_GOAL, symmetric)
         if cfg.relabel == "per_cube":
             if not two_cube:
                 raise ValueError(f"relabel='per_cube' applies to the two-cube tasks only, not {env_id}")

@@ -139,3 +139,58 @@ def test_levers_unset_leave_trial_ids_alone_and_set_change_them() -> None:
     assert "relabel" not in plain and "layout" not in plain
     assert resolved_config("tatd_her", {"relabel": "per_cube"})["relabel"] == "per_cube"
     assert resolved_config("tatd_her", {"layout": "fetch"})["layout"] == "fetch"
+
+
+def test_cube_swap_permutation_is_the_observation_of_the_cubes_exchanged() -> None:
+    import mujoco
+
+    env = TwoCubeEnv(task="A2")
+    obs, _ = env.reset(seed=4)
+    for _ in range(5):  # let the cubes and the arm move a little, so no entry is trivially equal
+        env.step(np.array([0.3, -0.2, 0.1, 0.5]))
+    mujoco.mj_forward(env.model, env.data)  # a step's observation reads the kinematics before its integration
+    obs = env._get_obs()
+    qpos = env.data.qpos.copy()
+    c1, c2 = (slice(a, a + 7) for a in env._cube_qpos)
+    env.data.qpos[c1], env.data.qpos[c2] = qpos[c2], qpos[c1]
+    qvel = env.data.qvel.copy()
+    v1, v2 = (
+        slice(a, a + 6)
+        for a in env.model.jnt_dofadr[[env._model_names.joint_name2id[f"object{i}:joint"] for i in (0, 1)]]
+    )
+    env.data.qvel[v1], env.data.qvel[v2] = qvel[v2], qvel[v1]
+    mujoco.mj_forward(env.model, env.data)
+    swapped = env._get_obs()
+    np.testing.assert_allclose(obs["observation"][envs.CUBE_SWAP_OBS], swapped["observation"], atol=1e-6)
+    np.testing.assert_allclose(obs["achieved_goal"][envs.CUBE_SWAP_GOAL], swapped["achieved_goal"], atol=1e-9)
+    assert sorted(envs.CUBE_SWAP_OBS) == list(range(envs.OBS_DIM))
+
+
+@pytest.mark.parametrize("task", ["A1", "A2"])
+def test_swap_cubes_exchanges_a_share_of_the_batch_on_symmetric_tasks_only(task: str) -> None:
+    method = methods.make_method("tatd_her", {**TINY_HER, "stages": [task], "swap_cubes": 0.5, "her_k": 0})
+    model, _ = method.build(task, Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
+    buf = model.replay_buffer
+    target = np.array([1.3, 0.7, 0.42, 1.2, 0.9, 0.42])
+    cubes = target + np.array([0.001, 0, 0, 0.2, 0, 0])  # cube 1 placed, cube 2 20 cm off
+    buf.add_episode(
+        {
+            "obs": np.tile(np.arange(envs.OBS_DIM, dtype=float), (H + 1, 1)),
+            "achieved_goal": np.repeat(cubes[None], H + 1, 0),
+            "desired_goal": np.repeat(target[None], H + 1, 0),
+            "actions": np.zeros((H, 4)),
+            "rewards": -np.ones(H),
+        }
+    )
+    np.random.seed(2)
+    batch = buf.sample(2000)
+    swapped = batch.observations["observation"].numpy()[:, 3] == 6
+    assert np.all(batch.next_observations["observation"].numpy()[:, 3][swapped] == 6)
+    goal = batch.observations["desired_goal"].numpy()
+    if task == "A1":  # eq. (5) counts cube 1 only: swapping would change the task, so nothing is swapped
+        assert not swapped.any() and np.all(batch.rewards.numpy() == 0)
+        return
+    assert 0.45 < swapped.mean() < 0.55
+    assert np.allclose(goal[swapped][:, :3], target[3:], atol=1e-6)
+    assert np.allclose(batch.observations["achieved_goal"].numpy()[swapped][:, 3:], cubes[:3], atol=1e-6)
+    assert np.all(batch.rewards.numpy() == -1)  # eq. (6) is symmetric: still one cube off, either way
