@@ -234,6 +234,15 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self.delta = check_delta(delta)
         self.distance_threshold = self.delta
 
+    def goal_workspace(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std of a goal (both cubes' slices) over the family's whole workspace, whatever the task:
+        x and y uniform within :data:`OBJ_RANGE` of the gripper's start, z uniform from the table to the
+        highest air target. Fixed goal statistics that do not drift when a curriculum changes the task."""
+        low = np.array([*(self.initial_gripper_xpos[:2] - OBJ_RANGE), self.height_offset])
+        high = np.array([*(self.initial_gripper_xpos[:2] + OBJ_RANGE), self.height_offset + AIR_HEIGHT[1]])
+        mean, std = (low + high) / 2, (high - low) / np.sqrt(12.0)
+        return np.tile(mean, 2), np.tile(std, 2)
+
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
         """The env's reward under the current task and ``delta``, vectorised over any leading batch shape."""
         return REWARDS[self.reward_kind](achieved_goal, desired_goal, self.task, self.delta)

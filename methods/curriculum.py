@@ -29,6 +29,20 @@ def delta_schedule(i: int, anneal_iters: int, d0: float, dn: float) -> float:
 
 
 @dataclass(frozen=True)
+class SuccessRule:
+    """A lever (not the paper's eq. 1): delta shrinks by one of ``rungs`` equal steps from D_k0 to D_kn
+    whenever the training success at the current delta, over at least the last ``window`` finished
+    training episodes since the previous step, reaches ``level``; each stage starts again at D_k0."""
+
+    level: float = 0.5
+    """Training success (at the current delta) that moves delta one rung down."""
+    rungs: int = 20
+    """Equal steps from D_k0 to D_kn."""
+    window: int = 64
+    """Finished training episodes since the last step that the success is measured over."""
+
+
+@dataclass(frozen=True)
 class Stage:
     """One stage of the curriculum: a task trained for at most ``steps`` env steps."""
 
@@ -42,9 +56,21 @@ class Curriculum:
     when the runner's evaluation of the stage at the nominal delta reaches ``converge_threshold``.
     The last stage never ends early."""
 
-    def __init__(self, stages: Sequence[Stage], d0: float, dn: float, converge_threshold: float | None) -> None:
+    def __init__(
+        self,
+        stages: Sequence[Stage],
+        d0: float,
+        dn: float,
+        converge_threshold: float | None,
+        success_rule: SuccessRule | None = None,
+    ) -> None:
         if not stages:
             raise ValueError("a curriculum needs at least one stage")
+        self.success_rule = success_rule
+        self.rung = 0
+        """Steps of delta taken in this stage (``success_rule`` only)."""
+        self.recent: list[bool] = []
+        """Training episodes' successes since the last step of delta (``success_rule`` only)."""
         self.stages = list(stages)
         self.d0, self.dn = d0, dn
         self.converge_threshold = converge_threshold
@@ -59,6 +85,9 @@ class Curriculum:
 
     @property
     def delta(self) -> float:
+        rule = self.success_rule
+        if rule is not None:
+            return self.dn if self.rung >= rule.rungs else self.d0 + (self.dn - self.d0) * self.rung / rule.rungs
         return delta_schedule(self.cycle, self.stage.anneal_cycles, self.d0, self.dn)
 
     def observe(self, metrics: Mapping[str, float] | None) -> None:
@@ -67,14 +96,23 @@ class Curriculum:
         if thr is not None and metrics and metrics.get("success_stage", 0.0) >= thr:
             self.converged = True
 
-    def end_cycle(self, num_timesteps: int) -> bool:
-        """Advance one iteration; move to the next stage when this one is done. Returns True on a switch."""
+    def end_cycle(self, num_timesteps: int, successes: Sequence[bool] = ()) -> bool:
+        """Advance one iteration, given the successes of the training episodes it finished; move to the next
+        stage when this one is done. Returns True on a switch."""
         self.cycle += 1
+        rule = self.success_rule
+        if rule is not None and self.rung < rule.rungs:
+            self.recent.extend(bool(s) for s in successes)
+            if len(self.recent) >= rule.window and np.mean(self.recent[-rule.window :]) >= rule.level:
+                self.rung += 1
+                self.recent = []
         last = self.k == len(self.stages) - 1
         over = num_timesteps - self.stage_start >= self.stage.steps
         if not last and (over or self.converged):
             self.k += 1
             self.cycle = 0
+            self.rung = 0
+            self.recent = []
             self.stage_start = num_timesteps
             self.converged = False
             return True
@@ -109,6 +147,8 @@ class TrainingCallback(BaseCallback):
         """Called with a finished stage's task at the start of the next cycle, once the last cycle's updates
         are done (where a saved state is whole), e.g. to keep a snapshot of the state at the switch."""
         self._cycle_start = True
+        self.cycle_successes: list[bool] = []
+        """Successes (at the training delta) of the training episodes finished in the current cycle."""
         self._collected = False
         """Whether a cycle was collected since the last curriculum step (none yet after a (re)start)."""
 
@@ -162,6 +202,8 @@ class TrainingCallback(BaseCallback):
                 info = self.locals["infos"][i]
                 if "moved_cube2" in info:
                     self.moved_cube2.append(info["moved_cube2"] > envs.MOVED)
+                if "is_success" in info:
+                    self.cycle_successes.append(bool(info["is_success"]))
         if self.num_timesteps >= self.next_eval:
             self.checkpoint()
             while self.next_eval <= self.num_timesteps:
@@ -173,7 +215,9 @@ class TrainingCallback(BaseCallback):
         # one's start), so every update runs under the task and delta its data was collected with.
         if self._collected and self.curriculum is not None:
             task = self.stage
-            if self.curriculum.end_cycle(self.num_timesteps):
+            switched = self.curriculum.end_cycle(self.num_timesteps, self.cycle_successes)
+            self.cycle_successes = []
+            if switched:
                 if self.on_stage_end is not None:
                     self.on_stage_end(task)
                 self._apply()

@@ -23,8 +23,8 @@ from methods import state
 from methods.base import Budget, CheckpointFn, Method, Policy, TrainingInterrupted
 from methods.buffer import CurriculumHerBuffer, ShapingFn
 from methods.core import HerDDPG
-from methods.curriculum import Curriculum, Stage, TrainingCallback
-from methods.network import policy_kwargs
+from methods.curriculum import Curriculum, Stage, SuccessRule, TrainingCallback
+from methods.network import FixedMeanStd, policy_kwargs
 from methods.policy import SB3Policy
 
 
@@ -91,6 +91,17 @@ class HerConfig:
     """D_kn of eq. (1): the nominal threshold each stage anneals to (0.5 cm)."""
     anneal_fraction: float = 0.5
     """I_k as a fraction of each stage's budget, in cycles (the paper does not give I_k)."""
+    delta_rule: str = "linear"
+    """How delta moves from ``delta_start`` to ``delta_end`` in a stage: "linear", eq. (1) over
+    ``anneal_fraction`` of the stage; or "success", a lever (not the paper's): one of ``delta_rungs`` steps
+    down whenever the training success at the current delta over ``delta_window`` episodes reaches
+    ``delta_level`` (``methods.curriculum.SuccessRule``)."""
+    delta_level: float = 0.5
+    """Training success that moves delta one step down ("success" rule)."""
+    delta_rungs: int = 20
+    """Equal steps from delta_start to delta_end ("success" rule)."""
+    delta_window: int = 64
+    """Training episodes since the last step that the success is measured over ("success" rule)."""
     stage_shares: tuple[float, ...] = ()
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
@@ -103,6 +114,11 @@ class HerConfig:
         "relabel",
         "layout",
         "swap_cubes",
+        "delta_rule",
+        "delta_level",
+        "delta_rungs",
+        "delta_window",
+        "goal_norm",
     )
     """Fields added after committed results: part of a trial's settings (and id) only when not default."""
     init_from: str = ""
@@ -133,6 +149,11 @@ class HerConfig:
     exchanged, in the observation and in both goals, before its reward is computed (eq. 6 is symmetric in
     the cubes), so what the flat network learns of one cube's slots it learns of the other's (A1's reward
     counts cube 1 only, so A1 batches are left alone). 0: off."""
+    goal_norm: str = "running"
+    """Goal statistics of the normaliser: "running", HER's running mean and std of achieved and desired
+    goals; or "workspace", a lever (not the paper's): fixed statistics of the two-cube workspace
+    (``TwoCubeEnv.goal_workspace``), so that T's air targets are not clipped to one height by statistics
+    gathered on A1's and A2's table-top goals (std ~ the 1 cm floor in z)."""
     stage_snapshots: bool = False
     """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's
     end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
@@ -149,12 +170,40 @@ def _check(config: HerConfig) -> None:
         raise ValueError("stage_shares must have one entry per stage")
     if not 0 < config.delta_end <= config.delta_start:
         raise ValueError("need 0 < delta_end <= delta_start")
+    _check_levers(config)
+
+
+def _check_levers(config: HerConfig) -> None:
+    """The research levers' settings (issue #18)."""
     if config.relabel not in ("joint", "per_cube"):
         raise ValueError(f"relabel must be 'joint' or 'per_cube', got {config.relabel!r}")
+    if config.delta_rule not in ("linear", "success"):
+        raise ValueError(f"delta_rule must be 'linear' or 'success', got {config.delta_rule!r}")
+    if not 0.0 < config.delta_level <= 1.0 or config.delta_rungs < 1 or config.delta_window < 1:
+        raise ValueError("need 0 < delta_level <= 1, delta_rungs >= 1 and delta_window >= 1")
     if not 0.0 <= config.swap_cubes <= 1.0:
         raise ValueError(f"swap_cubes must be a probability in [0, 1], got {config.swap_cubes!r}")
+    if config.goal_norm not in ("running", "workspace"):
+        raise ValueError(f"goal_norm must be 'running' or 'workspace', got {config.goal_norm!r}")
     if config.layout not in envs.LAYOUTS:
         raise ValueError(f"layout must be one of {envs.LAYOUTS}, got {config.layout!r}")
+
+
+ENV_LEVERS = ("placed_start", "reward", "layout")
+"""Settings that are the training env's own (``TwoCubeEnv`` arguments)."""
+TWO_CUBE_LEVERS = (*ENV_LEVERS, "goal_norm", "relabel", "swap_cubes")
+"""Settings that only the two-cube tasks can take."""
+
+
+def lever_buffer_kwargs(cfg: HerConfig, reward_env: Any) -> dict[str, Any]:
+    """The replay buffer's arguments for the relabelling and symmetry levers (none when both are off)."""
+    kwargs: dict[str, Any] = {}
+    if cfg.swap_cubes > 0.0:
+        symmetric = lambda: reward_env.task in envs.SYMMETRIC_TASKS  # noqa: E731
+        kwargs["swap"] = (cfg.swap_cubes, envs.CUBE_SWAP_OBS, envs.CUBE_SWAP_GOAL, symmetric)
+    if cfg.relabel == "per_cube":
+        kwargs["goal_slices"] = 2
+    return kwargs
 
 
 def staged_potential(gamma: float, scale: float) -> ShapingFn:
@@ -207,11 +256,12 @@ class HerFamilyMethod(Method):
         two_cube = stages[-1] in envs.TASKS
         env_id = envs.env_id(stages[0]) if two_cube else stages[0]
         env_kwargs: dict[str, Any] = {"task_or_env_id": env_id}
-        for field in ("placed_start", "reward", "layout"):
+        for field in TWO_CUBE_LEVERS:
             if getattr(cfg, field) != getattr(HerConfig, field):
                 if not two_cube:
                     raise ValueError(f"{field} applies to the two-cube tasks only, not {env_id}")
-                env_kwargs[field] = getattr(cfg, field)
+                if field in ENV_LEVERS:
+                    env_kwargs[field] = getattr(cfg, field)
         vec_env = make_vec_env(
             envs.make_env,
             n_envs=cfg.n_envs,
@@ -229,15 +279,7 @@ class HerFamilyMethod(Method):
             "compute_reward": lambda ag, g: reward_env.compute_reward(ag, g, None),
             "shaping": staged_potential(gamma, cfg.shaping_scale) if cfg.shaping_scale > 0 else None,
         }
-        if cfg.swap_cubes > 0.0:
-            if not two_cube:
-                raise ValueError(f"swap_cubes applies to the two-cube tasks only, not {env_id}")
-            symmetric = lambda: reward_env.task in envs.SYMMETRIC_TASKS  # noqa: E731
-            buffer_kwargs["swap"] = (cfg.swap_cubes, envs.CUBE_SWAP_OBS, envs.CUBE_SWAP_GOAL, symmetric)
-        if cfg.relabel == "per_cube":
-            if not two_cube:
-                raise ValueError(f"relabel='per_cube' applies to the two-cube tasks only, not {env_id}")
-            buffer_kwargs["goal_slices"] = 2
+        buffer_kwargs.update(lever_buffer_kwargs(cfg, reward_env))
         demo_buffer = self.demo_buffer(vec_env, stages[-1], seed, buffer_kwargs) if cfg.demos > 0 else None
         model = HerDDPG(
             "MultiInputPolicy",
@@ -270,6 +312,9 @@ class HerFamilyMethod(Method):
             seed=seed,
             device="cpu",
         )
+        if cfg.goal_norm == "workspace":
+            model.normalizer.goal = FixedMeanStd(*reward_env.goal_workspace())
+            model.normalizer.apply(model.policy)
         curriculum = None
         if two_cube:
             steps = self.stage_budgets(stages, budget)
@@ -278,6 +323,9 @@ class HerFamilyMethod(Method):
                 cfg.delta_start,
                 cfg.delta_end,
                 cfg.converge_threshold,
+                SuccessRule(cfg.delta_level, cfg.delta_rungs, cfg.delta_window)
+                if cfg.delta_rule == "success"
+                else None,
             )
         return model, curriculum
 

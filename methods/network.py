@@ -51,6 +51,25 @@ class RunningMeanStd:
         return np.sqrt(np.maximum(self.eps**2, var))
 
 
+class FixedMeanStd(RunningMeanStd):
+    """Statistics fixed in advance (e.g. from a task family's workspace): :meth:`update` leaves them be."""
+
+    def __init__(self, mean: np.ndarray, std: np.ndarray) -> None:
+        super().__init__(len(mean), eps=0.0)
+        self._mean, self._std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
+
+    def update(self, x: np.ndarray) -> None:
+        pass
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self._mean
+
+    @property
+    def std(self) -> np.ndarray:
+        return self._std
+
+
 class GoalNormalizer:
     """HER's two statistics: one for the observation, one goal statistic fed by achieved and desired goals.
     :meth:`apply` writes them into every normaliser of a policy (online and target networks alike)."""

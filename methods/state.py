@@ -92,7 +92,9 @@ def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Pa
         "buffer": {"pos": buf.pos, "full": buf.full, "rows": rows},
         "ep_info_buffer": model.ep_info_buffer,
         "ep_success_buffer": model.ep_success_buffer,
-        "curriculum": None if cur is None else {k: getattr(cur, k) for k in ("k", "cycle", "stage_start", "converged")},
+        "curriculum": None
+        if cur is None
+        else {k: getattr(cur, k) for k in ("k", "cycle", "stage_start", "converged", "rung", "recent")},
         "callback": {k: getattr(callback, k) for k in ("next_eval", "last_eval_step", "history", "moved_cube2")},
         "numpy_rng": np.random.get_state(),
         "torch_rng": th.get_rng_state(),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,7 @@ import methods
 from envs.two_cube import MIN_SEPARATION, TwoCubeEnv
 from methods.base import Budget
 from methods.buffer import CurriculumHerBuffer
+from methods.curriculum import TrainingCallback
 from protocols.trials import resolved_config
 
 TINY_HER = {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 1, "batch_per_env": 32, "buffer_size": 2_000}
@@ -194,3 +197,72 @@ def test_swap_cubes_exchanges_a_share_of_the_batch_on_symmetric_tasks_only(task:
     assert np.allclose(goal[swapped][:, :3], target[3:], atol=1e-6)
     assert np.allclose(batch.observations["achieved_goal"].numpy()[swapped][:, 3:], cubes[:3], atol=1e-6)
     assert np.all(batch.rewards.numpy() == -1)  # eq. (6) is symmetric: still one cube off, either way
+
+
+def test_success_rule_steps_delta_down_only_when_training_succeeds_and_restarts_each_stage() -> None:
+    from methods.curriculum import Curriculum, Stage, SuccessRule
+
+    cur = Curriculum([Stage("A1", 10_000, 0), Stage("A2", 10_000, 0)], 0.05, 0.005, None, SuccessRule(0.5, 3, 4))
+    assert cur.delta == pytest.approx(0.05)
+    cur.end_cycle(100, [True, False, False, False])  # 0.25 < 0.5: stays
+    assert cur.delta == pytest.approx(0.05)
+    cur.end_cycle(200, [True, True, True, True])  # the last 4 reach 1.0: one rung down
+    assert cur.delta == pytest.approx(0.035) and cur.recent == []
+    cur.end_cycle(300, [True, True])  # fewer than the window since the step: stays
+    assert cur.delta == pytest.approx(0.035)
+    for step in (400, 500, 600):
+        cur.end_cycle(step, [True] * 4)
+    assert cur.delta == pytest.approx(0.005)  # three rungs: at D_kn, and no further
+    cur.end_cycle(700, [True] * 4)
+    assert cur.delta == pytest.approx(0.005)
+    assert cur.end_cycle(10_000) and cur.stage.task == "A2" and cur.delta == pytest.approx(0.05)
+
+
+def test_success_rule_reads_the_training_episodes_of_a_run() -> None:
+    """Through the method: at a delta every episode meets (1 m), delta steps down every window."""
+    method = methods.make_method(
+        "tatd_her",
+        {**TINY_HER, "stages": ["A1"], "delta_start": 1.0, "delta_end": 0.5, "delta_rule": "success"}
+        | {"delta_rungs": 2, "delta_window": 1, "delta_level": 1.0},
+    )
+    calls: list = []
+    method.train("A1", Budget(600, 150), 0, on_checkpoint=lambda s, p, e: calls.append(e["delta"]))
+    assert calls == pytest.approx([1.0, 0.75, 0.5, 0.5])
+
+
+class _StatsAtSwitchToT(TrainingCallback):
+    """Records the goal statistics (the normaliser's and the networks') at the start of T's first cycle."""
+
+    seen: list
+
+    def _on_rollout_start(self) -> None:
+        super()._on_rollout_start()
+        if self.stage == "T" and not self.seen:
+            model: Any = self.model
+            ext = model.actor.features_extractor
+            self.seen.append(
+                (model.normalizer.goal.mean.copy(), model.normalizer.goal.std.copy(), ext.goal_std.numpy().copy())
+            )
+
+
+def test_goal_statistics_after_a_switch_to_t_clip_air_targets_unless_fixed_to_the_workspace() -> None:
+    """The normaliser after A1 -> A2, as T begins: HER's running goal statistics have seen table-top goals
+    only, so goal 2's height has the 1 cm floor as its std and every air target clips to one value; the
+    workspace statistics keep air targets 5-30 cm up apart."""
+    budget = Budget(1200, 600, {"A1": 300, "A2": 300, "T": 600})
+    clipped = {}
+    for goal_norm in ("running", "workspace"):
+        method = methods.make_method("tatd_her", {**TINY_HER, "goal_norm": goal_norm})
+        model, curriculum = method.build("T", budget, seed=0, workdir=None)  # type: ignore[attr-defined]
+        callback = _StatsAtSwitchToT(10**9, None, curriculum)
+        callback.seen = []
+        model.learn(1200, callback=callback)
+        mean, std, used = callback.seen[0]
+        np.testing.assert_allclose(used, std, rtol=1e-6)  # what the networks use
+        rest = envs.TwoCubeEnv().height_offset
+        heights = (rest + np.array([0.05, 0.15, 0.30]) - mean[5]) / std[5]
+        clipped[goal_norm] = np.clip(heights, -5, 5)
+        if goal_norm == "running":
+            assert std[5] == pytest.approx(0.01)  # the floor: no table-top goal varies in height
+    assert np.ptp(clipped["running"]) < 1e-3  # 5, 15 and 30 cm up look alike
+    assert np.all(np.diff(clipped["workspace"]) > 0.5) and np.all(np.abs(clipped["workspace"]) < 5)
