@@ -66,6 +66,9 @@ gymnasium-robotics' Fetch tasks draw them, targets independent of the cubes; onl
 two targets are kept :data:`MIN_SEPARATION` apart (no overlap), so a cube can start on or near its own
 target (free starts at a coarse delta) or on the other cube's."""
 
+PLACED_CUBES = ("cube1", "either")
+"""Which cube a placed start places (``placed_cube``)."""
+
 PLACED_START_TASKS = ("A2", "T")
 """Tasks where ``placed_start`` applies: those with a second cube to place after the first."""
 
@@ -179,6 +182,9 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         reset and its random draws exactly.
     :param reward: ``"sparse"`` (the paper's, the default) or ``"per_cube"`` (a working variant, see
         :func:`per_cube_reward`); success and ``info["is_success"]`` are the same under both.
+    :param placed_cube: which cube a placed start places: ``"cube1"`` (the default) or ``"either"``, a
+        lever after Lanier et al.'s resets with some blocks placed: on ``A2`` cube 1 or cube 2 at random
+        (so either can be the one left to place); on ``T`` always cube 1 (an air target holds no cube).
     :param layout: one of :data:`LAYOUTS` (``"separated"``, the default, keeps its random draws exactly).
     :param kwargs: passed to the Fetch base (``render_mode``, ``width``, ``height``...).
     """
@@ -190,8 +196,12 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         placed_start: float = 0.0,
         reward: str = "sparse",
         layout: str = "separated",
+        placed_cube: str = "cube1",
         **kwargs: Any,
     ) -> None:
+        if placed_cube not in PLACED_CUBES:
+            raise ValueError(f"unknown placed_cube {placed_cube!r}: expected one of {PLACED_CUBES}")
+        self.placed_cube = placed_cube
         if layout not in LAYOUTS:
             raise ValueError(f"unknown layout {layout!r}: expected one of {LAYOUTS}")
         self.layout = layout
@@ -218,7 +228,14 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
             **kwargs,
         )
         EzPickle.__init__(
-            self, task=task, delta=delta, placed_start=placed_start, reward=reward, layout=layout, **kwargs
+            self,
+            task=task,
+            delta=delta,
+            placed_start=placed_start,
+            reward=reward,
+            layout=layout,
+            placed_cube=placed_cube,
+            **kwargs,
         )
 
     # Task and difficulty
@@ -289,8 +306,12 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self.data.qvel[:] = self.initial_qvel
         cubes, self.goal = self._sample_layout()
         if self.placed_start > 0.0 and self.task in PLACED_START_TASKS and self.np_random.random() < self.placed_start:
-            if np.linalg.norm(cubes[1] - self.goal[:3]) >= MIN_SEPARATION:  # always so in "separated"
-                cubes[0] = self.goal[:3]  # cube 1 starts on its target
+            cube = 0
+            if self.placed_cube == "either" and self.task == "A2":
+                cube = int(self.np_random.integers(2))
+            other = cubes[1 - cube]
+            if np.linalg.norm(other - self.goal[3 * cube : 3 * cube + 3]) >= MIN_SEPARATION:  # always, "separated"
+                cubes[cube] = self.goal[3 * cube : 3 * cube + 3]  # the cube starts on its target
         for adr, pos in zip(self._cube_qpos, cubes, strict=True):
             self.data.qpos[adr : adr + 2] = pos[:2]
         mujoco.mj_forward(self.model, self.data)

@@ -119,6 +119,7 @@ class HerConfig:
         "delta_rungs",
         "delta_window",
         "goal_norm",
+        "placed_cube",
     )
     """Fields added after committed results: part of a trial's settings (and id) only when not default."""
     init_from: str = ""
@@ -130,6 +131,10 @@ class HerConfig:
     """Probability that a training episode of A2 or T starts with cube 1 already on its target, leaving
     only cube 2 to place (a reset to a demonstration's midway state, after Nair et al.'s resets to demo
     states). Evaluation always uses the standard reset. 0: the standard reset only."""
+    placed_cube: str = "cube1"
+    """Which cube a placed start places (``envs.TwoCubeEnv``): "cube1", or "either", a lever after Lanier et
+    al.'s resets with blocks placed: on A2 cube 1 or cube 2 at random (on T cube 1: an air target holds no
+    cube)."""
     reward: str = "sparse"
     """Training reward of the two-cube tasks: "sparse", the paper's eq. (5)/(6); or "per_cube", a working
     variant (not the paper's) that pays each required cube's share, so placing cube 1 alone earns -0.5 on
@@ -185,11 +190,13 @@ def _check_levers(config: HerConfig) -> None:
         raise ValueError(f"swap_cubes must be a probability in [0, 1], got {config.swap_cubes!r}")
     if config.goal_norm not in ("running", "workspace"):
         raise ValueError(f"goal_norm must be 'running' or 'workspace', got {config.goal_norm!r}")
+    if config.placed_cube not in ("cube1", "either"):
+        raise ValueError(f"placed_cube must be 'cube1' or 'either', got {config.placed_cube!r}")
     if config.layout not in envs.LAYOUTS:
         raise ValueError(f"layout must be one of {envs.LAYOUTS}, got {config.layout!r}")
 
 
-ENV_LEVERS = ("placed_start", "reward", "layout")
+ENV_LEVERS = ("placed_start", "reward", "layout", "placed_cube")
 """Settings that are the training env's own (``TwoCubeEnv`` arguments)."""
 TWO_CUBE_LEVERS = (*ENV_LEVERS, "goal_norm", "relabel", "swap_cubes")
 """Settings that only the two-cube tasks can take."""

@@ -266,3 +266,22 @@ def test_goal_statistics_after_a_switch_to_t_clip_air_targets_unless_fixed_to_th
             assert std[5] == pytest.approx(0.01)  # the floor: no table-top goal varies in height
     assert np.ptp(clipped["running"]) < 1e-3  # 5, 15 and 30 cm up look alike
     assert np.all(np.diff(clipped["workspace"]) > 0.5) and np.all(np.abs(clipped["workspace"]) < 5)
+
+
+def test_placed_cube_either_places_cube_1_or_cube_2_on_a2_and_cube_1_on_t() -> None:
+    placed = {}
+    for task in ("A2", "T"):
+        env = TwoCubeEnv(task=task, placed_start=1.0, placed_cube="either")
+        counts = [0, 0]
+        for seed in range(60):
+            obs, _ = env.reset(seed=seed)
+            dist = np.linalg.norm(obs["achieved_goal"].reshape(2, 3) - obs["desired_goal"].reshape(2, 3), axis=1)
+            assert (dist < 1e-6).sum() == 1  # exactly one cube starts on its target
+            counts[int(np.argmin(dist))] += 1
+        placed[task] = counts
+    assert placed["T"] == [60, 0] and min(placed["A2"]) >= 15
+    standard = TwoCubeEnv(task="A2", placed_start=1.0)
+    obs, _ = standard.reset(seed=0)
+    assert np.linalg.norm(obs["achieved_goal"][:3] - obs["desired_goal"][:3]) < 1e-6  # default: cube 1
+    with pytest.raises(ValueError, match="unknown placed_cube"):
+        TwoCubeEnv(placed_cube="cube2")
