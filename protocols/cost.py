@@ -13,6 +13,10 @@ EVAL_STEPS_PER_SECOND = 1000.0
 EPISODE_STEPS = 150
 """Assumed evaluation episode length (the paper's H = 150 for the two-cube task)."""
 
+LOCAL_LIMIT_HOURS = 2.0
+"""Estimated wall-clock hours beyond which ``tatd run`` on the local backend starts nothing without
+``--yes`` (the ``paper`` protocol is ~92 h on 2 cores: a cluster's work)."""
+
 
 @dataclass(frozen=True)
 class Cost:

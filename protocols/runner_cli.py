@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from protocols.cost import LOCAL_LIMIT_HOURS
+
 METHODS_MODULE_ENV = "TATD_METHODS_MODULE"
 """Environment variable naming the module with ``REGISTRY``/``make_method`` (default ``methods``; tests
 point it at their fake methods)."""
@@ -29,6 +31,11 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     run.add_argument("--out", type=Path, help="results folder (default results/PROTOCOL_NAME)")
     run.add_argument("--tensorboard", action="store_true", help="ask methods for TensorBoard logs")
     run.add_argument("--dry-run", action="store_true", help="validate, list trials and cost, run nothing")
+    run.add_argument(
+        "--yes",
+        action="store_true",
+        help=f"start a local run even when its estimate exceeds {LOCAL_LIMIT_HOURS:g} h (default: refuse)",
+    )
     run.set_defaults(func=cmd_run)
 
     status = sub.add_parser("status", help="what a results store holds: done, running, failed")
@@ -91,7 +98,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"protocol {protocol.name} ({protocol.path}): {len(trials)} trials, {len(done)} already done, "
         f"{len(todo)} to run with {workers} workers x {args.threads} threads ({args.backend}) -> {out}"
     )
-    print(estimate.line(cores if args.backend == "local" else len(todo)))
+    slots = min(workers, cores) if args.backend == "local" else len(todo)
+    print(estimate.line(slots))
+    if args.backend == "local" and todo:
+        print(
+            f"on a Ray cluster, one CPU per trial (about {estimate.wall_hours(len(todo)):.2f} h on {len(todo)} "
+            f"CPUs): `ray start --head --num-cpus {len(todo)}`, then `{ray_command(args, out)}`"
+        )
+    if args.backend == "local" and not args.dry_run and not args.yes and estimate.wall_hours(slots) > LOCAL_LIMIT_HOURS:
+        raise ValueError(
+            f"estimated {estimate.wall_hours(slots):.1f} h on {slots} local cores, beyond the "
+            f"{LOCAL_LIMIT_HOURS:g} h a local run starts without asking: add --yes (make: YES=1) to start it "
+            "here anyway, or run it on Ray as printed above"
+        )
     if args.dry_run:
         for trial in trials:
             print(f"  {trial.id}  {trial.method:<18} seed {trial.seed}  {trial.total_steps} steps")
@@ -121,6 +140,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(line)
     print(f"status: tatd status {out}    report: tatd report {out}")
     return 0 if summary.ok else 1
+
+
+def ray_command(args: argparse.Namespace, out: Path) -> str:
+    """The ``tatd run`` command that runs the same trials into the same folder on a Ray cluster."""
+    command = ["tatd", "run", args.protocol]
+    if args.methods:
+        command += ["--methods", ",".join(args.methods)]
+    if args.seeds:
+        command += ["--seeds", ",".join(map(str, args.seeds))]
+    return shlex.join([*command, "--backend", "ray", "--address", "auto", "--out", str(out)])
 
 
 def cmd_status(args: argparse.Namespace) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -208,6 +209,29 @@ def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path: Path, capsys
     assert cli.main(["status", str(out)]) == 0
     status = capsys.readouterr().out
     assert "2 done, 2 failed" in status and "RuntimeError: fake failure" in status
+
+
+def test_a_local_run_far_beyond_the_machine_starts_only_with_yes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # 400 steps at 0.05 steps/s (+ 12 s of evaluation): 2.2 h for the one trial, over the 2 h local limit
+    path = protocol_file(tmp_path, **{"steps_per_second = 1000.0": "steps_per_second = 0.05"})
+    out = tmp_path / "out"
+    args = ["run", str(path), "--out", str(out), "--methods", "fake_flat", "--seeds", "0", "--workers", "1"]
+    assert cli.main(args) == 2
+    captured = capsys.readouterr()
+    assert captured.err.strip() == (
+        "tatd run: error: estimated 2.2 h on 1 local cores, beyond the 2 h a local run starts without asking: "
+        "add --yes (make: YES=1) to start it here anyway, or run it on Ray as printed above"
+    )
+    ray = shlex.join(["tatd", "run", str(path), "--methods", "fake_flat", "--seeds", "0", "--backend", "ray"])
+    assert "estimated cost: 1 trials, 2.23 CPU-hours (about 2.23 h on 1 cores)" in captured.out
+    assert f"`ray start --head --num-cpus 1`, then `{ray} --address auto --out {shlex.quote(str(out))}`" in captured.out
+    assert not out.exists()  # nothing started, nothing written
+    assert cli.main([*args, "--dry-run"]) == 0  # an estimate alone needs no confirmation
+    assert "--num-cpus 1" in capsys.readouterr().out and not out.exists()
+    assert cli.main([*args, "--yes"]) == 0
+    assert store.trial_state(out / "fake_flat/seed-0").status == "done"
 
 
 def wait_for(predicate, timeout: float = 240.0) -> None:  # type: ignore[no-untyped-def]
