@@ -15,6 +15,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -106,12 +107,19 @@ def summary_table(
     return pd.DataFrame(rows), aggs, improvement, scores
 
 
+def _unfinished(row: Any) -> str:
+    """``METHOD seed S (STATUS)``, with the first line of a failed trial's error."""
+    lines = row.error.splitlines() if row.status == "failed" and isinstance(row.error, str) else []
+    reason = f": {lines[0]}" if lines else ""
+    return f"{row.method} seed {row.seed} ({row.status}{reason})"
+
+
 def banners(trials: pd.DataFrame) -> list[str]:
     """Warnings: unfinished or failed trials; a budget below the paper protocol's."""
     out = []
     unfinished = trials[trials["status"] != "done"]
     if not unfinished.empty:
-        listed = ", ".join(f"{m} seed {s} ({st})" for m, s, st in unfinished[["method", "seed", "status"]].values)
+        listed = ", ".join(_unfinished(row) for row in unfinished.itertuples())
         out.append(
             f"UNFINISHED: {len(unfinished)} of {len(trials)} trials are not done ({listed}); "
             "their numbers are left out of the statistics."

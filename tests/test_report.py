@@ -14,7 +14,7 @@ import pytest
 
 from protocols import cli
 from report import stats
-from report.build import build, write
+from report.build import build, to_html, write
 from report.claims import check_claims
 from report.figures import LABELS
 from report.stats import Aggregate, Estimate
@@ -148,6 +148,21 @@ def test_report_without_policy_or_renderer_says_why(tmp_path: Path) -> None:
     assert report.notes == ["filmstrip skipped: no finished tatd_her trial recorded a policy file"]
     assert "Final TATD-HER policy on T (cf. Fig. 1(b))" not in report.figures
     assert not any(b.startswith(("SHORT BUDGET", "UNFINISHED")) for b in report.banners)
+
+
+def test_report_lists_a_failed_trial_with_its_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = make_store(tmp_path / "res", failed=("her", 1))
+    report = build(root, reps=REPS, with_filmstrip=False)
+    assert report.table.set_index("method").loc["her", "seeds done"] == "2/3"
+    text = to_html(report)
+    assert (
+        "<div class='banner'>UNFINISHED: 1 of 30 trials are not done (her seed 1 (failed: RuntimeError: fake "
+        "failure at step 2000)); their numbers are left out of the statistics.</div>"
+    ) in text  # the error's first line only
+    # the report is built from whatever finished: what `make` runs after a run with a failed trial
+    assert cli.main(["report", str(root), "--reps", str(REPS), "--no-filmstrip"]) == 0
+    assert "her seed 1 (failed: RuntimeError" in capsys.readouterr().out
+    assert "her seed 1 (failed: RuntimeError" in (root / "report.html").read_text()
 
 
 def test_report_cli_bad_input_exits_2_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
