@@ -57,8 +57,12 @@ def _ints(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
+DIRTY_SUFFIX = "+dirty"
+"""Ends a recorded ``git_commit`` when the tree had uncommitted changes to tracked files."""
+
+
 def git_commit(root: Path) -> str:
-    """``HEAD`` of the repository at ``root`` (``+dirty`` when the tree has changes), or ``unknown``."""
+    """``HEAD`` of the repository at ``root`` (:data:`DIRTY_SUFFIX` when the tree has changes), or ``unknown``."""
     try:
         head = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
@@ -71,7 +75,7 @@ def git_commit(root: Path) -> str:
         ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
-    return head + ("+dirty" if dirty else "")
+    return head + (DIRTY_SUFFIX if dirty else "")
 
 
 def cmd_run(args: argparse.Namespace) -> int:

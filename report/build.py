@@ -23,6 +23,7 @@ from matplotlib.backends.backend_pdf import PdfPages
 from matplotlib.figure import Figure
 
 from protocols import store
+from protocols.runner_cli import DIRTY_SUFFIX
 from protocols.spec import load_protocol
 from report import figures
 from report.claims import Claim, check_claims
@@ -114,8 +115,21 @@ def _unfinished(row: Any) -> str:
     return f"{row.method} seed {row.seed} ({row.status}{reason})"
 
 
+def dirty_tree(trials: pd.DataFrame, where: str = "") -> list[str]:
+    """A warning naming the trials whose recorded commit ends in ``+dirty`` (run from a tree with uncommitted
+    changes, so the commit does not say what code they ran); ``where`` names a store other than the report's."""
+    dirty = trials[trials["git_commit"].map(lambda c: isinstance(c, str) and c.endswith(DIRTY_SUFFIX))]
+    if dirty.empty:
+        return []
+    listed = ", ".join(f"{m} seed {s}" for m, s in dirty[["method", "seed"]].values)
+    return [
+        f"DIRTY TREE{where}: {len(dirty)} of {len(trials)} trials ran from a working tree with uncommitted "
+        f"changes ({listed}); their recorded commit does not pin the code they ran."
+    ]
+
+
 def banners(trials: pd.DataFrame) -> list[str]:
-    """Warnings: unfinished or failed trials; a budget below the paper protocol's."""
+    """Warnings: unfinished or failed trials; a budget below the paper protocol's; trials from a dirty tree."""
     out = []
     unfinished = trials[trials["status"] != "done"]
     if not unfinished.empty:
@@ -143,7 +157,7 @@ def banners(trials: pd.DataFrame) -> list[str]:
             f"FEW SEEDS: {int(seeds.min())} seed(s) per method (the paper protocol runs {paper_seeds}); "
             "intervals from so few runs are not meaningful."
         )
-    return out
+    return out + dirty_tree(trials)
 
 
 def provenance_table(trials: pd.DataFrame) -> pd.DataFrame:

@@ -147,7 +147,7 @@ def test_report_without_policy_or_renderer_says_why(tmp_path: Path) -> None:
     report = build(root, reps=REPS)
     assert report.notes == ["filmstrip skipped: no finished tatd_her trial recorded a policy file"]
     assert "Final TATD-HER policy on T (cf. Fig. 1(b))" not in report.figures
-    assert not any(b.startswith(("SHORT BUDGET", "UNFINISHED")) for b in report.banners)
+    assert not any(b.startswith(("SHORT BUDGET", "UNFINISHED", "DIRTY TREE")) for b in report.banners)
 
 
 def test_report_lists_a_failed_trial_with_its_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -163,6 +163,15 @@ def test_report_lists_a_failed_trial_with_its_error(tmp_path: Path, capsys: pyte
     assert cli.main(["report", str(root), "--reps", str(REPS), "--no-filmstrip"]) == 0
     assert "her seed 1 (failed: RuntimeError" in capsys.readouterr().out
     assert "her seed 1 (failed: RuntimeError" in (root / "report.html").read_text()
+
+
+def test_report_names_the_trials_run_from_a_dirty_tree(tmp_path: Path) -> None:
+    root = make_store(tmp_path / "res", dirty=(("ppo", 2), ("her", 0)))
+    text = to_html(build(root, reps=REPS, with_filmstrip=False))
+    assert (
+        "<div class='banner'>DIRTY TREE: 2 of 30 trials ran from a working tree with uncommitted changes "
+        "(her seed 0, ppo seed 2); their recorded commit does not pin the code they ran.</div>"
+    ) in text
 
 
 def test_report_cli_bad_input_exits_2_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
