@@ -35,6 +35,10 @@ REFERENCE = "tatd_her"
 """The method every other is compared with."""
 THRESHOLDS = (0.5, 0.9)
 """Success levels for the steps-to-threshold columns."""
+MEAN_COLUMN = "mean final success [95% CI]"
+"""The table's column of each method's mean final success."""
+REFERENCE_COLUMN = "reference mean final success [95% CI]"
+"""The column that ``--reference`` adds after :data:`MEAN_COLUMN`: the same method in the reference store."""
 
 
 @dataclass
@@ -57,6 +61,8 @@ class Report:
     """Title -> figure, in display order."""
     notes: list[str] = field(default_factory=list)
     """Remarks (e.g. why the filmstrip was skipped)."""
+    reference_root: Path | None = None
+    """The results folder set beside this one (``tatd report --reference``), or ``None``."""
 
 
 def _fmt_ci(value: float, low: float, high: float, pct: bool = True) -> str:
@@ -87,7 +93,7 @@ def summary_table(
             "method": method,
             "name": figures.label(method),
             "seeds done": f"{int((mine['status'] == 'done').sum())}/{len(mine)}",
-            "mean final success [95% CI]": _fmt_ci(agg.mean.value, agg.mean.low, agg.mean.high) if agg else "",
+            MEAN_COLUMN: _fmt_ci(agg.mean.value, agg.mean.low, agg.mean.high) if agg else "",
             "IQM final success [95% CI]": _fmt_ci(agg.iqm.value, agg.iqm.low, agg.iqm.high) if agg else "",
             f"P({figures.label(REFERENCE)} > method) [95% CI]": (
                 _fmt_ci(improvement[method].value, improvement[method].low, improvement[method].high, pct=False)
@@ -204,14 +210,42 @@ def _filmstrip(trials: pd.DataFrame, root: Path) -> Filmstrip:
 BAR_TITLE = "Fig. 1(d): final success per method"
 
 
-def build(root: Path, reps: int = REPS, with_filmstrip: bool = True) -> Report:
-    """Read ``root`` and compute everything the report shows (writes nothing)."""
+def set_beside(report: Report, trials: pd.DataFrame, reference: Path, reps: int = REPS) -> None:
+    """Add the reference store's mean final success of each method as :data:`REFERENCE_COLUMN`, and warn
+    about its trials run from a dirty tree or with other settings than this store's (another trial id)."""
+    ref_trials, ref_evals = load_store(reference)
+    aggs = aggregates(final_scores(ref_trials, ref_evals), reps)
+    column = [
+        f"{_fmt_ci(a.mean.value, a.mean.low, a.mean.high)} ({a.runs} seed{'s' * (a.runs != 1)})"
+        if (a := aggs.get(m))
+        else ""
+        for m in report.methods
+    ]
+    report.table.insert(int(report.table.columns.get_loc(MEAN_COLUMN)) + 1, REFERENCE_COLUMN, column)
+    report.reference_root = reference
+    report.banners += dirty_tree(ref_trials, f" (reference {reference})")
+    keys = ["method", "seed"]
+    both = trials.astype({"method": str}).merge(ref_trials.astype({"method": str}), on=keys, suffixes=("", "_ref"))
+    other = both[both["id"] != both["id_ref"]]
+    if not other.empty:
+        listed = ", ".join(f"{m} seed {s} ({i}; reference {r})" for m, s, i, r in other[[*keys, "id", "id_ref"]].values)
+        report.banners.append(
+            f"REFERENCE DIFFERS: {len(other)} of {len(both)} trials ran with other settings than the same method "
+            f"and seed in {reference} ({listed}); those pairs are not the same experiment."
+        )
+
+
+def build(root: Path, reps: int = REPS, with_filmstrip: bool = True, reference: Path | None = None) -> Report:
+    """Read ``root`` (and ``reference``, a results folder to set beside it) and compute everything the report
+    shows (writes nothing)."""
     trials, evals = load_store(root)
     methods = [str(m) for m in trials["method"].cat.categories]
     table, aggs, _improvement, scores = summary_table(trials, evals, methods, reps)
     configs = {str(m): dict(trials[trials["method"] == m]["config"].iloc[0] or {}) for m in methods}
     claims = check_claims(aggs, _improvement, configs, REFERENCE)
     report = Report(root, methods, table, claims, banners(trials), provenance_table(trials))
+    if reference is not None:
+        set_beside(report, trials, reference, reps)
     report.figures[BAR_TITLE] = figures.bar_chart(methods, scores, aggs)
     report.figures["Success during training"] = figures.success_curves(methods, evals, reps)
     report.figures["TATD-HER curriculum timeline"] = figures.curriculum_timeline(evals, REFERENCE)
@@ -254,7 +288,13 @@ def to_html(report: Report) -> str:
         "<h2>Results</h2>",
         report.table.drop(columns=["mean_final_success", "iqm_final_success"]).to_html(index=False, escape=True),
         "<p class='small'>Final success: success at 0.5 cm on T of the last evaluation of each finished trial. "
-        "Intervals: rliable stratified bootstrap, 95%. Steps to X%: first evaluation at or above X%.</p>",
+        "Intervals: rliable stratified bootstrap, 95%. Steps to X%: first evaluation at or above X%."
+        + (
+            f" Reference: the same method's finished trials in <code>{esc(str(report.reference_root))}</code>."
+            if report.reference_root is not None
+            else ""
+        )
+        + "</p>",
         "<h2>The paper's claims</h2><table><tr><th>claim</th><th>verdict</th><th>evidence</th></tr>",
     ]
     for claim in report.claims:

@@ -12,16 +12,21 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     report.add_argument("results", type=Path, help="results folder, e.g. results/quick")
     report.add_argument("--reps", type=int, default=2000, help="bootstrap replicates (default 2000)")
     report.add_argument("--no-filmstrip", action="store_true", help="do not render the TATD-HER filmstrip")
+    report.add_argument(
+        "--reference",
+        type=Path,
+        help="a results folder to set beside this one (e.g. the committed results/quick): its mean final success",
+    )
     report.set_defaults(func=cmd_report)
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    """``tatd report RESULTS``."""
+    """``tatd report RESULTS [--reference OTHER]``."""
     from report.build import build, write
 
     if args.reps <= 0:
         raise ValueError(f"--reps: must be positive, got {args.reps}")
-    report = build(args.results, reps=args.reps, with_filmstrip=not args.no_filmstrip)
+    report = build(args.results, reps=args.reps, with_filmstrip=not args.no_filmstrip, reference=args.reference)
     html_path, pdf_path = write(report)
     for banner in report.banners:
         print(banner)

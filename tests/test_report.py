@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -14,7 +15,7 @@ import pytest
 
 from protocols import cli
 from report import stats
-from report.build import build, to_html, write
+from report.build import MEAN_COLUMN, REFERENCE_COLUMN, build, to_html, write
 from report.claims import check_claims
 from report.figures import LABELS
 from report.stats import Aggregate, Estimate
@@ -172,6 +173,37 @@ def test_report_names_the_trials_run_from_a_dirty_tree(tmp_path: Path) -> None:
         "<div class='banner'>DIRTY TREE: 2 of 30 trials ran from a working tree with uncommitted changes "
         "(her seed 0, ppo seed 2); their recorded commit does not pin the code they ran.</div>"
     ) in text
+
+
+def test_report_sets_a_reference_store_beside_its_own(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    local = make_store(tmp_path / "local", seeds=(0,))  # seed 0 ends 0.05 below the method's mean
+    reference = make_store(tmp_path / "ref", dirty=(("her", 1),))
+    shutil.rmtree(reference / "ppo")
+    report = build(local, reps=REPS, with_filmstrip=False, reference=reference)
+    columns = list(report.table.columns)
+    assert columns[columns.index(MEAN_COLUMN) + 1] == REFERENCE_COLUMN
+    table = report.table.set_index("method")
+    assert table.loc["tatd_her", MEAN_COLUMN] == "85.0% [85.0, 85.0]"
+    assert re.fullmatch(r"90\.0% \[\d+\.\d, \d+\.\d\] \(3 seeds\)", table.loc["tatd_her", REFERENCE_COLUMN])
+    assert table.loc["ppo", REFERENCE_COLUMN] == ""  # not in the reference
+    text = to_html(report)
+    assert f"Reference: the same method's finished trials in <code>{reference}</code>." in text
+    assert f"DIRTY TREE (reference {reference}): 1 of 27 trials ran from a working tree" in text
+    assert "REFERENCE DIFFERS" not in text  # same trial ids
+    record = json.loads((local / "her/seed-0/trial.json").read_text())
+    (local / "her/seed-0/trial.json").write_text(json.dumps({**record, "id": "otherid"}))
+    assert (
+        f"REFERENCE DIFFERS: 1 of 9 trials ran with other settings than the same method and seed in {reference} "
+        "(her seed 0 (otherid; reference her000000)); those pairs are not the same experiment."
+    ) in build(local, reps=REPS, with_filmstrip=False, reference=reference).banners
+    # the command line: the column in summary.csv; a missing reference is one line, exit 2, nothing written
+    args = ["report", str(local), "--reps", str(REPS), "--no-filmstrip", "--reference"]
+    assert cli.main([*args, str(reference)]) == 0
+    assert REFERENCE_COLUMN in (local / "summary.csv").read_text().splitlines()[0]
+    (local / "summary.csv").unlink()
+    assert cli.main([*args, str(tmp_path / "nope")]) == 2
+    assert capsys.readouterr().err.strip() == f"tatd report: error: {tmp_path / 'nope'}: no such results folder"
+    assert not (local / "summary.csv").exists()
 
 
 def test_report_cli_bad_input_exits_2_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
