@@ -6,6 +6,8 @@ STAMP    := $(VENV)/.installed
 METHOD   ?=
 WORKERS  ?= 2
 PROTOCOL ?= paper
+YES      ?=
+LOCAL    := results/local
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
@@ -32,20 +34,32 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check envs methods protocols report tests
 	$(BIN)/mypy envs methods protocols report
 
-# The paper's full table (sized for a cluster: see README, "Scaling out"); PROTOCOL=paper_working for the
-# working DDPG setting.
+# A run on this machine goes to results/local/NAME (git ignores it), never into a committed store; its report
+# sets the committed results/NAME beside it where there is one. `tatd run` prints its cost and the Ray command
+# first, and starts an estimate beyond 2 h here only with YES=1. When some trials fail (exit 1) the report is
+# still built from what finished, listing them, and make then fails; bad input or a refused estimate (exit 2)
+# stops before the report.
+run_and_report = rc=0; \
+	$(BIN)/tatd run protocols/$(1).toml --workers $(WORKERS) --out $(LOCAL)/$(1) \
+	  $(if $(METHOD),--methods $(METHOD)) $(if $(YES),--yes) || rc=$$?; \
+	test $$rc -gt 1 || $(BIN)/tatd report $(LOCAL)/$(1) \
+	  $(if $(wildcard results/$(1)/*/seed-*/trial.json),--reference results/$(1)) || rc=$$?; \
+	exit $$rc
+
+# The paper's full table: 184 CPU-hours, ~92 h on 2 cores, so sized for a cluster (README, "Scaling out");
+# PROTOCOL=paper_working for the working DDPG setting.
 reproduce: $(STAMP)
-	$(BIN)/tatd run protocols/$(PROTOCOL).toml --workers $(WORKERS) --out results/$(PROTOCOL)
-	$(BIN)/tatd report results/$(PROTOCOL)
+	@$(call run_and_report,$(PROTOCOL))
 
 # 15 minutes on 2 cores; `make quick METHOD=her` runs one method.
 quick: $(STAMP)
-	$(BIN)/tatd run protocols/quick.toml --workers $(WORKERS) --out results/quick $(if $(METHOD),--methods $(METHOD))
-	$(BIN)/tatd report results/quick
+	@$(call run_and_report,quick)
 
 report: $(STAMP)
-	@for d in results/*/; do \
-	  if ls $$d*/seed-*/trial.json >/dev/null 2>&1; then $(BIN)/tatd report "$$d" || exit 1; fi; \
+	@for d in results/*/ $(LOCAL)/*/; do \
+	  ls $$d*/seed-*/trial.json >/dev/null 2>&1 || continue; ref=; \
+	  case $$d in $(LOCAL)/*) r=results/$$(basename $$d); ls $$r/*/seed-*/trial.json >/dev/null 2>&1 && ref="--reference $$r";; esac; \
+	  $(BIN)/tatd report "$$d" $$ref || exit 1; \
 	done
 
 bench: $(STAMP)
