@@ -5,6 +5,10 @@ Finished trials (``trial.json`` with ``status = "done"`` and the same id) are sk
 a resumable method saved when SIGTERM or SIGINT stopped it (the DDPG+HER family; its rows up to that
 state are kept). A trial that fails is recorded with its
 traceback and the others go on; :func:`run` returns the summary and the CLI exits non-zero if any failed.
+
+Every trial to run is ``queued`` in the store from the start of the run; it is printed as started, and
+``running`` in the store, only once a worker has begun it (the local backend: when the trial process has
+written its record; Ray: when the task's first message comes back from its worker).
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import ctypes
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -177,6 +182,8 @@ def run(trials: Sequence[Trial], options: RunOptions, progress_stream: IO[str] |
     """Run every trial of ``trials`` that is not done yet; see the module docstring."""
     with store.run_lock(options.out):
         todo, done = pending(trials, options.out)
+        for trial in todo:
+            store.mark_queued(options.out / trial.relpath, _identity(trial))
         summary = Summary(skipped=done)
         progress = Progress(len(trials), len(done), progress_stream)
         try:
@@ -189,6 +196,11 @@ def run(trials: Sequence[Trial], options: RunOptions, progress_stream: IO[str] |
         finally:
             progress.close()
     return summary
+
+
+def _identity(trial: Trial) -> dict[str, Any]:
+    """What the runner's own records of a trial (queued, failed before it began) say it is."""
+    return {"id": trial.id, "method": trial.method, "seed": trial.seed, "settings": trial.settings}
 
 
 def _job(trial: Trial, folder: Path, options: RunOptions) -> Job:
@@ -212,10 +224,7 @@ def _conclude(trial: Trial, folder: Path, summary: Summary, progress: Progress, 
         if status != "failed" or record.get("id") != trial.id:
             record.update(
                 {
-                    "id": trial.id,
-                    "method": trial.method,
-                    "seed": trial.seed,
-                    "settings": trial.settings,
+                    **_identity(trial),
                     "status": "failed",
                     "error": death or "the trial process ended without recording an outcome",
                     "traceback": record.get("traceback", ""),
@@ -270,6 +279,7 @@ def _run_local(todo: Sequence[Trial], options: RunOptions, summary: Summary, pro
 def _run_pool(todo: Sequence[Trial], options: RunOptions, summary: Summary, progress: Progress) -> None:
     queue = list(todo)
     running: dict[str, tuple[Trial, subprocess.Popen[bytes], IO[bytes]]] = {}
+    began: set[str] = set()
     env = {**os.environ, **thread_env(options.threads)}
     cwd = Path.cwd()
     env["PYTHONPATH"] = os.pathsep.join([str(cwd), *filter(None, [os.environ.get("PYTHONPATH")])])
@@ -293,19 +303,21 @@ def _run_pool(todo: Sequence[Trial], options: RunOptions, summary: Summary, prog
                 process.stdin.write(json.dumps(_job(trial, folder, options).to_json()).encode())
                 process.stdin.close()
                 running[trial.id] = (trial, process, log)
-                progress.started(trial)
             time.sleep(POLL_S)
             for trial_id, (trial, process, trial_log) in list(running.items()):
                 folder = options.out / trial.relpath
-                rows = store.read_evals(folder / store.EVALS_FILE)
+                returncode = process.poll()  # before the record: the record of an ended process is its last
+                record = store.read_json(folder / store.TRIAL_FILE) or {}
+                if trial_id not in began and record.get("pid") == process.pid:  # its worker has begun it
+                    began.add(trial_id)
+                    progress.started(trial)
+                rows = store.read_evals(folder / store.EVALS_FILE) if trial_id in began else []
                 if rows:
                     progress.checkpoint(trial, int(float(rows[-1]["step"])), float(rows[-1]["success"]))
-                returncode = process.poll()
                 if returncode is None:
                     continue
                 trial_log.close()
                 del running[trial_id]
-                record = store.read_json(folder / store.TRIAL_FILE) or {}
                 clean = returncode == 0 or record.get("status") == "failed"
                 _conclude(trial, folder, summary, progress, None if clean else _death(returncode))
     finally:
@@ -321,8 +333,10 @@ def _run_pool(todo: Sequence[Trial], options: RunOptions, summary: Summary, prog
             trial_log.close()
 
 
-def _ray_trial(job_json: Mapping[str, Any]) -> dict[str, bytes]:
-    """Body of a Ray task: run the trial in a scratch folder on its node; return its files' bytes."""
+def _ray_trial(job_json: Mapping[str, Any]) -> Iterator[dict[str, Any]]:
+    """Body of a Ray task, a generator: first where and when a worker began the trial (``host``, ``pid``,
+    ``started_at``), then, once it ran in a scratch folder on its node, its files' bytes (``files``)."""
+    yield {"host": socket.gethostname(), "pid": os.getpid(), "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     with tempfile.TemporaryDirectory(prefix="tatd-trial-") as scratch:
         job = Job.from_json({**job_json, "folder": scratch})
         for key, value in thread_env(job.threads).items():
@@ -334,7 +348,7 @@ def _ray_trial(job_json: Mapping[str, Any]) -> dict[str, bytes]:
         for path in Path(scratch).iterdir():
             if path.is_file() and not path.name.startswith("."):
                 files[path.name] = path.read_bytes()
-        return files
+        yield {"files": files}
 
 
 def _commit_files(folder: Path, files: Mapping[str, bytes]) -> None:
@@ -360,33 +374,33 @@ def _run_ray(todo: Sequence[Trial], options: RunOptions, summary: Summary, progr
         started_here = True
     try:
         remote: Callable[..., Any] = ray.remote(num_cpus=options.threads, max_calls=1, max_retries=0)(_ray_trial).remote
-        refs: dict[Any, Trial] = {}
-        for trial in todo:
-            folder = options.out / trial.relpath
-            # the store shows the trial as running while it is queued or running on the cluster
-            store.atomic_write_json(
-                folder / store.TRIAL_FILE,
-                {
-                    "id": trial.id,
-                    "method": trial.method,
-                    "seed": trial.seed,
-                    "status": "running",
-                    "host": "ray",
-                    "settings": trial.settings,
-                },
-            )
-            refs[remote(_job(trial, folder, options).to_json())] = trial
-            progress.started(trial)
-        waiting = list(refs)
+        # one generator per trial (queued in the store): its first message says a worker began it
+        tasks = {remote(_job(t, options.out / t.relpath, options).to_json()): t for t in todo}
+        began: set[str] = set()
+        waiting = list(tasks)
         while waiting:
             ready, waiting = ray.wait(waiting, num_returns=1)
-            trial = refs[ready[0]]
+            task: Any = ready[0]
+            trial = tasks[task]
             folder = options.out / trial.relpath
             death = None
+            message: dict[str, Any] = {}
             try:
-                _commit_files(folder, ray.get(ready[0]))
+                reply: Any = ray.get(next(task))
+                message = reply
+            except StopIteration:
+                death = "ray task ended without the trial's files"
             except Exception as exc:  # the task or its worker process died
                 death = f"ray task failed: {type(exc).__name__}: {' '.join(str(exc).split())[:500]}"
+            if "files" not in message and death is None and trial.id not in began:
+                began.add(trial.id)
+                record = store.read_json(folder / store.TRIAL_FILE) or {}  # the queued one: its runner, previous
+                store.atomic_write_json(folder / store.TRIAL_FILE, {**record, "status": "running", **message})
+                progress.started(trial)
+                waiting.append(task)
+                continue
+            if death is None:
+                _commit_files(folder, message.get("files", {}))
             _conclude(trial, folder, summary, progress, death)
     finally:
         if started_here:

@@ -3,7 +3,9 @@
 Every file is written atomically (a temporary file in the same folder, fsync, then ``os.replace``), so a
 run killed at any moment, even with ``kill -9``, leaves either the old or the new version, never half of
 one. ``trial.json`` is written last when a trial finishes: a trial is done exactly when its ``trial.json``
-says ``status = "done"``, and everything it points to exists by then.
+says ``status = "done"``, and everything it points to exists by then. Before that it says ``queued`` (in a
+live run's queue: the runner's record, :func:`mark_queued`), then ``running`` from the moment a worker
+begins the trial.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import json
 import os
 import socket
 import tempfile
+import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,7 +61,7 @@ the training side's last statistics (empty where a method has none)."""
 EVALS_HEADER = (*EVAL_COLUMNS, *DIAGNOSTIC_COLUMNS)
 """The header of ``evals.csv``."""
 
-STATUSES = ("done", "running", "interrupted", "failed", "pending")
+STATUSES = ("done", "running", "queued", "interrupted", "failed", "pending")
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -141,7 +144,8 @@ class TrialState:
     seed: int
     """Training seed."""
     status: str
-    """done, running, interrupted (was running, its process is gone), failed or pending."""
+    """done, running, queued (waiting for a worker), interrupted (was running or queued, and its process or
+    its runner is gone), failed or pending."""
     record: Mapping[str, Any]
     """The ``trial.json`` content (empty when pending)."""
     last_step: int
@@ -161,15 +165,42 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
+def _alive(where: Mapping[str, Any]) -> bool:
+    """Whether the process at ``where`` (``host`` and ``pid``) may still live: only one on this host is checked."""
+    pid = where.get("pid")
+    return where.get("host") != socket.gethostname() or not isinstance(pid, int) or pid_alive(pid)
+
+
+def last_attempt(record: Mapping[str, Any]) -> Mapping[str, Any]:
+    """What the last attempt that a worker began recorded: ``record`` itself, or, where the runner wrote
+    ``record`` since (a queued trial, one that failed before a worker began it, one running on Ray), its
+    ``previous``; empty when no attempt began."""
+    return (record.get("previous") or {}) if "runner" in record else record
+
+
+def mark_queued(folder: Path, record: Mapping[str, Any]) -> None:
+    """Write ``record`` (a trial's id, method, seed and settings) to the ``trial.json`` in ``folder`` as
+    ``queued`` by this process (its ``runner``), keeping what the last attempt that began left there under
+    ``previous``: the next attempt's number, and whether its saved state is this trial's, come from it."""
+    old = read_json(folder / TRIAL_FILE) or {}
+    queued = {
+        **record,
+        "status": "queued",
+        "queued_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "runner": {"host": socket.gethostname(), "pid": os.getpid()},
+    }
+    if last_attempt(old):
+        queued["previous"] = dict(last_attempt(old))
+    atomic_write_json(folder / TRIAL_FILE, queued)
+
+
 def trial_state(folder: Path) -> TrialState:
     """The state of the trial in ``folder`` (``.../METHOD/seed-S``)."""
     record = read_json(folder / TRIAL_FILE) or {}
     rows = read_evals(folder / EVALS_FILE)
     status = str(record.get("status", "pending"))
-    if status == "running":
-        pid, host = record.get("pid"), record.get("host")
-        if host == socket.gethostname() and isinstance(pid, int) and not pid_alive(pid):
-            status = "interrupted"
+    if status in ("queued", "running") and not (_alive(record) and _alive(record.get("runner") or {})):
+        status = "interrupted"
     last = rows[-1] if rows else {}
     seed_text = folder.name.removeprefix("seed-")
     return TrialState(

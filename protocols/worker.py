@@ -131,7 +131,7 @@ def _previous_attempt(folder: Path, trial_id: str) -> tuple[int, list[dict[str, 
     removed, and so is a state of other settings."""
     from methods import state
 
-    previous = store.read_json(folder / store.TRIAL_FILE) or {}
+    previous = store.last_attempt(store.read_json(folder / store.TRIAL_FILE) or {})
     attempt = int(previous.get("attempt", 0)) + 1
     saved = state.saved_progress(folder / WORK) if previous.get("id") == trial_id else None
     rows = [store.parse_row(r) for r in store.read_evals(folder / store.EVALS_FILE)] if saved else []

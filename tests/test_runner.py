@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,7 +20,7 @@ from protocols import cli, store
 from protocols.evaluation import CHECKPOINT_KEYS, CUBE_KEYS, CheckpointEvaluator, Evaluator, evaluate, summarise
 from protocols.runner import RunOptions, run
 from protocols.spec import load_protocol, registry_checker
-from protocols.trials import expand
+from protocols.trials import Trial, expand
 
 FIXTURES = Path(__file__).parent / "fixtures"
 sys.path.insert(0, str(FIXTURES))
@@ -296,6 +299,14 @@ def test_ray_backend_on_a_local_ray(tmp_path: Path) -> None:
     try:
         out = tmp_path / "out"
         summary = run(trials, RunOptions(out=out, backend="ray", methods_module="fake_methods"))
+        # a trial whose worker process dies: failed, and so recorded, after it began
+        dies = protocol_file(tmp_path, **{"final_gain = 0.9": "exit_at_step = 200", "[methods.fake_curriculum]\n": ""})
+        lines = io.StringIO()
+        dead = run(
+            expand(load_protocol(dies, registry_checker("fake_methods")), seeds=[0], methods_module="fake_methods"),
+            RunOptions(out=tmp_path / "dies", backend="ray", methods_module="fake_methods"),
+            lines,
+        )
     finally:
         ray.shutdown()
     assert [t.method for t in summary.done] == ["fake_curriculum"]
@@ -307,11 +318,99 @@ def test_ray_backend_on_a_local_ray(tmp_path: Path) -> None:
     assert "step 400" in (out / "fake_curriculum/seed-0/train.log").read_text()
     failed = json.loads((out / "fake_flat/seed-0/trial.json").read_text())
     assert failed["status"] == "failed" and "fake failure at step 300" in failed["traceback"]
+    assert [t.method for t, _ in dead.failed.values()] == ["fake_flat"]
+    assert [line.split()[0] for line in lines.getvalue().splitlines()] == ["start", "failed"]
+    record = json.loads((tmp_path / "dies/fake_flat/seed-0/trial.json").read_text())
+    assert record["status"] == "failed" and record["error"].startswith("ray task failed:")
+    assert store.trial_state(tmp_path / "dies/fake_flat/seed-0").status == "failed"
+
+
+def test_a_queued_trial_keeps_its_last_attempt_and_is_interrupted_without_its_runner(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "fake_flat/seed-0"
+    last = {"id": "old", "method": "fake_flat", "seed": 0, "status": "interrupted", "attempt": 2, "pid": 1}
+    store.atomic_write_json(folder / "trial.json", last)
+    new = {"id": "new", "method": "fake_flat", "seed": 0, "settings": {}}
+    store.mark_queued(folder, new)
+    state = store.trial_state(folder)
+    assert state.status == "queued" and state.record["id"] == "new" and store.last_attempt(state.record) == last
+    store.mark_queued(folder, new)  # a run stopped before the trial began, then another: still that attempt
+    assert store.last_attempt(store.trial_state(folder).record) == last
+    assert cli.main(["status", str(tmp_path)]) == 0
+    assert "queued" in capsys.readouterr().out.splitlines()[-1]
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    record = {**store.trial_state(folder).record, "runner": {"host": socket.gethostname(), "pid": gone.pid}}
+    store.atomic_write_json(folder / "trial.json", record)
+    assert store.trial_state(folder).status == "interrupted"
+    # what a worker wrote is its own last attempt; nothing began: nothing
+    assert store.last_attempt(last) == last and store.last_attempt({**new, "runner": {}}) == {}
+
+
+class Snapshots(io.StringIO):
+    """A progress stream that notes, with every line, what the store says of each trial at that moment."""
+
+    def __init__(self, out: Path, trials: list[Trial]) -> None:
+        super().__init__()
+        self.out, self.trials = out, trials
+        self.seen: list[tuple[str, dict[str, str], dict[str, Any]]] = []
+
+    def write(self, text: str) -> int:
+        if text.strip():
+            states = {f"{t.method} {t.seed}": store.trial_state(self.out / t.relpath) for t in self.trials}
+            self.seen.append((text, {k: s.status for k, s in states.items()}, {k: s.record for k, s in states.items()}))
+        return super().write(text)
+
+
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_a_trial_is_queued_until_a_worker_begins_it(tmp_path: Path, backend: str) -> None:
+    slow = "[methods.fake_flat]\nsleep_s = 0.5"  # 2 s running: the local runner looks every POLL_S
+    path = protocol_file(
+        tmp_path,
+        **{"[methods.fake_flat]": slow, "[methods.fake_curriculum]\n": "", "seeds = [0, 1]": "seeds = [0, 1, 2]"},
+    )
+    trials = expand(load_protocol(path, registry_checker("fake_methods")), methods_module="fake_methods")
+    out = tmp_path / "out"
+    stream = Snapshots(out, trials)
+    options = RunOptions(out=out, workers=1, backend=backend, methods_module="fake_methods")
+    if backend == "ray":
+        ray = pytest.importorskip("ray")
+        ray.init(
+            num_cpus=1,  # one trial at a time, as --workers 1 locally
+            include_dashboard=False,
+            log_to_driver=False,
+            runtime_env={"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}},
+        )
+        try:
+            summary = run(trials, options, stream)
+        finally:
+            ray.shutdown()
+    else:
+        summary = run(trials, options, stream)
+    assert summary.ok and len(summary.done) == 3
+    began: list[str] = []
+    ended: list[str] = []
+    for line, states, records in stream.seen:
+        word, method, _, seed = line.split()[:4]
+        if word == "start":
+            began.append(f"{method} {seed}")
+            # the record of the worker that began it, not one the runner wrote
+            assert (
+                records[began[-1]].get("pid")
+                == json.loads((out / f"{method}/seed-{seed}/trial.json").read_text())["pid"]
+            )
+        elif word == "done":
+            ended.append(f"{method} {seed}")
+        else:
+            continue  # a checkpoint (the local runner may read a trial's last one after it ended)
+        # at every start and end: what has not begun is queued, what began runs until it is done
+        assert states == {k: "done" if k in ended else "running" if k in began else "queued" for k in states}, line
+    assert [line.split()[0] for line, _, _ in stream.seen if not line.startswith(" ")] == ["start", "done"] * 3
+    assert sorted(began) == sorted(ended) == ["fake_flat 0", "fake_flat 1", "fake_flat 2"]
 
 
 def test_progress_bars_on_a_terminal_and_lines_elsewhere(tmp_path: Path) -> None:
-    import io
-
     from protocols.runner import Progress
 
     protocol = load_protocol(FIXTURES / "fake.toml", registry_checker("fake_methods"))
