@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import gc
 import json
 import os
 import signal
@@ -335,7 +336,9 @@ def _run_pool(todo: Sequence[Trial], options: RunOptions, summary: Summary, prog
 
 def _ray_trial(job_json: Mapping[str, Any]) -> Iterator[dict[str, Any]]:
     """Body of a Ray task, a generator: first where and when a worker began the trial (``host``, ``pid``,
-    ``started_at``), then, once it ran in a scratch folder on its node, its files' bytes (``files``)."""
+    ``started_at``), then, once it ran in a scratch folder on its node, its files' bytes (``files``).
+
+    The worker process goes on to its next trial: what this one held (a replay buffer) is freed first."""
     yield {"host": socket.gethostname(), "pid": os.getpid(), "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     with tempfile.TemporaryDirectory(prefix="tatd-trial-") as scratch:
         job = Job.from_json({**job_json, "folder": scratch})
@@ -348,7 +351,8 @@ def _ray_trial(job_json: Mapping[str, Any]) -> Iterator[dict[str, Any]]:
         for path in Path(scratch).iterdir():
             if path.is_file() and not path.name.startswith("."):
                 files[path.name] = path.read_bytes()
-        yield {"files": files}
+    gc.collect()  # the trial's objects, cycles included, before the next trial in this process allocates its own
+    yield {"files": files}
 
 
 def _commit_files(folder: Path, files: Mapping[str, bytes]) -> None:
@@ -373,7 +377,9 @@ def _run_ray(todo: Sequence[Trial], options: RunOptions, summary: Summary, progr
         )
         started_here = True
     try:
-        remote: Callable[..., Any] = ray.remote(num_cpus=options.threads, max_calls=1, max_retries=0)(_ray_trial).remote
+        # no max_calls=1: a worker process runs one trial after another, so torch, SB3 and MuJoCo are
+        # imported once per worker, not once per trial (every trial is seeded anew; its results are the same)
+        remote: Callable[..., Any] = ray.remote(num_cpus=options.threads, max_retries=0)(_ray_trial).remote
         # one generator per trial (queued in the store): its first message says a worker began it
         tasks = {remote(_job(t, options.out / t.relpath, options).to_json()): t for t in todo}
         began: set[str] = set()

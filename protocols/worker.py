@@ -2,7 +2,7 @@
 
 ``python -m protocols.worker`` reads a job (JSON) on stdin and runs it; the local backend starts one such
 process per trial with stdout and stderr going to the trial's ``train.log``. The Ray backend calls
-:func:`run_trial` inside a fresh Ray worker process.
+:func:`run_trial` inside a Ray worker process, which runs one trial after another.
 """
 
 from __future__ import annotations

@@ -408,6 +408,9 @@ def test_a_trial_is_queued_until_a_worker_begins_it(tmp_path: Path, backend: str
         assert states == {k: "done" if k in ended else "running" if k in began else "queued" for k in states}, line
     assert [line.split()[0] for line, _, _ in stream.seen if not line.startswith(" ")] == ["start", "done"] * 3
     assert sorted(began) == sorted(ended) == ["fake_flat 0", "fake_flat 1", "fake_flat 2"]
+    pids = {json.loads((out / t.relpath / "trial.json").read_text())["pid"] for t in trials}
+    # a process per trial locally; a Ray worker process runs one trial after another (imports paid once)
+    assert len(pids) == 3 if backend == "local" else len(pids) < 3
 
 
 def test_progress_bars_on_a_terminal_and_lines_elsewhere(tmp_path: Path) -> None:
@@ -445,6 +448,34 @@ def test_progress_bars_on_a_terminal_and_lines_elsewhere(tmp_path: Path) -> None
 
 
 # --- the smoke protocol with the real methods (what CI runs) -----------------------------------------
+
+
+def test_a_trial_after_others_in_one_process_is_the_trial_in_a_fresh_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What lets a Ray worker process run one trial after another (no ``max_calls=1``)."""
+    from protocols.worker import Job, run_trial
+
+    monkeypatch.delenv("TATD_METHODS_MODULE")
+    trials = {t.method: t for t in expand(load_protocol("smoke"), methods=["ppo", "ddpg"])}
+
+    def scores(folder: Path) -> list[dict[str, str]]:
+        timings = ("wall_time_s", "eval_time_s")
+        return [{k: v for k, v in r.items() if k not in timings} for r in store.read_evals(folder / "evals.csv")]
+
+    fresh = subprocess.run(  # as the local backend runs it
+        [sys.executable, "-m", "protocols.worker"],
+        input=json.dumps(Job(trials["ddpg"], str(tmp_path / "fresh")).to_json()),
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert fresh.returncode == 0, fresh.stdout + fresh.stderr
+    for name in ("ppo", "ddpg"):  # in this process, after whatever tests ran here before
+        assert run_trial(Job(trials[name], str(tmp_path / name))) == "done"
+    assert scores(tmp_path / "ddpg") == scores(tmp_path / "fresh") and len(scores(tmp_path / "fresh")) == 3
+    assert any(r["critic_loss"] for r in scores(tmp_path / "ddpg"))  # training statistics are compared too
 
 
 def test_smoke_protocol_end_to_end_with_the_real_methods(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
