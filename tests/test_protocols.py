@@ -86,10 +86,7 @@ def test_quick_is_the_paper_table_at_a_short_budget() -> None:
     assert quick.eval.task == paper.eval.task and quick.eval.delta == paper.eval.delta
 
 
-def test_shipped_protocols_pass_the_real_registry_when_it_exists() -> None:
-    methods = pytest.importorskip("methods")
-    if not hasattr(methods, "REGISTRY"):
-        pytest.skip("methods.REGISTRY not written yet")
+def test_shipped_protocols_pass_the_real_registry() -> None:
     for name in SHIPPED:
         load_protocol(name, registry_checker("methods"))
 

@@ -349,9 +349,8 @@ def test_progress_bars_on_a_terminal_and_lines_elsewhere(tmp_path: Path) -> None
 
 
 def test_smoke_protocol_end_to_end_with_the_real_methods(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    methods = pytest.importorskip("methods")
-    if not hasattr(methods, "REGISTRY"):
-        pytest.skip("methods.REGISTRY not written yet")
+    import methods
+
     monkeypatch.delenv("TATD_METHODS_MODULE")
     monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
     monkeypatch.setenv("PYOPENGL_PLATFORM", os.environ.get("PYOPENGL_PLATFORM", "egl"))
