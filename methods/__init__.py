@@ -77,7 +77,11 @@ def _coerce(name: str, key: str, value: Any, hint: Any) -> Any:
 
 
 def resolve_config(name: str, overrides: Mapping[str, Any] | None = None) -> Any:
-    """The method's frozen config: its dataclass defaults, the method's own defaults, then ``overrides``."""
+    """The method's frozen config: its dataclass defaults, the method's own defaults, then ``overrides``.
+
+    :raises ValueError: (one line) for an unknown method or setting, a value of the wrong type, or one out
+        of its range (every config checks all its fields when made).
+    """
     if name not in REGISTRY:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(REGISTRY)}")
     cls = REGISTRY[name]
@@ -87,7 +91,11 @@ def resolve_config(name: str, overrides: Mapping[str, Any] | None = None) -> Any
     unknown = sorted(set(merged) - fields)
     if unknown:
         raise ValueError(f"method {name!r}: unknown setting(s) {', '.join(unknown)}")
-    return cls.Config(**{k: _coerce(name, k, v, hints[k]) for k, v in merged.items()})
+    values = {k: _coerce(name, k, v, hints[k]) for k, v in merged.items()}
+    try:
+        return cls.Config(**values)
+    except ValueError as exc:  # the config's own range checks (its __post_init__)
+        raise ValueError(f"method {name!r}: {exc}") from None
 
 
 def make_method(name: str, overrides: Mapping[str, Any] | None = None) -> Method:

@@ -18,7 +18,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import envs
-from methods import state
+from methods import checks, state
 from methods.base import Budget, CheckpointFn, Method, Policy, TrainingInterrupted
 from methods.buffer import CurriculumHerBuffer, ShapingFn
 from methods.core import HerDDPG
@@ -93,7 +93,7 @@ class HerConfig:
     stage_shares: tuple[float, ...] = ()
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
-    """A stage ends early once the runner's success on it at the nominal delta reaches this."""
+    """A stage ends early once the runner's success on it at the nominal delta reaches this (in (0, 1])."""
     SET_ONLY: ClassVar[tuple[str, ...]] = (
         "init_from",
         "placed_start",
@@ -131,21 +131,51 @@ class HerConfig:
     end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
     Needs a workdir (``tatd train --out``); each copy holds the replay buffer (up to ~1 GB)."""
 
+    def __post_init__(self) -> None:
+        _check(self)
+
 
 def _check(config: HerConfig) -> None:
-    if config.n_envs < 1 or config.episodes_per_env < 1 or config.gradient_steps < 1:
-        raise ValueError("n_envs, episodes_per_env and gradient_steps must be >= 1")
+    """Raise ``ValueError`` (one line naming the setting) for any field out of its range: every field."""
+    checks.integers(config, 1, "n_envs", "episodes_per_env", "gradient_steps", "batch_per_env", "buffer_size")
+    checks.integers(config, 1, "demo_batch", "torch_threads")
+    checks.integers(config, 0, "her_k", "demos")
+    checks.within(config, "gamma", 0.0, 1.0, open_high=True)
+    checks.within(config, "tau", 0.0, 1.0, open_low=True)
+    checks.positive(config, "actor_lr", "critic_lr", "norm_eps", "norm_clip")
+    checks.non_negative(config, "action_l2", "noise_eps", "shaping_scale", "bc_lambda1", "bc_lambda2")
+    checks.within(config, "random_eps", 0.0, 1.0)
+    checks.within(config, "placed_start", 0.0, 1.0)
+    checks.within(config, "anneal_fraction", 0.0, 1.0)
+    checks.within(config, "converge_threshold", 0.0, 1.0, open_low=True)
+    checks.flags(config, "polyak_per_cycle", "clip_target", "bf16", "q_filter", "stage_snapshots")
+    _check_curriculum(config)
+    checks.one_of(config, "relabel", ("joint", "per_cube"))
+    checks.one_of(config, "layout", envs.LAYOUTS)
+    checks.one_of(config, "reward", tuple(envs.REWARDS))
+    if not isinstance(config.init_from, str) or config.init_from != config.init_from.strip():
+        raise ValueError(f"init_from must be a path without surrounding blanks (empty: none), got {config.init_from!r}")
+
+
+def _check_curriculum(config: HerConfig) -> None:
+    """``stages``, ``stage_shares``, ``delta_start`` and ``delta_end``."""
+    if not isinstance(config.stages, (tuple, list)) or not config.stages:
+        raise ValueError(f"stages must be a non-empty list of tasks {envs.TASKS}, got {config.stages!r}")
     for task in config.stages:
         if task not in envs.TASKS:
-            raise ValueError(f"unknown curriculum stage {task!r}; expected one of {envs.TASKS}")
-    if config.stage_shares and len(config.stage_shares) != len(config.stages):
+            raise ValueError(f"stages: unknown curriculum stage {task!r}; expected one of {envs.TASKS}")
+    if len(set(config.stages)) != len(config.stages):
+        raise ValueError(f"stages must not repeat a task, got {list(config.stages)}")
+    shares = config.stage_shares
+    if not isinstance(shares, (tuple, list)) or not all(
+        not isinstance(s, bool) and isinstance(s, (int, float)) and 0 < s < float("inf") for s in shares
+    ):
+        raise ValueError(f"stage_shares must be a list of positive numbers, got {shares!r}")
+    if shares and len(shares) != len(config.stages):
         raise ValueError("stage_shares must have one entry per stage")
-    if not 0 < config.delta_end <= config.delta_start:
-        raise ValueError("need 0 < delta_end <= delta_start")
-    if config.relabel not in ("joint", "per_cube"):
-        raise ValueError(f"relabel must be 'joint' or 'per_cube', got {config.relabel!r}")
-    if config.layout not in envs.LAYOUTS:
-        raise ValueError(f"layout must be one of {envs.LAYOUTS}, got {config.layout!r}")
+    checks.positive(config, "delta_start", "delta_end")
+    if not config.delta_end <= config.delta_start:
+        raise ValueError(f"need delta_end <= delta_start, got {config.delta_end} > {config.delta_start}")
 
 
 def staged_potential(gamma: float, scale: float) -> ShapingFn:
@@ -185,7 +215,6 @@ class HerFamilyMethod(Method):
 
     def build(self, task: str, budget: Budget, seed: int, workdir: Path | None) -> tuple[HerDDPG, Curriculum | None]:
         cfg = self.config
-        _check(cfg)
         th.set_num_threads(cfg.torch_threads)
         stages = self.stages(task)
         two_cube = stages[-1] in envs.TASKS

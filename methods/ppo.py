@@ -15,6 +15,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs
+from methods import checks
 from methods.base import Budget, CheckpointFn, Method, Policy
 from methods.curriculum import TrainingCallback
 from methods.her_family import horizon
@@ -48,6 +49,14 @@ class PPOConfig:
     """Floor of the normaliser's std (the same normaliser as the DDPG core)."""
     torch_threads: int = 1
     """Torch threads per trial."""
+
+    def __post_init__(self) -> None:
+        checks.integers(self, 1, "n_envs", "episodes_per_env", "n_epochs", "torch_threads")
+        checks.integers(self, 2, "batch_size")  # SB3 normalises the advantages over a minibatch
+        checks.positive(self, "learning_rate", "clip_range", "norm_eps")
+        checks.within(self, "gamma", 0.0, 1.0, open_high=True)
+        checks.within(self, "gae_lambda", 0.0, 1.0)
+        checks.non_negative(self, "ent_coef")
 
 
 class NormalizerCallback(BaseCallback):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -177,8 +178,8 @@ def test_per_cube_reward_reaches_the_training_envs_and_the_relabelled_batches() 
     assert model.replay_buffer.compute_reward(cube1_placed, goal).tolist() == [-0.5]
     with pytest.raises(ValueError, match="reward applies to the two-cube tasks only"):
         methods.make_method("her", {**TINY_HER, "reward": "per_cube"}).train("FetchPush-v4", BUDGET, 0)
-    with pytest.raises(ValueError, match="unknown reward 'dense'"):
-        methods.make_method("her", {"reward": "dense"}).train("A2", BUDGET, 0)
+    with pytest.raises(ValueError, match="reward must be one of 'sparse', 'per_cube', got 'dense'"):
+        methods.make_method("her", {"reward": "dense"})  # refused where the config is made, before training
 
 
 def test_q_filter_keeps_exactly_the_better_demo_samples() -> None:
@@ -208,6 +209,137 @@ def test_unknown_method_or_setting_is_a_clear_error() -> None:
         methods.make_method("her", {"her_k": "four"})
     with pytest.raises(ValueError, match="unknown curriculum stage"):
         methods.make_method("tatd_her", {"stages": ["A1", "B"]}).train("T", BUDGET, 0)
+
+
+NAN, INF = float("nan"), float("inf")
+BAD_SETTINGS: dict[type, dict[str, list]] = {
+    methods.HerConfig: {
+        "n_envs": [0, -1],
+        "episodes_per_env": [0],
+        "gradient_steps": [0],
+        "batch_per_env": [0, -256],
+        "buffer_size": [0, -1],
+        "gamma": [-0.1, 1.0, NAN],
+        "tau": [0.0, 1.5],
+        "polyak_per_cycle": [1],
+        "actor_lr": [-1.0, 0.0, INF, NAN],
+        "critic_lr": [-1e-3],
+        "action_l2": [-1.0],
+        "clip_target": ["yes"],
+        "random_eps": [-0.1, 1.1],
+        "noise_eps": [-0.2],
+        "her_k": [-1],
+        "norm_eps": [0.0],
+        "norm_clip": [-5.0],
+        "torch_threads": [0],
+        "bf16": [0],
+        "shaping_scale": [-1.0],
+        "demos": [-1],
+        "demo_batch": [0],
+        "bc_lambda1": [-1.0],
+        "bc_lambda2": [-1.0],
+        "q_filter": ["no"],
+        "stages": [[], ["B"], ["A1", "A1"]],
+        "delta_start": [0.0, -0.05, 0.001],  # 0.001: below delta_end (0.005)
+        "delta_end": [0.0, -0.005, 0.01],  # 0.01: above delta_start (0.005)
+        "anneal_fraction": [-0.5, 1.5],
+        "stage_shares": [[1.0, 2.0], [0.0], [-1.0]],  # [1.0, 2.0]: two shares for one stage
+        "converge_threshold": [0.0, 1.5],
+        "init_from": [" runs/a1/state", 3],
+        "placed_start": [-0.1, 1.5],
+        "reward": ["dense"],
+        "relabel": ["all"],
+        "layout": ["random"],
+        "stage_snapshots": ["true"],
+    },
+    methods.REGISTRY["ppo"].Config: {
+        "n_envs": [0],
+        "episodes_per_env": [0],
+        "batch_size": [1, 0],
+        "n_epochs": [0],
+        "learning_rate": [-3e-4, 0.0, NAN],
+        "gamma": [1.0, -0.5],
+        "gae_lambda": [1.5, -0.1],
+        "clip_range": [0.0],
+        "ent_coef": [-0.01],
+        "norm_eps": [0.0],
+        "torch_threads": [0],
+    },
+}
+"""Out-of-range values of every setting of every method config: a field added without an entry here (and
+the check that refuses its entry) fails the tests below."""
+METHOD_OF = {methods.HerConfig: "her", methods.REGISTRY["ppo"].Config: "ppo"}
+BAD_CASES = [(cfg, field, v) for cfg, table in BAD_SETTINGS.items() for field, bad in table.items() for v in bad]
+
+
+def test_every_method_config_is_in_the_bad_settings_table() -> None:
+    configs = {cls.Config for cls in methods.REGISTRY.values()}
+    assert configs == set(BAD_SETTINGS) == set(METHOD_OF)
+    for config, table in BAD_SETTINGS.items():
+        assert list(table) == [f.name for f in dataclasses.fields(config)], config.__name__
+        assert all(table.values())
+
+
+@pytest.mark.parametrize(
+    ("config", "field", "value"), BAD_CASES, ids=[f"{c.__name__}.{f}={v!r}" for c, f, v in BAD_CASES]
+)
+def test_every_setting_out_of_range_is_refused_in_one_line_naming_it(config: type, field: str, value: object) -> None:
+    name = METHOD_OF[config]
+    with pytest.raises(ValueError) as made:
+        methods.make_method(name, {field: value})  # as `tatd train --set` and a protocol's [methods.NAME]
+    message = str(made.value)
+    assert message.startswith(f"method {name!r}: ") and field in message and "\n" not in message
+    with pytest.raises(ValueError, match=field):  # the config checks itself, past the overrides' type checks
+        config(**{field: tuple(value) if isinstance(value, list) else value})
+
+
+def test_settings_at_the_ends_of_their_ranges_are_accepted() -> None:
+    edges = {
+        "her_k": 0,
+        "gamma": 0.0,
+        "tau": 1.0,
+        "random_eps": 1.0,
+        "noise_eps": 0.0,
+        "action_l2": 0.0,
+        "demos": 0,
+        "anneal_fraction": 0.0,
+        "converge_threshold": 1.0,
+        "placed_start": 1.0,
+        "stages": ["A1", "A2", "T"],
+        "stage_shares": [1, 2, 3],
+        "delta_start": 0.05,
+    }
+    for field, value in edges.items():
+        methods.make_method("tatd_her", {field: value})
+    methods.make_method("ppo", {"batch_size": 2, "gae_lambda": 1.0, "gamma": 0.0, "ent_coef": 0.0})
+
+
+def _toml(value: object) -> str:
+    return json.dumps(value) if isinstance(value, list | str) else str(value).lower()
+
+
+def test_bad_settings_fail_tatd_train_and_a_protocol_before_anything_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from protocols.cli import main
+    from protocols.spec import ProtocolError, load_protocol, registry_checker
+
+    out = tmp_path / "run"
+    for config, field, value in BAD_CASES:
+        name = METHOD_OF[config]
+        assert main(["train", name, "--steps", "300", f"--set={field}={_toml(value)}", "--out", str(out)]) == 2
+        captured = capsys.readouterr()
+        assert captured.out == "" and captured.err.startswith(f"tatd train: error: method {name!r}: ")
+        assert captured.err.count("\n") == 1 and field in captured.err  # one line, no progress bar
+        assert not out.exists()
+        protocol = tmp_path / "p.toml"
+        protocol.write_text(
+            f'name = "p"\nseeds = [0]\n[budget]\ntotal_steps = 300\n[methods.{name}]\n{field} = {_toml(value)}\n'
+        )
+        with pytest.raises(ProtocolError, match=f"{protocol}: methods.{name}: method {name!r}: .*{field}"):
+            load_protocol(protocol, registry_checker("methods"))
+    assert main(["run", str(protocol), "--out", str(out)]) == 2  # `tatd run` checks its methods at load time
+    assert f"methods.{name}: method {name!r}:" in capsys.readouterr().err and not out.exists()
 
 
 def _reference_update(model, data, gamma: float) -> dict[str, th.Tensor]:  # type: ignore[no-untyped-def]
