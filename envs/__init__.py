@@ -68,6 +68,8 @@ __all__ = [
     "REWARDS",
     "TASKS",
     "TwoCubeEnv",
+    "episode_steps",
+    "gym_id",
     "make_env",
     "per_cube_reward",
     "render_frames",
@@ -75,6 +77,28 @@ __all__ = [
     "success",
     "task_distance",
 ]
+
+
+def gym_id(task_or_env_id: str) -> str:
+    """The gymnasium id of a task name (``"T"`` -> ``"TwoCube-T-v0"``) or of a registered id.
+
+    :raises ValueError: (one line) when gymnasium has no such env.
+    """
+    env_id = f"TwoCube-{task_or_env_id}-v0" if task_or_env_id in TASKS else task_or_env_id
+    try:
+        gym.spec(env_id)
+    except gym.error.Error as exc:
+        raise ValueError(
+            f"unknown task or env id {task_or_env_id!r} (a task {', '.join(TASKS)} or a registered gymnasium id "
+            f"such as FetchPush-v4): {exc}"
+        ) from None
+    return env_id
+
+
+def episode_steps(task_or_env_id: str) -> int:
+    """H, the episode length of a task or registered env (its ``max_episode_steps``), without making it."""
+    spec = gym.spec(gym_id(task_or_env_id))
+    return int(spec.max_episode_steps) if spec.max_episode_steps else MAX_EPISODE_STEPS
 
 
 def make_env(task_or_env_id: str, **kwargs: Any) -> gym.Env:

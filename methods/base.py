@@ -101,6 +101,11 @@ class Method(abc.ABC):
     def __init__(self, config: Any | None = None) -> None:
         self.config = config if config is not None else self.Config(**getattr(self, "defaults", {}))
 
+    def cycle_steps(self, task: str) -> int:
+        """Environment steps of one training cycle on ``task`` (a rollout and its updates). Training stops
+        only between cycles, so a budget trains up to the next multiple of this; 1: exactly the budget."""
+        return 1
+
     @abc.abstractmethod
     def train(
         self,

@@ -121,6 +121,7 @@ def _train(args: argparse.Namespace) -> int:
     method = make_method(args.method, overrides)
     task = args.env or args.task
     eval_env = args.env or args.eval_task or args.task
+    _check_args(args, task, eval_env)
     out: Path | None = args.out
     meta = {
         "method": args.method,
@@ -148,12 +149,16 @@ def _train(args: argparse.Namespace) -> int:
     init_from = getattr(method.config, "init_from", "")
     if init_from and not args.resume:  # a resume keeps the run.json entry of its first start
         meta["warm_start"] = state.lineage(init_from)
+    cycle = method.cycle_steps(task)
+    steps = -(-args.steps // cycle) * cycle  # training stops between cycles only
+    if steps != args.steps:
+        print(f"{args.method}: --steps {args.steps} is rounded up to whole cycles of {cycle} steps: {steps} steps")
     clock = state.clock(saved["elapsed_s"] if args.resume and saved else 0.0)
     if out is not None:
         store.atomic_write_json(out / "run.json", meta)
     scorer = CheckpointEvaluator(eval_env, args.eval_episodes, seed=EVAL_SEED)
     done = rows[-1]["step"] if rows else 0
-    bar = tqdm(total=args.steps, initial=done, desc=args.method, unit="step", dynamic_ncols=True)
+    bar = tqdm(total=steps, initial=done, desc=args.method, unit="step", dynamic_ncols=True)
 
     def on_checkpoint(step: int, policy: Policy, extras: Any) -> dict[str, float]:
         stage = extras.get("stage")
@@ -187,10 +192,29 @@ def _train(args: argparse.Namespace) -> int:
         policy.save(out / "policy.pt")
     final = rows[-1]["success"] if rows else float("nan")
     print(
-        f"{args.method} on {eval_env}: success {final:.3f} at the nominal threshold after {args.steps} steps "
+        f"{args.method} on {eval_env}: success {final:.3f} at the nominal threshold after {steps} steps "
         f"({clock() / 60:.1f} min, {args.eval_episodes} episodes)"
     )
     return 0
+
+
+def _check_args(args: argparse.Namespace, task: str, eval_env: str) -> None:
+    """Raise ``ValueError`` (one line) for a bad number or an unknown task or env, before anything runs."""
+    import envs
+
+    for flag, value, minimum in (
+        ("--steps", args.steps, 1),
+        ("--eval-interval", args.eval_interval, 1),
+        ("--eval-episodes", args.eval_episodes, 1),
+        ("--seed", args.seed, 0),
+    ):
+        if value < minimum:
+            raise ValueError(f"{flag} must be >= {minimum}, got {value}")
+    for flag, name in (("--env" if args.env else "--task", task), ("--eval-task", eval_env)):
+        try:
+            envs.gym_id(name)
+        except ValueError as exc:
+            raise ValueError(f"{flag}: {exc}") from None
 
 
 def _comparable(key: str, value: Any, config: Any) -> Any:

@@ -213,12 +213,21 @@ class HerFamilyMethod(Method):
         """Curriculum stages for a run on ``task``: the configured ones on two-cube tasks, else the task."""
         return self.config.stages if task in envs.TASKS or task in envs.ENV_IDS else (task,)
 
+    def env_id(self, task: str) -> str:
+        """The env the run's training envs are made as: its first stage's, or ``task`` itself off the family."""
+        stages = self.stages(task)
+        return f"TwoCube-{stages[0]}-v0" if stages[-1] in envs.TASKS else stages[0]
+
+    def cycle_steps(self, task: str) -> int:
+        """One cycle: ``episodes_per_env`` episodes of H steps on each of the ``n_envs`` envs."""
+        return self.config.episodes_per_env * envs.episode_steps(self.env_id(task)) * self.config.n_envs
+
     def build(self, task: str, budget: Budget, seed: int, workdir: Path | None) -> tuple[HerDDPG, Curriculum | None]:
         cfg = self.config
         th.set_num_threads(cfg.torch_threads)
         stages = self.stages(task)
         two_cube = stages[-1] in envs.TASKS
-        env_id = f"TwoCube-{stages[0]}-v0" if two_cube else stages[0]
+        env_id = self.env_id(task)
         env_kwargs: dict[str, Any] = {"task_or_env_id": env_id}
         for field in ("placed_start", "reward", "layout"):
             if getattr(cfg, field) != getattr(HerConfig, field):

@@ -93,6 +93,10 @@ class PPOMethod(Method):
     defaults: ClassVar[Mapping[str, Any]] = {}
     config: PPOConfig
 
+    def cycle_steps(self, task: str) -> int:
+        """One rollout: ``episodes_per_env`` episodes of H steps on each of the ``n_envs`` envs."""
+        return self.config.episodes_per_env * envs.episode_steps(task) * self.config.n_envs
+
     def train(
         self,
         task: str,

@@ -441,3 +441,54 @@ def test_tatd_train_keeps_the_last_checkpoint_when_cut_short(tmp_path: Path, mon
 
     assert pd.read_csv(tmp_path / "evals.csv")["step"].tolist() == [150]
     SB3Policy.load(tmp_path / "policy.pt").act(_obs())
+
+
+@pytest.mark.parametrize(
+    ("args", "problem"),
+    [
+        (["--env", "NoSuchEnv-v0"], "--env: unknown task or env id 'NoSuchEnv-v0'"),
+        (["--task", "Q"], "--task: unknown task or env id 'Q'"),
+        (["--eval-task", "FetchPush-v9"], "--eval-task: unknown task or env id 'FetchPush-v9'"),
+        (["--steps", "-5"], "--steps must be >= 1, got -5"),
+        (["--steps", "0"], "--steps must be >= 1, got 0"),
+        (["--eval-interval", "0"], "--eval-interval must be >= 1, got 0"),
+        (["--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
+        (["--seed", "-1"], "--seed must be >= 0, got -1"),
+    ],
+)
+def test_tatd_train_refuses_bad_arguments_in_one_line_before_anything_runs(
+    args: list[str], problem: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from protocols.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "her", "--steps", "100", *args, "--out", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.startswith(f"tatd train: error: {problem}")
+    assert captured.err.count("\n") == 1  # no progress bar, no traceback
+    assert not out.exists()
+
+
+def test_a_budget_is_rounded_up_to_whole_cycles_and_tatd_train_says_so(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from protocols.cli import main
+
+    assert methods.make_method("her").cycle_steps("T") == 2 * 150 * 8  # the defaults: --steps 100 trains 2400
+    assert methods.make_method("her").cycle_steps("FetchPush-v4") == 2 * 50 * 8
+    assert methods.make_method("ppo").cycle_steps("A1") == 2 * 150 * 8
+    for name in ("her", "ppo"):  # what a method says its cycle is, is what it trains
+        method = methods.make_method(name, {**TINY[name], "n_envs": 2})
+        method.train("T", Budget(100, 1_000), 0)
+        assert method.model.num_timesteps == method.cycle_steps("T") == 300  # type: ignore[attr-defined]
+    tiny = [f"--set={k}={v}" for k, v in TINY_HER.items()]
+    args = ["train", "her", *tiny, "--eval-interval", "150", "--eval-episodes", "1"]
+    assert main([*args, "--steps", "100", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "her: --steps 100 is rounded up to whole cycles of 150 steps: 150 steps\n" in out
+    assert "after 150 steps" in out
+    import pandas as pd
+
+    assert pd.read_csv(tmp_path / "evals.csv")["step"].tolist() == [150]
+    assert main([*args, "--steps", "300", "--out", str(tmp_path / "b")]) == 0
+    assert "rounded up" not in capsys.readouterr().out  # a whole number of cycles: nothing to say
