@@ -88,6 +88,10 @@ def resolve_config(name: str, overrides: Mapping[str, Any] | None = None) -> Any
     hints = get_type_hints(cls.Config)
     fields = {f.name for f in dataclasses.fields(cls.Config)}
     merged = {**getattr(cls, "defaults", {}), **(overrides or {})}
+    retired = getattr(cls.Config, "RETIRED", {})
+    gone = sorted(set(merged) & set(retired))
+    if gone:
+        raise ValueError(f"method {name!r}: setting {gone[0]!r} was removed: {retired[gone[0]][1]}")
     unknown = sorted(set(merged) - fields)
     if unknown:
         raise ValueError(f"method {name!r}: unknown setting(s) {', '.join(unknown)}")

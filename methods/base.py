@@ -12,6 +12,7 @@ import abc
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, ClassVar
 
 import numpy as np
@@ -64,6 +65,13 @@ class Budget:
         for stage, steps in self.stage_steps.items():
             if steps <= 0:
                 raise ValueError(f"budget for stage {stage!r} must be positive, got {steps}")
+
+
+RETIRED_THREADS: Mapping[str, tuple[Any, str]] = MappingProxyType(
+    {"torch_threads": (1, "a run's torch threads are its caller's: tatd run --threads, tatd train --threads")}
+)
+"""The ``RETIRED`` entry of the configs that had ``torch_threads`` (= 1 in every committed trial): the method
+set torch's threads from it and so undid the runner's ``--threads``; the caller owns the count now."""
 
 
 CheckpointFn = Callable[[int, Policy, Mapping[str, Any]], "Mapping[str, float] | None"]

@@ -314,7 +314,8 @@ def suite_model(n_envs: int, seed: int, threads: int, overrides: dict[str, Any] 
     from methods import make_method
     from methods.base import Budget
 
-    method = make_method("her", {"n_envs": n_envs, "torch_threads": threads, **(overrides or {})})
+    th.set_num_threads(threads)  # the caller's, as a trial's are the runner's: the method leaves them alone
+    method = make_method("her", {"n_envs": n_envs, **(overrides or {})})
     model, _ = method.build("T", Budget(10**9, 10**9), seed, None)  # type: ignore[attr-defined]
     return model
 
@@ -394,7 +395,6 @@ def packing_worker(n_envs: int, seconds: float, threads: int, seed: int) -> dict
             return time.perf_counter() < self.at
 
     path = suite_path(n_envs, seed, threads)
-    th.set_num_threads(threads)
     print("ready", flush=True)
     sys.stdin.readline()
     model, start = path.model, time.perf_counter()
@@ -475,7 +475,6 @@ def run(args: argparse.Namespace) -> int:
         pack.start()
     stock, suite = stock_path(W, args.seed), suite_path(W, args.seed, args.threads)
     fp32 = suite_path(W, args.seed, args.threads, bf16=False)  # gradient steps only: how much is bf16's
-    th.set_num_threads(args.threads)  # build sets the suite's torch_threads; the same for every row
     paths = [stock, suite]
     memory = {p.name: _result(proc) for p, proc in zip(paths, mem_procs, strict=False)}
     for p in (*paths, fp32):  # a first cycle fills the buffers and warms everything up

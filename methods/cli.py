@@ -25,6 +25,7 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     p.add_argument("--task", default="T", help="two-cube task (A1, A2, T) the method is trained for")
     p.add_argument("--env", default=None, help="train and evaluate on this gymnasium id instead (e.g. FetchPush-v4)")
     p.add_argument("--eval-task", default=None, help="task evaluated at each checkpoint (default: --task)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the run (default 1)")
     p.add_argument("--eval-interval", type=int, default=10_000)
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument(
@@ -132,6 +133,7 @@ def _train(args: argparse.Namespace) -> int:
         "eval_task": eval_env,
         "eval_interval": args.eval_interval,
         "eval_episodes": args.eval_episodes,
+        "threads": args.threads,
         "command": " ".join(sys.argv),
         "commit": git_commit(),
         "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
@@ -178,6 +180,9 @@ def _train(args: argparse.Namespace) -> int:
             policy.save(out / "policy.pt")  # the latest checkpoint's: a run cut by a time box keeps it
         return metrics
 
+    import torch
+
+    torch.set_num_threads(args.threads)  # the run's, as a trial's are the runner's (--threads): methods keep them
     try:
         policy = method.train(
             task, Budget(args.steps, args.eval_interval), args.seed, on_checkpoint=on_checkpoint, workdir=out
@@ -207,6 +212,7 @@ def _check_args(args: argparse.Namespace, task: str, eval_env: str) -> None:
         ("--eval-interval", args.eval_interval, 1),
         ("--eval-episodes", args.eval_episodes, 1),
         ("--seed", args.seed, 0),
+        ("--threads", args.threads, 1),
     ):
         if value < minimum:
             raise ValueError(f"{flag} must be >= {minimum}, got {value}")
@@ -251,7 +257,7 @@ def _resumed(
             "follow from it); only runs on --env tasks can be extended"
         )
     rows = [store.parse_row(r) for r in store.read_evals(out / "evals.csv")]
-    resume = {k: meta[k] for k in ("command", "commit", "machine", "steps")} | {"at_step": saved["step"]}
+    resume = {k: meta[k] for k in ("command", "commit", "machine", "threads", "steps")} | {"at_step": saved["step"]}
     return {**before, "steps": args.steps, "resumes": [*before.get("resumes", []), resume]}, [
         r for r in rows if r["step"] <= saved["step"]
     ]

@@ -12,14 +12,13 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import envs
 from methods import checks, state
-from methods.base import Budget, CheckpointFn, Method, Policy, TrainingInterrupted
+from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted
 from methods.buffer import CurriculumHerBuffer, ShapingFn
 from methods.core import HerDDPG
 from methods.curriculum import Curriculum, Stage, TrainingCallback
@@ -66,8 +65,6 @@ class HerConfig:
     """Floor of the normaliser's std (HER: 0.01)."""
     norm_clip: float = 5.0
     """Clip of normalised inputs (HER: 5)."""
-    torch_threads: int = 1
-    """Torch threads per trial (trials are packed one per core)."""
     bf16: bool = True
     """Hidden layers of the update under bf16 autocast (outputs fp32); ~5x faster on AMX CPUs at batch 2048."""
     shaping_scale: float = 0.0
@@ -103,6 +100,9 @@ class HerConfig:
         "layout",
     )
     """Fields added after committed results: part of a trial's settings (and id) only when not default."""
+    RETIRED: ClassVar[Mapping[str, tuple[Any, str]]] = RETIRED_THREADS
+    """Fields removed after committed results: name -> (the value all of them had, where the setting went).
+    A trial's settings (and id) still carry the value, so committed ids stand; setting one is an error."""
     init_from: str = ""
     """A saved training state to start from (a stopped run's ``state/`` folder or the folder holding it):
     its networks, optimisers, normaliser and replay buffer, e.g. stage A2 from an A1-trained run. Step
@@ -138,7 +138,7 @@ class HerConfig:
 def _check(config: HerConfig) -> None:
     """Raise ``ValueError`` (one line naming the setting) for any field out of its range: every field."""
     checks.integers(config, 1, "n_envs", "episodes_per_env", "gradient_steps", "batch_per_env", "buffer_size")
-    checks.integers(config, 1, "demo_batch", "torch_threads")
+    checks.integers(config, 1, "demo_batch")
     checks.integers(config, 0, "her_k", "demos")
     checks.within(config, "gamma", 0.0, 1.0, open_high=True)
     checks.within(config, "tau", 0.0, 1.0, open_low=True)
@@ -224,7 +224,6 @@ class HerFamilyMethod(Method):
 
     def build(self, task: str, budget: Budget, seed: int, workdir: Path | None) -> tuple[HerDDPG, Curriculum | None]:
         cfg = self.config
-        th.set_num_threads(cfg.torch_threads)
         stages = self.stages(task)
         two_cube = stages[-1] in envs.TASKS
         env_id = self.env_id(task)

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
@@ -16,7 +15,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs
 from methods import checks
-from methods.base import Budget, CheckpointFn, Method, Policy
+from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy
 from methods.curriculum import TrainingCallback
 from methods.her_family import horizon
 from methods.network import GoalNormalizer, policy_kwargs
@@ -47,11 +46,11 @@ class PPOConfig:
     """Entropy bonus."""
     norm_eps: float = 0.01
     """Floor of the normaliser's std (the same normaliser as the DDPG core)."""
-    torch_threads: int = 1
-    """Torch threads per trial."""
+    RETIRED: ClassVar[Mapping[str, tuple[Any, str]]] = RETIRED_THREADS
+    """Fields removed after committed results (see ``HerConfig.RETIRED``)."""
 
     def __post_init__(self) -> None:
-        checks.integers(self, 1, "n_envs", "episodes_per_env", "n_epochs", "torch_threads")
+        checks.integers(self, 1, "n_envs", "episodes_per_env", "n_epochs")
         checks.integers(self, 2, "batch_size")  # SB3 normalises the advantages over a minibatch
         checks.positive(self, "learning_rate", "clip_range", "norm_eps")
         checks.within(self, "gamma", 0.0, 1.0, open_high=True)
@@ -107,7 +106,6 @@ class PPOMethod(Method):
         workdir: str | Path | None = None,
     ) -> Policy:
         cfg = self.config
-        th.set_num_threads(cfg.torch_threads)
         env_id = f"TwoCube-{task}-v0" if task in envs.TASKS else task
         vec_env = make_vec_env(
             envs.make_env,

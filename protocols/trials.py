@@ -23,7 +23,8 @@ class Trial:
     seed: int
     """Training seed (Python, NumPy, torch, env and action space are seeded from it)."""
     config: Mapping[str, Any]
-    """The method's resolved ``Config`` (defaults with the protocol's overrides applied), JSON-ready."""
+    """The method's resolved ``Config`` (defaults with the protocol's overrides applied), JSON-ready; a
+    field removed since committed results keeps its value there (:func:`resolved_config`)."""
     overrides: Mapping[str, Any]
     """The protocol's overrides alone (what ``make_method`` is called with)."""
     task: str
@@ -99,20 +100,24 @@ class Trial:
 
 
 def resolved_config(method: str, overrides: Mapping[str, Any], methods_module: str = "methods") -> dict:
-    """The method's ``Config`` after overrides, as a JSON-ready dict (via ``make_method``)."""
+    """The method's ``Config`` after overrides, as a JSON-ready dict (via ``make_method``), with its
+    ``RETIRED`` fields at the value they had in every committed trial, so that those trials' ids stand."""
     module = importlib.import_module(methods_module)
     instance = module.make_method(method, dict(overrides))
     config = instance.config
     if dataclasses.is_dataclass(config) and not isinstance(config, type):
-        return _jsonable(without_unset(dataclasses.asdict(config), config))
+        retired = {name: value for name, (value, _) in getattr(config, "RETIRED", {}).items()}
+        return _jsonable({**retired, **without_unset(dataclasses.asdict(config), config)})
     return _jsonable(dict(vars(config)))
 
 
 def without_unset(values: Mapping[str, Any], config: Any) -> dict[str, Any]:
-    """``values`` (a dataclass ``config`` as a dict) without its ``SET_ONLY`` fields left at their defaults:
-    fields added after committed results, so that unset they leave earlier trial ids and saved runs alone."""
+    """``values`` (a dataclass ``config`` as a dict) without its ``SET_ONLY`` fields left at their defaults
+    (fields added after committed results, so that unset they leave earlier trial ids and saved runs alone)
+    and without its ``RETIRED`` fields (removed since; a run saved with them still resumes)."""
     defaults = {f.name: f.default for f in dataclasses.fields(config)}
     unset = {name for name in getattr(config, "SET_ONLY", ()) if values.get(name, defaults[name]) == defaults[name]}
+    unset |= set(getattr(config, "RETIRED", {}))
     return {k: v for k, v in values.items() if k not in unset}
 
 

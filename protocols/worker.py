@@ -47,7 +47,8 @@ class Job:
     folder: str
     """Where its files go (``results/NAME/METHOD/seed-S`` or a scratch folder on a Ray node)."""
     threads: int = 1
-    """torch intra-op threads (and OMP/MKL threads) of the trial."""
+    """torch intra-op threads (and OMP/MKL threads) of the trial: set before the method is built, which
+    leaves them alone (the runner's ``--threads``, with ``cores / threads`` trials at once)."""
     methods_module: str = "methods"
     """Module with ``REGISTRY`` and ``make_method`` (tests point it at their fake methods)."""
     tensorboard: bool = False

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -231,7 +232,6 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "her_k": [-1],
         "norm_eps": [0.0],
         "norm_clip": [-5.0],
-        "torch_threads": [0],
         "bf16": [0],
         "shaping_scale": [-1.0],
         "demos": [-1],
@@ -263,7 +263,6 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "clip_range": [0.0],
         "ent_coef": [-0.01],
         "norm_eps": [0.0],
-        "torch_threads": [0],
     },
 }
 """Out-of-range values of every setting of every method config: a field added without an entry here (and
@@ -492,3 +491,56 @@ def test_a_budget_is_rounded_up_to_whole_cycles_and_tatd_train_says_so(
     assert pd.read_csv(tmp_path / "evals.csv")["step"].tolist() == [150]
     assert main([*args, "--steps", "300", "--out", str(tmp_path / "b")]) == 0
     assert "rounded up" not in capsys.readouterr().out  # a whole number of cycles: nothing to say
+
+
+@pytest.fixture
+def torch_threads_seen(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[int]]:
+    """torch's thread count at the start of every ``learn`` of a method (after it built its model)."""
+    from methods.curriculum import TrainingCallback
+
+    seen: list[int] = []
+    start = TrainingCallback._on_training_start
+
+    def record(self: TrainingCallback) -> None:
+        seen.append(th.get_num_threads())
+        start(self)
+
+    monkeypatch.setattr(TrainingCallback, "_on_training_start", record)
+    before = th.get_num_threads()
+    yield seen
+    th.set_num_threads(before)
+
+
+@pytest.mark.parametrize("name", ["her", "ppo"])
+def test_a_trial_trains_with_the_runner_s_threads(name: str, tmp_path: Path, torch_threads_seen: list[int]) -> None:
+    """`tatd run --threads 2` gives each trial 2 torch threads (and cores / 2 trials at once): the method
+    must not set them back to a count of its own."""
+    from protocols.spec import load_protocol
+    from protocols.trials import expand
+    from protocols.worker import Job, run_trial
+
+    trial = next(t for t in expand(load_protocol("smoke")) if t.method == name)
+    trial = dataclasses.replace(trial, total_steps=150, stage_steps={}, eval_episodes=1)
+    th.set_num_threads(1)
+    assert run_trial(Job(trial=trial, folder=str(tmp_path), threads=2)) == "done"
+    assert torch_threads_seen == [2]
+
+
+def test_tatd_train_trains_with_its_threads(tmp_path: Path, torch_threads_seen: list[int]) -> None:
+    from protocols.cli import main
+
+    th.set_num_threads(1)
+    tiny = [f"--set={k}={v}" for k, v in TINY_HER.items()]
+    assert main(["train", "her", *tiny, "--steps", "150", "--eval-episodes", "1", "--threads", "2"]) == 0
+    assert torch_threads_seen == [2]
+    assert main(["train", "her", "--steps", "150", "--threads", "0"]) == 2
+
+
+def test_torch_threads_is_no_setting_and_committed_trial_ids_keep_it() -> None:
+    from protocols.trials import resolved_config
+
+    for name in ("her", "ppo"):
+        with pytest.raises(ValueError, match=f"method '{name}': setting 'torch_threads' was removed: .*--threads"):
+            methods.make_method(name, {"torch_threads": 2})
+        assert "torch_threads" not in {f.name for f in dataclasses.fields(methods.REGISTRY[name].Config)}
+        assert resolved_config(name, {})["torch_threads"] == 1  # in every committed trial's settings, so its id

@@ -208,6 +208,7 @@ def test_tatd_train_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caps
     saved = json.loads((tmp_path / "run.json").read_text())
     for name in methods.HerConfig.SET_ONLY:  # as in a run saved before these fields existed: it still resumes
         del saved["config"][name]
+    saved["config"]["torch_threads"] = 1  # and before this one was removed
     (tmp_path / "run.json").write_text(json.dumps(saved))
 
     assert main([*args, "--resume"]) == 0
