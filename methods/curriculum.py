@@ -179,7 +179,7 @@ class TrainingCallback(BaseCallback):
                 self._apply()
                 # the vec env auto-reset its envs inside the cycle's last step, under the old task: draw
                 # the next episodes again, so the new stage's first episodes are the new task's
-                self.model._last_obs = self.training_env.reset()  # type: ignore[attr-defined]
+                self.model._last_obs = self.training_env.reset()  # type: ignore[assignment]
             else:
                 self._apply()
         self._collected = False
