@@ -88,6 +88,8 @@ __all__ = [
     "TASKS",
     "TwoCubeEnv",
     "env_id",
+    "episode_steps",
+    "gym_id",
     "make_env",
     "per_cube_reward",
     "render_frames",
@@ -98,14 +100,35 @@ __all__ = [
 ]
 
 
+def gym_id(task_or_env_id: str) -> str:
+    """The gymnasium id of a task name (``"T"`` -> ``"TwoCube-T-v0"``) or of a registered id.
+
+    :raises ValueError: (one line) when gymnasium has no such env.
+    """
+    name = env_id(task_or_env_id) if task_or_env_id in TASKS else task_or_env_id
+    try:
+        gym.spec(name)
+    except gym.error.Error as exc:
+        raise ValueError(
+            f"unknown task or env id {task_or_env_id!r} (a task {', '.join(TASKS)} or a registered gymnasium id "
+            f"such as FetchPush-v4): {exc}"
+        ) from None
+    return name
+
+
+def episode_steps(task_or_env_id: str) -> int:
+    """H, the episode length of a task or registered env (its ``max_episode_steps``), without making it."""
+    spec = gym.spec(gym_id(task_or_env_id))
+    return int(spec.max_episode_steps) if spec.max_episode_steps else MAX_EPISODE_STEPS
+
+
 def make_env(task_or_env_id: str, **kwargs: Any) -> gym.Env:
     """Make an env from a task name (``"A1"``, ``"A2"``, ``"T"``) or any registered gymnasium id.
 
     :param task_or_env_id: a task of the family, or an id such as ``"TwoCube-T-v0"`` or ``"FetchPush-v4"``.
     :param kwargs: passed to :func:`gymnasium.make` (e.g. ``delta``, ``render_mode``).
     """
-    env_id = f"TwoCube-{task_or_env_id}-v0" if task_or_env_id in TASKS else task_or_env_id
-    return gym.make(env_id, **kwargs)
+    return gym.make(env_id(task_or_env_id) if task_or_env_id in TASKS else task_or_env_id, **kwargs)
 
 
 def render_frames(env: gym.Env, policy_fn: Callable[[Any], np.ndarray], seed: int, every: int = 10) -> list[np.ndarray]:

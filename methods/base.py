@@ -12,6 +12,7 @@ import abc
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, ClassVar
 
 import numpy as np
@@ -66,6 +67,13 @@ class Budget:
                 raise ValueError(f"budget for stage {stage!r} must be positive, got {steps}")
 
 
+RETIRED_THREADS: Mapping[str, tuple[Any, str]] = MappingProxyType(
+    {"torch_threads": (1, "a run's torch threads are its caller's: tatd run --threads, tatd train --threads")}
+)
+"""The ``RETIRED`` entry of the configs that had ``torch_threads`` (= 1 in every committed trial): the method
+set torch's threads from it and so undid the runner's ``--threads``; the caller owns the count now."""
+
+
 CheckpointFn = Callable[[int, Policy, Mapping[str, Any]], "Mapping[str, float] | None"]
 """``on_checkpoint(step, policy, extras) -> metrics``. ``extras`` carry ``stage`` (the task being trained)
 and ``delta`` (its current threshold). The runner evaluates and returns its metrics, e.g.
@@ -100,6 +108,11 @@ class Method(abc.ABC):
 
     def __init__(self, config: Any | None = None) -> None:
         self.config = config if config is not None else self.Config(**getattr(self, "defaults", {}))
+
+    def cycle_steps(self, task: str) -> int:
+        """Environment steps of one training cycle on ``task`` (a rollout and its updates). Training stops
+        only between cycles, so a budget trains up to the next multiple of this; 1: exactly the budget."""
+        return 1
 
     @abc.abstractmethod
     def train(

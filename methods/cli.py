@@ -27,6 +27,7 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     p.add_argument("--task", default="T", help="two-cube task (A1, A2, T) the method is trained for")
     p.add_argument("--env", default=None, help="train and evaluate on this gymnasium id instead (e.g. FetchPush-v4)")
     p.add_argument("--eval-task", default=None, help="task evaluated at each checkpoint (default: --task)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the run (default 1)")
     p.add_argument("--eval-interval", type=int, default=10_000)
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument(
@@ -123,6 +124,7 @@ def _train(args: argparse.Namespace) -> int:
     method = make_method(args.method, overrides)
     task = args.env or args.task
     eval_env = args.env or args.eval_task or args.task
+    _check_args(args, task, eval_env)
     out: Path | None = args.out
     meta = {
         "method": args.method,
@@ -133,6 +135,7 @@ def _train(args: argparse.Namespace) -> int:
         "eval_task": eval_env,
         "eval_interval": args.eval_interval,
         "eval_episodes": args.eval_episodes,
+        "threads": args.threads,
         "command": " ".join(sys.argv),
         "commit": git_commit(),
         "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
@@ -150,12 +153,16 @@ def _train(args: argparse.Namespace) -> int:
     init_from = getattr(method.config, "init_from", "")
     if init_from and not args.resume:  # a resume keeps the run.json entry of its first start
         meta["warm_start"] = state.lineage(init_from)
+    cycle = method.cycle_steps(task)
+    steps = -(-args.steps // cycle) * cycle  # training stops between cycles only
+    if steps != args.steps:
+        print(f"{args.method}: --steps {args.steps} is rounded up to whole cycles of {cycle} steps: {steps} steps")
     clock = state.clock(saved["elapsed_s"] if args.resume and saved else 0.0)
     if out is not None:
         store.atomic_write_json(out / "run.json", meta)
     scorer = CheckpointEvaluator(eval_env, args.eval_episodes, seed=EVAL_SEED)
     done = rows[-1]["step"] if rows else 0
-    bar = tqdm(total=args.steps, initial=done, desc=args.method, unit="step", dynamic_ncols=True)
+    bar = tqdm(total=steps, initial=done, desc=args.method, unit="step", dynamic_ncols=True)
 
     def on_checkpoint(step: int, policy: Policy, extras: Any) -> dict[str, float]:
         stage = extras.get("stage")
@@ -175,6 +182,9 @@ def _train(args: argparse.Namespace) -> int:
             policy.save(out / "policy.pt")  # the latest checkpoint's: a run cut by a time box keeps it
         return metrics
 
+    import torch
+
+    torch.set_num_threads(args.threads)  # the run's, as a trial's are the runner's (--threads): methods keep them
     try:
         policy = method.train(
             task, Budget(args.steps, args.eval_interval), args.seed, on_checkpoint=on_checkpoint, workdir=out
@@ -189,10 +199,30 @@ def _train(args: argparse.Namespace) -> int:
         policy.save(out / "policy.pt")
     final = rows[-1]["success"] if rows else float("nan")
     print(
-        f"{args.method} on {eval_env}: success {final:.3f} at the nominal threshold after {args.steps} steps "
+        f"{args.method} on {eval_env}: success {final:.3f} at the nominal threshold after {steps} steps "
         f"({clock() / 60:.1f} min, {args.eval_episodes} episodes)"
     )
     return 0
+
+
+def _check_args(args: argparse.Namespace, task: str, eval_env: str) -> None:
+    """Raise ``ValueError`` (one line) for a bad number or an unknown task or env, before anything runs."""
+    import envs
+
+    for flag, value, minimum in (
+        ("--steps", args.steps, 1),
+        ("--eval-interval", args.eval_interval, 1),
+        ("--eval-episodes", args.eval_episodes, 1),
+        ("--seed", args.seed, 0),
+        ("--threads", args.threads, 1),
+    ):
+        if value < minimum:
+            raise ValueError(f"{flag} must be >= {minimum}, got {value}")
+    for flag, name in (("--env" if args.env else "--task", task), ("--eval-task", eval_env)):
+        try:
+            envs.gym_id(name)
+        except ValueError as exc:
+            raise ValueError(f"{flag}: {exc}") from None
 
 
 def _comparable(key: str, value: Any, config: Any) -> Any:
@@ -229,7 +259,7 @@ def _resumed(
             "follow from it); only runs on --env tasks can be extended"
         )
     rows = [store.parse_row(r) for r in store.read_evals(out / "evals.csv")]
-    resume = {k: meta[k] for k in ("command", "commit", "machine", "steps")} | {"at_step": saved["step"]}
+    resume = {k: meta[k] for k in ("command", "commit", "machine", "threads", "steps")} | {"at_step": saved["step"]}
     return {**before, "steps": args.steps, "resumes": [*before.get("resumes", []), resume]}, [
         r for r in rows if r["step"] <= saved["step"]
     ]

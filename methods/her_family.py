@@ -12,15 +12,14 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import envs
 from envs import seeds
-from methods import state
-from methods.base import Budget, CheckpointFn, Method, Policy, TrainingInterrupted
+from methods import checks, state
+from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted
 from methods.buffer import CurriculumHerBuffer, ShapingFn
 from methods.core import HerDDPG
 from methods.curriculum import Curriculum, Stage, SuccessRule, TrainingCallback
@@ -67,8 +66,6 @@ class HerConfig:
     """Floor of the normaliser's std (HER: 0.01)."""
     norm_clip: float = 5.0
     """Clip of normalised inputs (HER: 5)."""
-    torch_threads: int = 1
-    """Torch threads per trial (trials are packed one per core)."""
     bf16: bool = True
     """Hidden layers of the update under bf16 autocast (outputs fp32); ~5x faster on AMX CPUs at batch 2048."""
     shaping_scale: float = 0.0
@@ -105,7 +102,7 @@ class HerConfig:
     stage_shares: tuple[float, ...] = ()
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
-    """A stage ends early once the runner's success on it at the nominal delta reaches this."""
+    """A stage ends early once the runner's success on it at the nominal delta reaches this (in (0, 1])."""
     SET_ONLY: ClassVar[tuple[str, ...]] = (
         "init_from",
         "placed_start",
@@ -122,6 +119,9 @@ class HerConfig:
         "placed_cube",
     )
     """Fields added after committed results: part of a trial's settings (and id) only when not default."""
+    RETIRED: ClassVar[Mapping[str, tuple[Any, str]]] = RETIRED_THREADS
+    """Fields removed after committed results: name -> (the value all of them had, where the setting went).
+    A trial's settings (and id) still carry the value, so committed ids stand; setting one is an error."""
     init_from: str = ""
     """A saved training state to start from (a stopped run's ``state/`` folder or the folder holding it):
     its networks, optimisers, normaliser and replay buffer, e.g. stage A2 from an A1-trained run. Step
@@ -164,36 +164,62 @@ class HerConfig:
     end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
     Needs a workdir (``tatd train --out``); each copy holds the replay buffer (up to ~1 GB)."""
 
+    def __post_init__(self) -> None:
+        _check(self)
+
 
 def _check(config: HerConfig) -> None:
-    if config.n_envs < 1 or config.episodes_per_env < 1 or config.gradient_steps < 1:
-        raise ValueError("n_envs, episodes_per_env and gradient_steps must be >= 1")
+    """Raise ``ValueError`` (one line naming the setting) for any field out of its range: every field."""
+    checks.integers(config, 1, "n_envs", "episodes_per_env", "gradient_steps", "batch_per_env", "buffer_size")
+    checks.integers(config, 1, "demo_batch")
+    checks.integers(config, 0, "her_k", "demos")
+    checks.within(config, "gamma", 0.0, 1.0, open_high=True)
+    checks.within(config, "tau", 0.0, 1.0, open_low=True)
+    checks.positive(config, "actor_lr", "critic_lr", "norm_eps", "norm_clip")
+    checks.non_negative(config, "action_l2", "noise_eps", "shaping_scale", "bc_lambda1", "bc_lambda2")
+    checks.within(config, "random_eps", 0.0, 1.0)
+    checks.within(config, "placed_start", 0.0, 1.0)
+    checks.within(config, "anneal_fraction", 0.0, 1.0)
+    checks.within(config, "converge_threshold", 0.0, 1.0, open_low=True)
+    checks.flags(config, "polyak_per_cycle", "clip_target", "bf16", "q_filter", "stage_snapshots")
+    _check_curriculum(config)
+    _check_levers(config)
+    checks.one_of(config, "relabel", ("joint", "per_cube"))
+    checks.one_of(config, "layout", envs.LAYOUTS)
+    checks.one_of(config, "reward", tuple(envs.REWARDS))
+    if not isinstance(config.init_from, str) or config.init_from != config.init_from.strip():
+        raise ValueError(f"init_from must be a path without surrounding blanks (empty: none), got {config.init_from!r}")
+
+
+def _check_curriculum(config: HerConfig) -> None:
+    """``stages``, ``stage_shares``, ``delta_start`` and ``delta_end``."""
+    if not isinstance(config.stages, (tuple, list)) or not config.stages:
+        raise ValueError(f"stages must be a non-empty list of tasks {envs.TASKS}, got {config.stages!r}")
     for task in config.stages:
         if task not in envs.TASKS:
-            raise ValueError(f"unknown curriculum stage {task!r}; expected one of {envs.TASKS}")
-    if config.stage_shares and len(config.stage_shares) != len(config.stages):
+            raise ValueError(f"stages: unknown curriculum stage {task!r}; expected one of {envs.TASKS}")
+    if len(set(config.stages)) != len(config.stages):
+        raise ValueError(f"stages must not repeat a task, got {list(config.stages)}")
+    shares = config.stage_shares
+    if not isinstance(shares, (tuple, list)) or not all(
+        not isinstance(s, bool) and isinstance(s, (int, float)) and 0 < s < float("inf") for s in shares
+    ):
+        raise ValueError(f"stage_shares must be a list of positive numbers, got {shares!r}")
+    if shares and len(shares) != len(config.stages):
         raise ValueError("stage_shares must have one entry per stage")
-    if not 0 < config.delta_end <= config.delta_start:
-        raise ValueError("need 0 < delta_end <= delta_start")
-    _check_levers(config)
+    checks.positive(config, "delta_start", "delta_end")
+    if not config.delta_end <= config.delta_start:
+        raise ValueError(f"need delta_end <= delta_start, got {config.delta_end} > {config.delta_start}")
 
 
 def _check_levers(config: HerConfig) -> None:
     """The research levers' settings (issue #18)."""
-    if config.relabel not in ("joint", "per_cube"):
-        raise ValueError(f"relabel must be 'joint' or 'per_cube', got {config.relabel!r}")
-    if config.delta_rule not in ("linear", "success"):
-        raise ValueError(f"delta_rule must be 'linear' or 'success', got {config.delta_rule!r}")
-    if not 0.0 < config.delta_level <= 1.0 or config.delta_rungs < 1 or config.delta_window < 1:
-        raise ValueError("need 0 < delta_level <= 1, delta_rungs >= 1 and delta_window >= 1")
-    if not 0.0 <= config.swap_cubes <= 1.0:
-        raise ValueError(f"swap_cubes must be a probability in [0, 1], got {config.swap_cubes!r}")
-    if config.goal_norm not in ("running", "workspace"):
-        raise ValueError(f"goal_norm must be 'running' or 'workspace', got {config.goal_norm!r}")
-    if config.placed_cube not in ("cube1", "either"):
-        raise ValueError(f"placed_cube must be 'cube1' or 'either', got {config.placed_cube!r}")
-    if config.layout not in envs.LAYOUTS:
-        raise ValueError(f"layout must be one of {envs.LAYOUTS}, got {config.layout!r}")
+    checks.one_of(config, "delta_rule", ("linear", "success"))
+    checks.within(config, "delta_level", 0.0, 1.0, open_low=True)
+    checks.integers(config, 1, "delta_rungs", "delta_window")
+    checks.within(config, "swap_cubes", 0.0, 1.0)
+    checks.one_of(config, "goal_norm", ("running", "workspace"))
+    checks.one_of(config, "placed_cube", ("cube1", "either"))
 
 
 ENV_LEVERS = ("placed_start", "reward", "layout", "placed_cube")
@@ -254,14 +280,21 @@ class HerFamilyMethod(Method):
         configured = self.config.stages
         return configured[: configured.index(name) + 1] if name in configured else (name,)
 
+    def env_id(self, task: str) -> str:
+        """The env the run's training envs are made as: its first stage's, or ``task`` itself off the family."""
+        stages = self.stages(task)
+        return envs.env_id(stages[0]) if stages[-1] in envs.TASKS else stages[0]
+
+    def cycle_steps(self, task: str) -> int:
+        """One cycle: ``episodes_per_env`` episodes of H steps on each of the ``n_envs`` envs."""
+        return self.config.episodes_per_env * envs.episode_steps(self.env_id(task)) * self.config.n_envs
+
     def build(self, task: str, budget: Budget, seed: int, workdir: Path | None) -> tuple[HerDDPG, Curriculum | None]:
         cfg = self.config
-        _check(cfg)
         seeds.check_train(seed, cfg.n_envs)
-        th.set_num_threads(cfg.torch_threads)
         stages = self.stages(task)
         two_cube = stages[-1] in envs.TASKS
-        env_id = envs.env_id(stages[0]) if two_cube else stages[0]
+        env_id = self.env_id(task)
         env_kwargs: dict[str, Any] = {"task_or_env_id": env_id}
         for field in TWO_CUBE_LEVERS:
             if getattr(cfg, field) != getattr(HerConfig, field):

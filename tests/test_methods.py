@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -177,8 +179,8 @@ def test_per_cube_reward_reaches_the_training_envs_and_the_relabelled_batches() 
     assert model.replay_buffer.compute_reward(cube1_placed, goal).tolist() == [-0.5]
     with pytest.raises(ValueError, match="reward applies to the two-cube tasks only"):
         methods.make_method("her", {**TINY_HER, "reward": "per_cube"}).train("FetchPush-v4", BUDGET, 0)
-    with pytest.raises(ValueError, match="unknown reward 'dense'"):
-        methods.make_method("her", {"reward": "dense"}).train("A2", BUDGET, 0)
+    with pytest.raises(ValueError, match="reward must be one of 'sparse', 'per_cube', got 'dense'"):
+        methods.make_method("her", {"reward": "dense"})  # refused where the config is made, before training
 
 
 def test_q_filter_keeps_exactly_the_better_demo_samples() -> None:
@@ -208,6 +210,142 @@ def test_unknown_method_or_setting_is_a_clear_error() -> None:
         methods.make_method("her", {"her_k": "four"})
     with pytest.raises(ValueError, match="unknown curriculum stage"):
         methods.make_method("tatd_her", {"stages": ["A1", "B"]}).train("T", BUDGET, 0)
+
+
+NAN, INF = float("nan"), float("inf")
+BAD_SETTINGS: dict[type, dict[str, list]] = {
+    methods.HerConfig: {
+        "n_envs": [0, -1],
+        "episodes_per_env": [0],
+        "gradient_steps": [0],
+        "batch_per_env": [0, -256],
+        "buffer_size": [0, -1],
+        "gamma": [-0.1, 1.0, NAN],
+        "tau": [0.0, 1.5],
+        "polyak_per_cycle": [1],
+        "actor_lr": [-1.0, 0.0, INF, NAN],
+        "critic_lr": [-1e-3],
+        "action_l2": [-1.0],
+        "clip_target": ["yes"],
+        "random_eps": [-0.1, 1.1],
+        "noise_eps": [-0.2],
+        "her_k": [-1],
+        "norm_eps": [0.0],
+        "norm_clip": [-5.0],
+        "bf16": [0],
+        "shaping_scale": [-1.0],
+        "demos": [-1],
+        "demo_batch": [0],
+        "bc_lambda1": [-1.0],
+        "bc_lambda2": [-1.0],
+        "q_filter": ["no"],
+        "stages": [[], ["B"], ["A1", "A1"]],
+        "delta_start": [0.0, -0.05, 0.001],  # 0.001: below delta_end (0.005)
+        "delta_end": [0.0, -0.005, 0.01],  # 0.01: above delta_start (0.005)
+        "anneal_fraction": [-0.5, 1.5],
+        "delta_rule": ["cosine"],
+        "delta_level": [0.0, 1.5],
+        "delta_rungs": [0],
+        "delta_window": [0, -4],
+        "stage_shares": [[1.0, 2.0], [0.0], [-1.0]],  # [1.0, 2.0]: two shares for one stage
+        "converge_threshold": [0.0, 1.5],
+        "init_from": [" runs/a1/state", 3],
+        "placed_start": [-0.1, 1.5],
+        "placed_cube": ["cube2"],
+        "reward": ["dense"],
+        "relabel": ["all"],
+        "layout": ["random"],
+        "swap_cubes": [-0.1, 1.5],
+        "goal_norm": ["batch"],
+        "stage_snapshots": ["true"],
+    },
+    methods.REGISTRY["ppo"].Config: {
+        "n_envs": [0],
+        "episodes_per_env": [0],
+        "batch_size": [1, 0],
+        "n_epochs": [0],
+        "learning_rate": [-3e-4, 0.0, NAN],
+        "gamma": [1.0, -0.5],
+        "gae_lambda": [1.5, -0.1],
+        "clip_range": [0.0],
+        "ent_coef": [-0.01],
+        "norm_eps": [0.0],
+    },
+}
+"""Out-of-range values of every setting of every method config: a field added without an entry here (and
+the check that refuses its entry) fails the tests below."""
+METHOD_OF = {methods.HerConfig: "her", methods.REGISTRY["ppo"].Config: "ppo"}
+BAD_CASES = [(cfg, field, v) for cfg, table in BAD_SETTINGS.items() for field, bad in table.items() for v in bad]
+
+
+def test_every_method_config_is_in_the_bad_settings_table() -> None:
+    configs = {cls.Config for cls in methods.REGISTRY.values()}
+    assert configs == set(BAD_SETTINGS) == set(METHOD_OF)
+    for config, table in BAD_SETTINGS.items():
+        assert list(table) == [f.name for f in dataclasses.fields(config)], config.__name__
+        assert all(table.values())
+
+
+@pytest.mark.parametrize(
+    ("config", "field", "value"), BAD_CASES, ids=[f"{c.__name__}.{f}={v!r}" for c, f, v in BAD_CASES]
+)
+def test_every_setting_out_of_range_is_refused_in_one_line_naming_it(config: type, field: str, value: object) -> None:
+    name = METHOD_OF[config]
+    with pytest.raises(ValueError) as made:
+        methods.make_method(name, {field: value})  # as `tatd train --set` and a protocol's [methods.NAME]
+    message = str(made.value)
+    assert message.startswith(f"method {name!r}: ") and field in message and "\n" not in message
+    with pytest.raises(ValueError, match=field):  # the config checks itself, past the overrides' type checks
+        config(**{field: tuple(value) if isinstance(value, list) else value})
+
+
+def test_settings_at_the_ends_of_their_ranges_are_accepted() -> None:
+    edges = {
+        "her_k": 0,
+        "gamma": 0.0,
+        "tau": 1.0,
+        "random_eps": 1.0,
+        "noise_eps": 0.0,
+        "action_l2": 0.0,
+        "demos": 0,
+        "anneal_fraction": 0.0,
+        "converge_threshold": 1.0,
+        "placed_start": 1.0,
+        "stages": ["A1", "A2", "T"],
+        "stage_shares": [1, 2, 3],
+        "delta_start": 0.05,
+    }
+    for field, value in edges.items():
+        methods.make_method("tatd_her", {field: value})
+    methods.make_method("ppo", {"batch_size": 2, "gae_lambda": 1.0, "gamma": 0.0, "ent_coef": 0.0})
+
+
+def _toml(value: object) -> str:
+    return json.dumps(value) if isinstance(value, list | str) else str(value).lower()
+
+
+def test_bad_settings_fail_tatd_train_and_a_protocol_before_anything_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from protocols.cli import main
+    from protocols.spec import ProtocolError, load_protocol, registry_checker
+
+    out = tmp_path / "run"
+    for config, field, value in BAD_CASES:
+        name = METHOD_OF[config]
+        assert main(["train", name, "--steps", "300", f"--set={field}={_toml(value)}", "--out", str(out)]) == 2
+        captured = capsys.readouterr()
+        assert captured.out == "" and captured.err.startswith(f"tatd train: error: method {name!r}: ")
+        assert captured.err.count("\n") == 1 and field in captured.err  # one line, no progress bar
+        assert not out.exists()
+        protocol = tmp_path / "p.toml"
+        protocol.write_text(
+            f'name = "p"\nseeds = [0]\n[budget]\ntotal_steps = 300\n[methods.{name}]\n{field} = {_toml(value)}\n'
+        )
+        with pytest.raises(ProtocolError, match=f"{protocol}: methods.{name}: method {name!r}: .*{field}"):
+            load_protocol(protocol, registry_checker("methods"))
+    assert main(["run", str(protocol), "--out", str(out)]) == 2  # `tatd run` checks its methods at load time
+    assert f"methods.{name}: method {name!r}:" in capsys.readouterr().err and not out.exists()
 
 
 def _reference_update(model, data, gamma: float) -> dict[str, th.Tensor]:  # type: ignore[no-untyped-def]
@@ -309,3 +447,107 @@ def test_tatd_train_keeps_the_last_checkpoint_when_cut_short(tmp_path: Path, mon
 
     assert pd.read_csv(tmp_path / "evals.csv")["step"].tolist() == [150]
     SB3Policy.load(tmp_path / "policy.pt").act(_obs())
+
+
+@pytest.mark.parametrize(
+    ("args", "problem"),
+    [
+        (["--env", "NoSuchEnv-v0"], "--env: unknown task or env id 'NoSuchEnv-v0'"),
+        (["--task", "Q"], "--task: unknown task or env id 'Q'"),
+        (["--eval-task", "FetchPush-v9"], "--eval-task: unknown task or env id 'FetchPush-v9'"),
+        (["--steps", "-5"], "--steps must be >= 1, got -5"),
+        (["--steps", "0"], "--steps must be >= 1, got 0"),
+        (["--eval-interval", "0"], "--eval-interval must be >= 1, got 0"),
+        (["--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
+        (["--seed", "-1"], "--seed must be >= 0, got -1"),
+    ],
+)
+def test_tatd_train_refuses_bad_arguments_in_one_line_before_anything_runs(
+    args: list[str], problem: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from protocols.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "her", "--steps", "100", *args, "--out", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.startswith(f"tatd train: error: {problem}")
+    assert captured.err.count("\n") == 1  # no progress bar, no traceback
+    assert not out.exists()
+
+
+def test_a_budget_is_rounded_up_to_whole_cycles_and_tatd_train_says_so(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from protocols.cli import main
+
+    assert methods.make_method("her").cycle_steps("T") == 2 * 150 * 8  # the defaults: --steps 100 trains 2400
+    assert methods.make_method("her").cycle_steps("FetchPush-v4") == 2 * 50 * 8
+    assert methods.make_method("ppo").cycle_steps("A1") == 2 * 150 * 8
+    for name in ("her", "ppo"):  # what a method says its cycle is, is what it trains
+        method = methods.make_method(name, {**TINY[name], "n_envs": 2})
+        method.train("T", Budget(100, 1_000), 0)
+        assert method.model.num_timesteps == method.cycle_steps("T") == 300  # type: ignore[attr-defined]
+    tiny = [f"--set={k}={v}" for k, v in TINY_HER.items()]
+    args = ["train", "her", *tiny, "--eval-interval", "150", "--eval-episodes", "1"]
+    assert main([*args, "--steps", "100", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "her: --steps 100 is rounded up to whole cycles of 150 steps: 150 steps\n" in out
+    assert "after 150 steps" in out
+    import pandas as pd
+
+    assert pd.read_csv(tmp_path / "evals.csv")["step"].tolist() == [150]
+    assert main([*args, "--steps", "300", "--out", str(tmp_path / "b")]) == 0
+    assert "rounded up" not in capsys.readouterr().out  # a whole number of cycles: nothing to say
+
+
+@pytest.fixture
+def torch_threads_seen(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[int]]:
+    """torch's thread count at the start of every ``learn`` of a method (after it built its model)."""
+    from methods.curriculum import TrainingCallback
+
+    seen: list[int] = []
+    start = TrainingCallback._on_training_start
+
+    def record(self: TrainingCallback) -> None:
+        seen.append(th.get_num_threads())
+        start(self)
+
+    monkeypatch.setattr(TrainingCallback, "_on_training_start", record)
+    before = th.get_num_threads()
+    yield seen
+    th.set_num_threads(before)
+
+
+@pytest.mark.parametrize("name", ["her", "ppo"])
+def test_a_trial_trains_with_the_runner_s_threads(name: str, tmp_path: Path, torch_threads_seen: list[int]) -> None:
+    """`tatd run --threads 2` gives each trial 2 torch threads (and cores / 2 trials at once): the method
+    must not set them back to a count of its own."""
+    from protocols.spec import load_protocol
+    from protocols.trials import expand
+    from protocols.worker import Job, run_trial
+
+    trial = next(t for t in expand(load_protocol("smoke")) if t.method == name)
+    trial = dataclasses.replace(trial, total_steps=150, stage_steps={}, eval_episodes=1)
+    th.set_num_threads(1)
+    assert run_trial(Job(trial=trial, folder=str(tmp_path), threads=2)) == "done"
+    assert torch_threads_seen == [2]
+
+
+def test_tatd_train_trains_with_its_threads(tmp_path: Path, torch_threads_seen: list[int]) -> None:
+    from protocols.cli import main
+
+    th.set_num_threads(1)
+    tiny = [f"--set={k}={v}" for k, v in TINY_HER.items()]
+    assert main(["train", "her", *tiny, "--steps", "150", "--eval-episodes", "1", "--threads", "2"]) == 0
+    assert torch_threads_seen == [2]
+    assert main(["train", "her", "--steps", "150", "--threads", "0"]) == 2
+
+
+def test_torch_threads_is_no_setting_and_committed_trial_ids_keep_it() -> None:
+    from protocols.trials import resolved_config
+
+    for name in ("her", "ppo"):
+        with pytest.raises(ValueError, match=f"method '{name}': setting 'torch_threads' was removed: .*--threads"):
+            methods.make_method(name, {"torch_threads": 2})
+        assert "torch_threads" not in {f.name for f in dataclasses.fields(methods.REGISTRY[name].Config)}
+        assert resolved_config(name, {})["torch_threads"] == 1  # in every committed trial's settings, so its id

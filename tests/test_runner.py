@@ -503,9 +503,8 @@ def test_a_trial_after_others_in_one_process_is_the_trial_in_a_fresh_one(
 
 
 def test_smoke_protocol_end_to_end_with_the_real_methods(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    methods = pytest.importorskip("methods")
-    if not hasattr(methods, "REGISTRY"):
-        pytest.skip("methods.REGISTRY not written yet")
+    import methods
+
     monkeypatch.delenv("TATD_METHODS_MODULE")
     monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
     monkeypatch.setenv("PYOPENGL_PLATFORM", os.environ.get("PYOPENGL_PLATFORM", "egl"))
