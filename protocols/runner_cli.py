@@ -18,6 +18,11 @@ METHODS_MODULE_ENV = "TATD_METHODS_MODULE"
 point it at their fake methods)."""
 
 
+LOCAL_RESULTS = Path("results") / "local"
+"""Where a run goes without ``--out``: never into a committed store such as ``results/quick``, whose
+trials would all be "already done"."""
+
+
 def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
     """Add this package's subcommands (and ``tatd bench`` targets) to the parser."""
     run = sub.add_parser("run", help="run a protocol's trials (methods x seeds) into a results store")
@@ -28,7 +33,7 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     run.add_argument("--workers", type=int, help="trials at once (default: cores / threads)")
     run.add_argument("--backend", choices=("local", "ray"), default="local")
     run.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
-    run.add_argument("--out", type=Path, help="results folder (default results/PROTOCOL_NAME)")
+    run.add_argument("--out", type=Path, help="results folder (default results/local/PROTOCOL_NAME, which git ignores)")
     run.add_argument("--tensorboard", action="store_true", help="ask methods for TensorBoard logs")
     run.add_argument("--dry-run", action="store_true", help="validate, list trials and cost, run nothing")
     run.add_argument(
@@ -95,7 +100,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     workers = args.workers if args.workers is not None else max(1, cores // args.threads)
     if workers <= 0:
         raise ValueError(f"--workers: must be positive, got {workers}")
-    out: Path = args.out or Path("results") / protocol.name
+    out: Path = args.out or LOCAL_RESULTS / protocol.name
     todo, done = runner.pending(trials, out)
     estimate = cost.estimate(todo, protocol.steps_per_second)
     print(

@@ -109,7 +109,7 @@ class Protocol:
     """A validated protocol file."""
 
     name: str
-    """Protocol name; the default results folder is ``results/<name>``."""
+    """Protocol name; the default results folder is ``results/local/<name>``."""
     path: str
     """The file it was read from."""
     methods: tuple[MethodSpec, ...]

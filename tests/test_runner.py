@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -196,6 +197,17 @@ def test_local_run_stores_everything_and_resume_skips(tmp_path: Path) -> None:
     again = run(trials, RunOptions(out=out, workers=2, methods_module="fake_methods"))
     assert len(again.skipped) == 4 and not again.done
     assert len(starts(marker)) == 2
+
+
+def test_a_run_without_out_goes_to_a_local_folder_not_a_committed_store(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = protocol_file(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    name = tomllib.loads(path.read_text())["name"]
+    assert cli.main(["run", str(path), "--methods", "fake_flat", "--seeds", "0"]) == 0
+    assert (tmp_path / "results/local" / name / "fake_flat/seed-0/trial.json").is_file()
+    assert not (tmp_path / "results" / name).exists()
 
 
 def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
