@@ -1,8 +1,18 @@
-"""Every method of the comparison behind one interface (:class:`methods.base.Method`), in ``REGISTRY``."""
+"""Every method of the comparison behind one interface (:class:`methods.base.Method`), in ``REGISTRY``.
+
+A method of your own lives in a module of yours with a list ``METHODS`` of :class:`Method` subclasses;
+:func:`add_methods` (``tatd run/methods/train --methods-module MOD``, or a protocol's ``methods_module``)
+adds them to ``REGISTRY`` beside the suite's own (``methods/examples/her_big_batch.py`` is one).
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import inspect
+import os
+import re
+import sys
 import types
 from collections.abc import Mapping
 from typing import Any, Union, get_args, get_origin, get_type_hints
@@ -60,6 +70,80 @@ REGISTRY: dict[str, type[Method]] = {m.name: m for m in _METHODS}
 PAPER_ORDER: tuple[str, ...] = tuple(REGISTRY)
 """The paper's Fig. 1(d) order, then the two extra ablations: the registry is kept in that order."""
 
+SOURCES: dict[str, str] = {}
+"""Method name -> the module it was added from (:func:`add_methods`); the suite's own methods are not in it."""
+
+
+class MethodsModuleError(ValueError):
+    """A methods module that cannot be used: one line naming the module and the problem."""
+
+
+_MODULE_NAME = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*")
+_METHOD_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_-]*")
+
+
+def add_methods(module_name: str) -> list[str]:
+    """Import ``module_name`` and add the methods in its ``METHODS`` to :data:`REGISTRY`; their names.
+
+    The module is found as trial processes find it: installed, on ``PYTHONPATH``, or in the current folder.
+    Its methods come after the suite's, which they may not rename; adding a module again changes nothing.
+
+    :raises MethodsModuleError: when the module cannot be imported, has no ``METHODS`` list, or lists
+        something that is not a concrete :class:`Method` with a ``name``, a ``description`` and a dataclass
+        ``Config``, or a method whose name another method already has.
+    """
+    where = f"methods module {module_name!r}"
+    if not _MODULE_NAME.fullmatch(module_name):
+        hint = f" (for a file, its module name: {module_name.removesuffix('.py').replace('/', '.')})"
+        raise MethodsModuleError(f"{where}: not a dotted module name{hint if '/' in module_name else ''}")
+    cwd = os.getcwd()
+    if cwd not in sys.path and "" not in sys.path:
+        sys.path.insert(0, cwd)  # as the runner's trial processes have it (PYTHONPATH)
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:
+        problem = " ".join(f"{type(exc).__name__}: {exc}".split())
+        raise MethodsModuleError(
+            f"{where} cannot be imported ({problem}); `python -c 'import {module_name}'` shows the traceback"
+        ) from None
+    listed = getattr(module, "METHODS", None)
+    if not isinstance(listed, list | tuple) or not listed:
+        raise MethodsModuleError(f"{where} has no METHODS (a non-empty list of its Method subclasses)")
+    names: list[str] = []
+    for cls in listed:
+        name = _check_method(cls, where)
+        if name in names:
+            raise MethodsModuleError(f"{where}: METHODS lists {name!r} twice")
+        if name in REGISTRY and REGISTRY[name] is not cls:
+            owner = f"methods module {SOURCES[name]!r}" if name in SOURCES else "the suite (methods.REGISTRY)"
+            raise MethodsModuleError(f"{where}: method {name!r} is already registered by {owner}; rename yours")
+        names.append(name)
+    for cls in listed:
+        REGISTRY[cls.name] = cls
+        SOURCES[cls.name] = module_name
+    return names
+
+
+def _check_method(cls: Any, where: str) -> str:
+    """``cls.name`` once ``cls`` is a usable method class."""
+    if not (isinstance(cls, type) and issubclass(cls, Method)):
+        raise MethodsModuleError(f"{where}: METHODS holds {cls!r}, not a subclass of methods.base.Method")
+    name = getattr(cls, "name", None)
+    if not isinstance(name, str) or not _METHOD_NAME.fullmatch(name):
+        raise MethodsModuleError(
+            f"{where}: {cls.__qualname__}.name must be a word of letters, digits, _ and - (it names the "
+            f"results folder), got {name!r}"
+        )
+    if not isinstance(getattr(cls, "description", None), str):
+        raise MethodsModuleError(f"{where}: {cls.__qualname__} has no description (one line for `tatd methods`)")
+    config = getattr(cls, "Config", None)
+    if not (isinstance(config, type) and dataclasses.is_dataclass(config)):
+        raise MethodsModuleError(f"{where}: {cls.__qualname__}.Config must be a dataclass, got {config!r}")
+    if inspect.isabstract(cls):
+        missing = ", ".join(sorted(getattr(cls, "__abstractmethods__", ())))
+        raise MethodsModuleError(f"{where}: {cls.__qualname__} does not implement {missing}")
+    return name
+
 
 def _coerce(name: str, key: str, value: Any, hint: Any) -> Any:
     """Check an override against its field's type; TOML arrays become tuples. No ``eval``."""
@@ -106,10 +190,13 @@ def make_method(name: str, overrides: Mapping[str, Any] | None = None) -> Method
 __all__ = [
     "PAPER_ORDER",
     "REGISTRY",
+    "SOURCES",
     "Budget",
     "HerConfig",
     "Method",
+    "MethodsModuleError",
     "Policy",
+    "add_methods",
     "make_method",
     "resolve_config",
 ]
