@@ -17,7 +17,10 @@ from envs import seeds
 
 def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
     """Add ``methods`` and ``train`` to ``tatd``."""
+    from protocols.runner_cli import add_methods_module_option
+
     p = sub.add_parser("methods", help="list the registered methods")
+    add_methods_module_option(p)
     p.set_defaults(func=list_methods)
 
     p = sub.add_parser("train", help="train one method on its own and print its evaluated success")
@@ -37,6 +40,7 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
         help="override a setting; VALUE is a TOML literal (e.g. n_envs=8, stages=['A1'])",
     )
     p.add_argument("--out", type=Path, default=None, help="folder for evals.csv, run.json and policy.pt")
+    add_methods_module_option(p)
     p.add_argument(
         "--resume",
         action="store_true",
@@ -63,10 +67,12 @@ def bench_train(args: argparse.Namespace) -> int:
 
 
 def list_methods(args: argparse.Namespace) -> int:
-    from methods import REGISTRY
+    from methods import REGISTRY, SOURCES
+    from protocols.runner_cli import load_methods_modules
 
+    load_methods_modules(args.methods_modules)
     for name, cls in REGISTRY.items():
-        print(f"{name:18s} {cls.description}")
+        print(f"{name:18s} {cls.description}" + (f" [{SOURCES[name]}]" if name in SOURCES else ""))
     return 0
 
 
@@ -114,11 +120,13 @@ def _train(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from methods import make_method, state
+    from methods import SOURCES, make_method, state
     from methods.base import Budget, Policy, TrainingInterrupted
     from protocols import store
     from protocols.evaluation import CheckpointEvaluator
+    from protocols.runner_cli import load_methods_modules
 
+    load_methods_modules(args.methods_modules)
     overrides = parse_overrides(args.set)
     method = make_method(args.method, overrides)
     task = args.env or args.task
@@ -138,6 +146,8 @@ def _train(args: argparse.Namespace) -> int:
         "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
         "python": platform.python_version(),
     }
+    if args.method in SOURCES:
+        meta["method_module"] = SOURCES[args.method]
     saved = state.saved_progress(out) if out is not None else None
     rows: list[dict[str, Any]] = []
     if args.resume:
@@ -218,6 +228,9 @@ def _resumed(
     if saved is None:
         raise ValueError(f"no saved state in {out}: nothing to resume (run without --resume)")
     before = store.read_json(out / "run.json") or {}
+    if before.get("method_module", "") != meta.get("method_module", ""):
+        saved_from, now_from = (d.get("method_module") or "the suite" for d in (before, meta))
+        raise ValueError(f"--resume with another method_module than the saved run: {saved_from} != {now_from}")
     for key in SAME_ON_RESUME:
         if key in before and _comparable(key, before[key], method.config) != _comparable(key, meta[key], method.config):
             raise ValueError(f"--resume with another {key} than the saved run: {before[key]!r} != {meta[key]!r}")

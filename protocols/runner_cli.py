@@ -15,7 +15,30 @@ from protocols.cost import LOCAL_LIMIT_HOURS
 
 METHODS_MODULE_ENV = "TATD_METHODS_MODULE"
 """Environment variable naming the module with ``REGISTRY``/``make_method`` (default ``methods``; tests
-point it at their fake methods)."""
+point it at their fake methods). It replaces the suite's methods; ``--methods-module`` adds to them."""
+
+
+def add_methods_module_option(parser: argparse.ArgumentParser) -> None:
+    """``--methods-module MODULE`` (repeatable): a module whose ``METHODS`` join the registry."""
+    parser.add_argument(
+        "--methods-module",
+        action="append",
+        default=[],
+        dest="methods_modules",
+        metavar="MODULE",
+        help="a module of your own (e.g. mypkg.mymethods) whose METHODS join the suite's (repeatable)",
+    )
+
+
+def load_methods_modules(modules: list[str]) -> None:
+    """Add each ``--methods-module``'s methods to the registry; a problem is one line (exit 2)."""
+    from methods import MethodsModuleError, add_methods
+
+    for module in modules:
+        try:
+            add_methods(module)
+        except MethodsModuleError as exc:
+            raise ValueError(f"--methods-module: {exc}") from None
 
 
 def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
@@ -29,6 +52,7 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     run.add_argument("--backend", choices=("local", "ray"), default="local")
     run.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
     run.add_argument("--out", type=Path, help="results folder (default results/PROTOCOL_NAME)")
+    add_methods_module_option(run)
     run.add_argument("--tensorboard", action="store_true", help="ask methods for TensorBoard logs")
     run.add_argument("--dry-run", action="store_true", help="validate, list trials and cost, run nothing")
     run.add_argument(
@@ -85,6 +109,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from protocols.trials import expand
 
     module = os.environ.get(METHODS_MODULE_ENV, "methods")
+    load_methods_modules(args.methods_modules)
     protocol = load_protocol(args.protocol, registry_checker(module))
     trials = expand(protocol, args.methods, args.seeds, module)
     if args.threads <= 0:
@@ -153,6 +178,8 @@ def ray_command(args: argparse.Namespace, out: Path) -> str:
         command += ["--methods", ",".join(args.methods)]
     if args.seeds:
         command += ["--seeds", ",".join(map(str, args.seeds))]
+    for module in args.methods_modules:
+        command += ["--methods-module", module]
     return shlex.join([*command, "--backend", "ray", "--address", "auto", "--out", str(out)])
 
 

@@ -8,6 +8,7 @@ default)::
     description = "every method, one seed"
     task = "T"                                # what every method is trained for
     seeds = [0]
+    methods_module = "mypkg.mymethods"        # optional (or a list): methods of your own, beside the suite's
 
     [budget]
     total_steps = 200_000                     # environment steps per trial, the same for every method
@@ -29,6 +30,10 @@ default)::
     [methods.her_per_cube]                    # an arm: a registered method under its own label
     method = "her"
     relabel = "per_cube"
+    [methods.my_method]                       # a method of mypkg.mymethods' METHODS
+
+``methods_module`` names modules whose ``METHODS`` are added to the registry (``methods.add_methods``) when
+the protocol is validated, so that the file alone says where every one of its methods comes from.
 
 Every problem is reported as one line ``FILE: KEY: PROBLEM`` by :class:`ProtocolError`.
 """
@@ -37,7 +42,7 @@ from __future__ import annotations
 
 import importlib
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -126,6 +131,8 @@ class Protocol:
     """One line for people."""
     steps_per_second: float = 150.0
     """Cost-model assumption: environment steps per second of one trial on one core (with its updates)."""
+    methods_modules: tuple[str, ...] = ()
+    """Modules of methods of one's own (``methods_module``), added to the registry beside the suite's."""
 
     def method(self, name: str) -> MethodSpec:
         """The method called ``name``."""
@@ -135,7 +142,7 @@ class Protocol:
         raise KeyError(name)
 
 
-_TOP_KEYS = {"name", "description", "task", "seeds", "budget", "eval", "cost", "methods"}
+_TOP_KEYS = {"name", "description", "task", "seeds", "budget", "eval", "cost", "methods", "methods_module"}
 _BUDGET_KEYS = {"total_steps", "stage_steps"}
 _EVAL_KEYS = {"interval", "episodes", "task", "delta", "seed"}
 _COST_KEYS = {"steps_per_second"}
@@ -153,7 +160,10 @@ def registry_checker(module_name: str = "methods") -> MethodChecker:
         if registry is None:
             raise ValueError(f"{module_name}.REGISTRY does not exist yet: no method can run")
         if name not in registry:
-            raise ValueError(f"unknown method {name!r}; known: {', '.join(registry)}")
+            raise ValueError(
+                f"unknown method {name!r}; known: {', '.join(registry)} (a method of your own: its module as "
+                "methods_module in the protocol, or tatd run --methods-module)"
+            )
         module.make_method(name, overrides)
 
     return check
@@ -209,6 +219,9 @@ def parse_protocol(raw: Mapping[str, Any], path: str | Path, check_method: Metho
     sps = _get(cost_raw, "steps_per_second", float, path, "cost.", default=150.0)
     if not sps > 0:
         raise ProtocolError(path, "cost.steps_per_second", f"must be positive, got {sps}")
+    modules = _parse_modules(raw.get("methods_module", []), path)
+    if check_method is not None:
+        load_methods_modules(modules, path, "methods_module")
     methods = _parse_methods(_table(raw, "methods", path, required=True), path, check_method)
 
     return Protocol(
@@ -221,7 +234,29 @@ def parse_protocol(raw: Mapping[str, Any], path: str | Path, check_method: Metho
         task=task,
         description=description,
         steps_per_second=float(sps),
+        methods_modules=modules,
     )
+
+
+def _parse_modules(value: Any, path: str | Path) -> tuple[str, ...]:
+    names = [value] if isinstance(value, str) else value
+    if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
+        raise ProtocolError(path, "methods_module", f"must be a module name or a list of them, got {value!r}")
+    return tuple(dict.fromkeys(names))
+
+
+def load_methods_modules(modules: Sequence[str], path: str | Path, key: str) -> None:
+    """Add each module's methods to the registry (``methods.add_methods``); a problem is a
+    :class:`ProtocolError` naming ``key``."""
+    if not modules:
+        return
+    from methods import MethodsModuleError, add_methods
+
+    for module in modules:
+        try:
+            add_methods(module)
+        except MethodsModuleError as exc:
+            raise ProtocolError(path, key, str(exc)) from None
 
 
 def _parse_budget(raw: Mapping[str, Any], path: str | Path) -> BudgetSpec:

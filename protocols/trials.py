@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from protocols.spec import Protocol, ProtocolError, check_seeds
+from protocols.spec import Protocol, ProtocolError, check_seeds, load_methods_modules
 
 
 @dataclass(frozen=True)
@@ -47,6 +47,9 @@ class Trial:
     base: str = ""
     """Registry name when :attr:`method` is an arm's label (see ``protocols.spec.MethodSpec``); empty
     otherwise (and then not part of the id, so earlier ids stand)."""
+    module: str = ""
+    """The module the method was added from (``methods.add_methods``: ``--methods-module`` or the
+    protocol's ``methods_module``); empty for the suite's own methods, and then not part of the id."""
 
     @property
     def registry_name(self) -> str:
@@ -59,6 +62,7 @@ class Trial:
         return {
             "method": self.method,
             **({"base": self.base} if self.base else {}),
+            **({"module": self.module} if self.module else {}),
             "seed": self.seed,
             "config": _jsonable(self.config),
             "task": self.task,
@@ -138,6 +142,8 @@ def expand(
         chosen = [m for m in chosen if m in methods]
     seed_list = tuple(seeds) if seeds is not None else protocol.seeds
     check_seeds(seed_list, protocol.path, "--seeds" if seeds is not None else "seeds")
+    load_methods_modules(protocol.methods_modules, protocol.path, "methods_module")
+    sources = getattr(importlib.import_module(methods_module), "SOURCES", {})
     trials = []
     for name in chosen:
         spec = protocol.method(name)
@@ -159,6 +165,7 @@ def expand(
                     eval_delta=protocol.eval.delta,
                     eval_seed=protocol.eval.seed,
                     protocol=protocol.name,
+                    module=sources.get(spec.registry_name, ""),
                 )
             )
     return trials

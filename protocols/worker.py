@@ -174,6 +174,8 @@ def run_trial(job: Job) -> str:
     }
     store.atomic_write_json(folder / store.TRIAL_FILE, record)
     try:
+        if trial.module:
+            record["method_source"] = method_source(trial.module)
         policy = _train(job, folder, rows, started)
         record["policy_file"] = _save_policy(policy, folder)
         record["policy_class"] = f"{type(policy).__module__}:{type(policy).__qualname__}"
@@ -190,6 +192,23 @@ def run_trial(job: Job) -> str:
     record["checkpoints"] = len(rows)
     store.atomic_write_json(folder / store.TRIAL_FILE, record)
     return str(record["status"])
+
+
+def method_source(module_name: str) -> dict[str, str]:
+    """Where a method from outside the suite came from: its module (added to the registry here, as it was
+    where the trial was launched), that module's file, the file's SHA-256 and the git commit of its folder."""
+    import hashlib
+
+    from methods import add_methods
+    from protocols.runner_cli import git_commit
+
+    add_methods(module_name)
+    path = Path(getattr(sys.modules[module_name], "__file__", None) or "")
+    source = {"module": module_name, "file": str(path), "sha256": "", "git_commit": "unknown"}
+    if path.is_file():
+        source["sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+        source["git_commit"] = git_commit(path.parent)
+    return source
 
 
 def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -> Any:
