@@ -89,9 +89,10 @@ def summary_table(
     for method in methods:
         mine = trials[trials["method"] == method]
         agg = aggs.get(method)
+        modules = sorted({m for m in mine["method_module"] if isinstance(m, str) and m})
         row: dict[str, str | float] = {
             "method": method,
-            "name": figures.label(method),
+            "name": figures.label(method) + (f" ({', '.join(modules)})" if modules else ""),
             "seeds done": f"{int((mine['status'] == 'done').sum())}/{len(mine)}",
             MEAN_COLUMN: _fmt_ci(agg.mean.value, agg.mean.low, agg.mean.high) if agg else "",
             "IQM final success [95% CI]": _fmt_ci(agg.iqm.value, agg.iqm.low, agg.iqm.high) if agg else "",
@@ -166,6 +167,23 @@ def banners(trials: pd.DataFrame) -> list[str]:
     return out + dirty_tree(trials)
 
 
+def outside_methods(trials: pd.DataFrame) -> tuple[list[str], list[str]]:
+    """``(notes, banners)`` on the methods from outside the suite (``tatd run --methods-module``): where each
+    came from, and a warning where the trials of one method ran more than one version of its module's file."""
+    notes, warnings = [], []
+    outside = trials[trials["method_module"].map(lambda m: isinstance(m, str) and bool(m))]
+    for method, rows in outside.groupby("method", observed=True):
+        pairs = rows[["method_module", "method_sha256"]].values
+        versions = sorted({f"{m} (sha256 {h[:12] if isinstance(h, str) else '?'})" for m, h in pairs})
+        notes.append(f"{method}: a method from outside the suite, from {', '.join(versions)}.")
+        if len(versions) > 1:
+            warnings.append(
+                f"MIXED CODE: the {len(rows)} trials of {method} ran {len(versions)} versions of its code "
+                f"({', '.join(versions)}); they are not one experiment."
+            )
+    return notes, warnings
+
+
 def provenance_table(trials: pd.DataFrame) -> pd.DataFrame:
     """Who ran what where: one row per trial."""
     columns = [
@@ -182,6 +200,8 @@ def provenance_table(trials: pd.DataFrame) -> pd.DataFrame:
         "env_steps",
         "versions",
         "command",
+        "method_module",
+        "method_sha256",
     ]
     table = trials[columns].copy()
     table["method"] = table["method"].astype(str)
@@ -244,6 +264,9 @@ def build(root: Path, reps: int = REPS, with_filmstrip: bool = True, reference: 
     configs = {str(m): dict(trials[trials["method"] == m]["config"].iloc[0] or {}) for m in methods}
     claims = check_claims(aggs, _improvement, configs, REFERENCE)
     report = Report(root, methods, table, claims, banners(trials), provenance_table(trials))
+    outside_notes, outside_banners = outside_methods(trials)
+    report.notes += outside_notes
+    report.banners += outside_banners
     if reference is not None:
         set_beside(report, trials, reference, reps)
     report.figures[BAR_TITLE] = figures.bar_chart(methods, scores, aggs)

@@ -35,8 +35,11 @@ TRIAL_COLUMNS = (
     "command",
     "error",
     "config",
+    "method_module",
+    "method_sha256",
 )
-"""Columns of the trials table (one row per trial folder)."""
+"""Columns of the trials table (one row per trial folder); ``method_module`` and ``method_sha256`` are
+set for a method from outside the suite (``methods.add_methods``): its module and that file's SHA-256."""
 
 
 def method_order(methods: Sequence[str]) -> list[str]:
@@ -67,6 +70,8 @@ def load_store(root: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
             status=state.status,
             total_steps=settings.get("budget", {}).get("total_steps"),
             config=settings.get("config", {}),
+            method_module=settings.get("module") or None,
+            method_sha256=(record.get("method_source") or {}).get("sha256") or None,
             versions=", ".join(f"{k} {v}" for k, v in versions.items()) if versions else None,
         )
         trial_rows.append(row)
