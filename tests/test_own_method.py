@@ -221,3 +221,12 @@ def test_the_report_warns_when_one_method_ran_two_versions_of_its_code() -> None
         [f"mine: a method from outside the suite, from pkg.mine (sha256 {'a' * 12})."],
         [],
     )
+
+
+def test_the_readme_shows_the_example_as_it_is() -> None:
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("## Your own method\n", 1)[1]
+    shown = section.split("```python\n", 1)[1].split("```\n", 1)[0]
+    code = EXAMPLE_FILE.read_text()
+    assert shown == code[code.index("from __future__") :]
+    assert len(shown.splitlines()) <= 40
