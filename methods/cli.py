@@ -120,13 +120,12 @@ def _train(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from methods import SOURCES, make_method, state
+    from methods import make_method, state
     from methods.base import Budget, Policy, TrainingInterrupted
     from protocols import store
     from protocols.evaluation import CheckpointEvaluator
-    from protocols.runner_cli import load_methods_modules
 
-    load_methods_modules(args.methods_modules)
+    source = _method_module(args)
     overrides = parse_overrides(args.set)
     method = make_method(args.method, overrides)
     task = args.env or args.task
@@ -146,8 +145,7 @@ def _train(args: argparse.Namespace) -> int:
         "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
         "python": platform.python_version(),
     }
-    if args.method in SOURCES:
-        meta["method_module"] = SOURCES[args.method]
+    meta.update(source)
     saved = state.saved_progress(out) if out is not None else None
     rows: list[dict[str, Any]] = []
     if args.resume:
@@ -203,6 +201,16 @@ def _train(args: argparse.Namespace) -> int:
         f"({clock() / 60:.1f} min, {args.eval_episodes} episodes)"
     )
     return 0
+
+
+def _method_module(args: argparse.Namespace) -> dict[str, str]:
+    """Adds the ``--methods-module`` methods to the registry; ``{"method_module": MODULE}`` for a method from
+    one of them (what ``run.json`` records), nothing for the suite's own."""
+    from methods import SOURCES
+    from protocols.runner_cli import load_methods_modules
+
+    load_methods_modules(args.methods_modules)
+    return {"method_module": SOURCES[args.method]} if args.method in SOURCES else {}
 
 
 def _comparable(key: str, value: Any, config: Any) -> Any:
