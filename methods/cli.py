@@ -76,6 +76,16 @@ def list_methods(args: argparse.Namespace) -> int:
     return 0
 
 
+def _method_module(args: argparse.Namespace) -> dict[str, str]:
+    """Adds the ``--methods-module`` methods to the registry; ``{"method_module": MODULE}`` for a method from
+    one of them (what ``run.json`` records), nothing for the suite's own."""
+    from methods import SOURCES
+    from protocols.runner_cli import load_methods_modules
+
+    load_methods_modules(args.methods_modules)
+    return {"method_module": SOURCES[args.method]} if args.method in SOURCES else {}
+
+
 def parse_overrides(items: list[str]) -> dict[str, Any]:
     """``["n_envs=8", "stages=['A1']"]`` -> ``{"n_envs": 8, "stages": ["A1"]}`` via TOML (no eval)."""
     out: dict[str, Any] = {}
@@ -201,16 +211,6 @@ def _train(args: argparse.Namespace) -> int:
         f"({clock() / 60:.1f} min, {args.eval_episodes} episodes)"
     )
     return 0
-
-
-def _method_module(args: argparse.Namespace) -> dict[str, str]:
-    """Adds the ``--methods-module`` methods to the registry; ``{"method_module": MODULE}`` for a method from
-    one of them (what ``run.json`` records), nothing for the suite's own."""
-    from methods import SOURCES
-    from protocols.runner_cli import load_methods_modules
-
-    load_methods_modules(args.methods_modules)
-    return {"method_module": SOURCES[args.method]} if args.method in SOURCES else {}
 
 
 def _comparable(key: str, value: Any, config: Any) -> Any:
