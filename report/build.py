@@ -1,8 +1,11 @@
 """``tatd report``: results store -> tidy tables -> statistics -> figures -> ``report.html`` and ``report.pdf``.
 
-The HTML is self-contained (figures embedded as base64 PNG); the PDF holds the same figures, table, claims
-and provenance (matplotlib's ``PdfPages``). Both are written atomically. A store with unfinished or failed
-trials, or a budget below the ``paper`` protocol's, gets a banner that says so.
+The HTML is self-contained (figures embedded as base64 PNG). The PDF is the same document: headless
+Chromium prints the HTML (A4 landscape, by the page's print CSS: sections on their own pages, no table row or
+figure split across pages). Where no Chromium is installed, or it fails, the PDF is a plain-text version
+(matplotlib's ``PdfPages``) whose first line says why, and ``tatd report`` prints that line. Both files are
+written atomically. A store with unfinished or failed trials, or a budget below the ``paper`` protocol's,
+gets a banner that says so.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ import html
 import io
 import math
 import os
+import shutil
+import subprocess
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,6 +68,8 @@ class Report:
     """Remarks (e.g. why the filmstrip was skipped)."""
     reference_root: Path | None = None
     """The results folder set beside this one (``tatd report --reference``), or ``None``."""
+    pdf_note: str | None = None
+    """Set by :func:`write`: why ``report.pdf`` is the plain-text version; ``None`` when Chromium printed it."""
 
 
 def _fmt_ci(value: float, low: float, high: float, pct: bool = True) -> str:
@@ -274,6 +281,19 @@ table { border-collapse: collapse; font-size: 13px; margin: 1em 0; }
 td, th { border: 1px solid #ccc; padding: 3px 6px; text-align: left; vertical-align: top; }
 .ok { color: #137333; font-weight: bold; } .bad { color: #b3261e; font-weight: bold; }
 .na { color: #666; font-weight: bold; } img { max-width: 100%; } .small { font-size: 11px; }
+@page { size: A4 landscape; margin: 10mm; }
+@media print {
+  body { max-width: none; margin: 0; }
+  * { print-color-adjust: exact; -webkit-print-color-adjust: exact; }
+  section.figures, section.provenance { break-before: page; }
+  h1, h2 { break-after: avoid; }
+  tr, figure, .banner { break-inside: avoid; }
+  thead { display: table-header-group; }
+  td, th { overflow-wrap: break-word; }
+  figure { margin: 0 0 6mm; }
+  img { max-height: 160mm; }
+  table.small { font-size: 9px; }
+}
 """
 
 
@@ -285,7 +305,7 @@ def to_html(report: Report) -> str:
         f"<title>TATD-HER reproduction: {esc(report.root.name)}</title><style>{CSS}</style></head><body>",
         f"<h1>TATD-HER reproduction report: <code>{esc(str(report.root))}</code></h1>",
         *[f"<div class='banner'>{esc(b)}</div>" for b in report.banners],
-        "<h2>Results</h2>",
+        "<section class='results'><h2>Results</h2>",
         report.table.drop(columns=["mean_final_success", "iqm_final_success"]).to_html(index=False, escape=True),
         "<p class='small'>Final success: success at 0.5 cm on T of the last evaluation of each finished trial. "
         "Intervals: rliable stratified bootstrap, 95%. Steps to X%: first evaluation at or above X%."
@@ -294,23 +314,57 @@ def to_html(report: Report) -> str:
             if report.reference_root is not None
             else ""
         )
-        + "</p>",
-        "<h2>The paper's claims</h2><table><tr><th>claim</th><th>verdict</th><th>evidence</th></tr>",
+        + "</p></section>",
+        "<section class='claims'><h2>The paper's claims</h2>",
+        "<table><thead><tr><th>claim</th><th>verdict</th><th>evidence</th></tr></thead><tbody>",
     ]
     for claim in report.claims:
         parts.append(
             f"<tr><td>{esc(claim.text)}</td><td class='{STATUS_CLASS[claim.status]}'>{esc(claim.status)}</td>"
             f"<td>{esc(claim.evidence)}</td></tr>"
         )
-    parts.append("</table><h2>Figures</h2>")
+    parts.append("</tbody></table></section><section class='figures'><h2>Figures</h2>")
     for title, fig in report.figures.items():
         parts.append(f"<figure><img alt='{esc(title)}' src='data:image/png;base64,{_png(fig)}'>")
         parts.append(f"<figcaption>{esc(title)}</figcaption></figure>")
     parts += [f"<p class='note'>{esc(n)}</p>" for n in report.notes]
-    parts.append("<h2>Provenance</h2>")
+    parts.append("</section><section class='provenance'><h2>Provenance</h2>")
     parts.append(report.provenance.to_html(index=False, escape=True, classes="small", na_rep=""))
-    parts.append("</body></html>")
+    parts.append("</section></body></html>")
     return "\n".join(parts)
+
+
+BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+"""Names of the headless Chromium that prints ``report.pdf``, looked up on ``PATH`` in this order."""
+PRINT_TIMEOUT_S = 120
+"""Seconds Chromium may take to print the PDF before the plain-text version is written instead."""
+
+
+def find_browser() -> str | None:
+    """The first of :data:`BROWSERS` on ``PATH``, or ``None``."""
+    return next((path for name in BROWSERS if (path := shutil.which(name))), None)
+
+
+def print_pdf(browser: str, html_path: Path, pdf_path: Path, timeout: float = PRINT_TIMEOUT_S) -> None:
+    """Print ``html_path`` to ``pdf_path`` with headless Chromium (page size and breaks from the page's print
+    CSS, no header or footer); raises ``RuntimeError`` with one line on why it failed."""
+    with tempfile.TemporaryDirectory(prefix="tatd-chromium-") as profile:
+        command = [
+            browser, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-dev-shm-usage",
+            f"--user-data-dir={profile}", "--no-pdf-header-footer", "--print-to-pdf-no-header",
+            f"--print-to-pdf={pdf_path.resolve()}", html_path.resolve().as_uri(),
+        ]  # fmt: skip
+        try:
+            done = subprocess.run(command, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError(f"{browser} did not finish within {timeout:g} s") from None
+        except OSError as exc:
+            raise RuntimeError(f"{browser}: {exc.strerror or exc}") from None
+    with open(pdf_path, "rb") as f:
+        printed = f.read(5) == b"%PDF-"
+    if done.returncode != 0 or not printed:
+        lines = [line for line in done.stderr.splitlines() if line.strip()]
+        raise RuntimeError(f"{browser} exited {done.returncode}" + (f": {lines[-1].strip()}" if lines else ""))
 
 
 def _text_page(pdf: PdfPages, title: str, lines: list[str]) -> None:
@@ -327,8 +381,9 @@ def _text_page(pdf: PdfPages, title: str, lines: list[str]) -> None:
     pdf.savefig(fig)
 
 
-def write_pdf(report: Report, path: Path) -> None:
-    """The PDF: summary page (banners, table, claims), then figures, then provenance."""
+def write_text_pdf(report: Report, path: Path, note: str = "") -> None:
+    """The plain-text PDF, where Chromium cannot print the HTML: ``note`` (why), banners, table, claims, then
+    the figures, then provenance."""
     columns = [c for c in report.table.columns if c not in ("mean_final_success", "iqm_final_success", "name")]
     summary = report.table[columns].to_string(index=False).splitlines()
     claims = [f"[{c.status}] {c.text} -- {c.evidence}" for c in report.claims]
@@ -336,22 +391,42 @@ def write_pdf(report: Report, path: Path) -> None:
         _text_page(
             pdf,
             f"TATD-HER reproduction report: {report.root}",
-            [*report.banners, "", *summary, "", "Claims:", *claims, "", *report.notes],
+            [*([note, ""] if note else []), *report.banners, "", *summary, "", "Claims:", *claims, "", *report.notes],
         )
         for fig in report.figures.values():
             pdf.savefig(fig)
         _text_page(pdf, "Provenance", report.provenance.to_string(index=False).splitlines())
 
 
+def write_pdf(report: Report, html_path: Path, path: Path) -> str | None:
+    """Write the PDF to ``path``: ``html_path`` (this report's page) printed by headless Chromium, else the
+    plain-text version. Returns ``None``, or the line that says why it is the plain-text version."""
+    browser = find_browser()
+    if browser is None:
+        note = (
+            "report.pdf is the plain-text version: headless Chromium was not found (apt-get install chromium, "
+            "then rerun tatd report for the PDF printed from report.html)"
+        )
+    else:
+        try:
+            print_pdf(browser, html_path, path)
+            return None
+        except RuntimeError as exc:
+            note = f"report.pdf is the plain-text version: printing report.html failed ({exc})"
+    write_text_pdf(report, path, note)
+    return note
+
+
 def write(report: Report) -> tuple[Path, Path]:
-    """Write ``report.html``, ``report.pdf``, ``summary.csv`` and the bar chart as ``fig1d.png`` (small, for a
-    README) into the results folder, atomically."""
+    """Write ``report.html``, ``report.pdf`` (see :func:`write_pdf`; :attr:`Report.pdf_note` says which),
+    ``summary.csv`` and the bar chart as ``fig1d.png`` (small, for a README) into the results folder,
+    atomically."""
     html_path, pdf_path = report.root / "report.html", report.root / "report.pdf"
     store.atomic_write_text(html_path, to_html(report))
     fd, tmp = tempfile.mkstemp(prefix=".report.pdf.", suffix=".tmp", dir=report.root)
     os.close(fd)
     try:
-        write_pdf(report, Path(tmp))
+        report.pdf_note = write_pdf(report, html_path, Path(tmp))
         os.chmod(tmp, 0o644)
         os.replace(tmp, pdf_path)
     finally:

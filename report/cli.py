@@ -32,7 +32,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(banner)
     for claim in report.claims:
         print(f"[{claim.status}] {claim.text}")
-    for note in report.notes:
+    for note in [*report.notes, *([report.pdf_note] if report.pdf_note else [])]:
         print(note)
     print(f"wrote {html_path} and {pdf_path}")
     return 0

@@ -1,4 +1,5 @@
-"""Aggregation on hand-built arrays with known answers; the report from a fixture store; the browser check."""
+"""Aggregation on hand-built arrays with known answers; the report from a fixture store; the browser check
+(the page in headless Chromium, and the PDF it prints)."""
 
 from __future__ import annotations
 
@@ -8,14 +9,17 @@ import re
 import shutil
 import subprocess
 import sys
+import unicodedata
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from protocols import cli
+from protocols.worker import package_versions
+from report import build as report_build
 from report import stats
-from report.build import MEAN_COLUMN, REFERENCE_COLUMN, build, to_html, write
+from report.build import MEAN_COLUMN, REFERENCE_COLUMN, build, find_browser, to_html, write
 from report.claims import check_claims
 from report.figures import LABELS
 from report.stats import Aggregate, Estimate
@@ -137,8 +141,8 @@ def test_report_from_a_fixture_store(tmp_path: Path, fixture_env: None) -> None:
     assert report.table.set_index("method").loc["her", "seeds done"] == "2/3"
     assert row["steps to 50% (median, seeds)"] == "3,000 (3/3)"
     assert report.table.set_index("method").loc["ddpg", "steps to 50% (median, seeds)"] == "not reached (0/3)"
-    pdf = pdf_path.read_bytes()
-    assert pdf.startswith(b"%PDF") and pdf.count(b"/Type /Page\n") + pdf.count(b"/Type /Page ") >= 6
+    assert pdf_path.read_bytes().startswith(b"%PDF")
+    assert (report.pdf_note is None) == (find_browser() is not None)  # printed by Chromium where installed
     assert (root / "summary.csv").read_text().startswith("method,name,seeds done")
     assert (root / "fig1d.png").read_bytes().startswith(b"\x89PNG")
 
@@ -218,7 +222,40 @@ def test_report_cli_bad_input_exits_2_and_writes_nothing(tmp_path: Path, capsys:
     assert list((tmp_path / "empty").iterdir()) == []
 
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+def pdf_pages(pdf: bytes) -> int:
+    return pdf.count(b"/Type /Page\n") + pdf.count(b"/Type /Page ")
+
+
+def test_report_pdf_without_chromium_is_the_text_version_and_says_why(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root = make_store(tmp_path / "res", seeds=(0,))
+    args = ["report", str(root), "--reps", str(REPS), "--no-filmstrip"]
+    monkeypatch.setattr(report_build, "find_browser", lambda: None)
+    assert cli.main(args) == 0
+    note = (
+        "report.pdf is the plain-text version: headless Chromium was not found (apt-get install chromium, "
+        "then rerun tatd report for the PDF printed from report.html)"
+    )
+    assert note in capsys.readouterr().out.splitlines()
+    pdf = (root / "report.pdf").read_bytes()
+    assert pdf.startswith(b"%PDF") and pdf_pages(pdf) >= 5  # summary, 3 figures, provenance
+    assert note not in (root / "report.html").read_text()  # the page is the same either way
+    # a browser that fails: the text version, with the browser's last line
+    browser = tmp_path / "chromium"
+    browser.write_text("#!/bin/sh\necho 'noise' >&2\necho 'fake crash' >&2\nexit 3\n")
+    browser.chmod(0o755)
+    monkeypatch.setattr(report_build, "find_browser", lambda: str(browser))
+    report = build(root, reps=REPS, with_filmstrip=False)
+    _, pdf_path = write(report)
+    assert report.pdf_note == (
+        f"report.pdf is the plain-text version: printing report.html failed ({browser} exited 3: fake crash)"
+    )
+    assert pdf_pages(pdf_path.read_bytes()) >= 5
+    assert not list(root.glob(".report.pdf.*"))  # no temporary file left
+
+
+CHROMIUM = find_browser()
 
 CHECK_SCRIPT = """<script>
 window.addEventListener('load', () => {
@@ -248,3 +285,40 @@ def test_report_renders_in_headless_chromium(tmp_path: Path) -> None:
     match = re.search(r"<title>IMAGES:([^<]*)</title>", done.stdout)
     assert match, done.stderr[-2000:]
     assert match.group(1).split(",") == ["ok", "ok", "ok"]
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium not installed (apt-get install -y chromium)")
+def test_report_pdf_is_the_page_printed_by_chromium(tmp_path: Path) -> None:
+    pypdf = pytest.importorskip("pypdf")  # in the dev extra
+    root = make_store(tmp_path / "res", seeds=(0, 1))
+    tall = {  # provenance rows as tall as a real store's or taller, which page breaks would split without the CSS
+        "versions": package_versions(),
+        "git_commit": "0123abc" + "0" * 33,
+        "command": "tatd run fixture " + " ".join(f"--set lever{i}=value{i}" for i in range(12)),
+    }
+    for path in root.glob("*/seed-*/trial.json"):
+        path.write_text(json.dumps({**json.loads(path.read_text()), **tall}))
+    report = build(root, reps=REPS, with_filmstrip=False)
+    _, pdf_path = write(report)
+    assert report.pdf_note is None
+    pages = pypdf.PdfReader(pdf_path).pages
+    assert [round(float(x)) for x in pages[0].mediabox[2:]] == [842, 595]  # A4 landscape
+    texts = [re.sub(r"\s+", " ", unicodedata.normalize("NFKC", page.extract_text())) for page in pages]  # ligatures
+    # the results and the claims first; the figures, then the provenance, each from a new page
+    assert texts[0].startswith("TATD-HER reproduction report: /") and " Results " in texts[0]
+    table = report.table.set_index("method")
+    for method in FINAL:
+        assert LABELS[method] in texts[0] and table.loc[method, MEAN_COLUMN] in texts[0], method
+    claims = " ".join(texts)
+    assert all(claim.text in claims for claim in report.claims)
+    first = {name: next(i for i, t in enumerate(texts) if t.startswith(name)) for name in ("Figures", "Provenance")}
+    assert 0 < first["Figures"] < first["Provenance"] < len(pages)
+    # each figure whole on a page, its caption with it
+    assert sum(len(page.images) for page in pages) == len(report.figures) == 3
+    for title in report.figures:
+        assert any(title in texts[i] and pages[i].images for i in range(first["Figures"], first["Provenance"])), title
+    # the provenance: every trial's row once, none split across pages (each page's header, then a whole row)
+    assert sum(t.count("0123abc") for t in texts[first["Provenance"] :]) == 2 * len(FINAL)
+    for text in texts[first["Provenance"] :]:
+        after_header = re.search(r"\bcommand (\S+) (\d) done ", text)
+        assert after_header and after_header.group(1) in FINAL, text[:300]
