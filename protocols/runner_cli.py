@@ -29,7 +29,11 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     run.add_argument("--backend", choices=("local", "ray"), default="local")
     run.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
     run.add_argument("--out", type=Path, help="results folder (default results/PROTOCOL_NAME)")
-    run.add_argument("--tensorboard", action="store_true", help="ask methods for TensorBoard logs")
+    run.add_argument(
+        "--tensorboard",
+        action="store_true",
+        help="TensorBoard logs of every trial in OUT/METHOD/seed-S/tensorboard (the tensorboard extra; local backend)",
+    )
     run.add_argument("--dry-run", action="store_true", help="validate, list trials and cost, run nothing")
     run.add_argument(
         "--yes",
@@ -78,6 +82,18 @@ def git_commit(root: Path) -> str:
     return head + (DIRTY_SUFFIX if dirty else "")
 
 
+def check_tensorboard(backend: str) -> None:
+    """What ``--tensorboard`` needs: the tensorboard package, and the local backend (a Ray trial's scratch
+    folder does not come back whole)."""
+    if importlib.util.find_spec("tensorboard") is None:
+        raise ValueError("--tensorboard: the tensorboard package is not installed (pip install -e '.[tensorboard]')")
+    if backend != "local":
+        raise ValueError(
+            "--tensorboard: local backend only (a Ray trial runs in a scratch folder on its node and sends back "
+            "only its record, evaluations, policy and log)"
+        )
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """``tatd run``: validate everything first (nothing is written on bad input), then run."""
     from protocols import cost, runner
@@ -89,8 +105,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     trials = expand(protocol, args.methods, args.seeds, module)
     if args.threads <= 0:
         raise ValueError(f"--threads: must be positive, got {args.threads}")
-    if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
-        raise ValueError("--tensorboard: the tensorboard package is not installed (pip install tensorboard)")
+    if args.tensorboard:
+        check_tensorboard(args.backend)
     cores = os.cpu_count() or 1
     workers = args.workers if args.workers is not None else max(1, cores // args.threads)
     if workers <= 0:

@@ -10,9 +10,11 @@ from __future__ import annotations
 import contextlib
 import importlib
 import json
+import numbers
 import os
 import platform
 import random
+import shutil
 import socket
 import sys
 import time
@@ -51,7 +53,8 @@ class Job:
     methods_module: str = "methods"
     """Module with ``REGISTRY`` and ``make_method`` (tests point it at their fake methods)."""
     tensorboard: bool = False
-    """Ask the method for SB3's TensorBoard logs in ``FOLDER/tensorboard`` (``Method.tensorboard_log``)."""
+    """TensorBoard logs in ``FOLDER/tensorboard`` (:data:`TENSORBOARD`): the method's own, from SB3's logger
+    (``Method.tensorboard_log``), and the runner's evaluations in its ``runner`` run."""
     provenance: Mapping[str, Any] = field(default_factory=dict)
     """What the launching side knows: protocol file, command, git commit."""
 
@@ -81,6 +84,11 @@ class Job:
 
 WORK = "work"
 """A trial's work folder: where a resumable method keeps its training state when stopped."""
+TENSORBOARD = "tensorboard"
+"""A trial's TensorBoard folder (``tatd run --tensorboard``): SB3's runs (``DDPG_1``, ``PPO_1``) and ``runner``."""
+TRAINING_COLUMNS = ("train_success", "train_moved_cube2", "critic_loss", "actor_loss", "q_mean")
+"""Columns of an ``evals.csv`` row that the training side reports (``train/...`` in TensorBoard; the rest of
+the row is the runner's evaluation, ``eval/...``)."""
 
 
 def thread_env(threads: int) -> dict[str, str]:
@@ -141,6 +149,7 @@ def _previous_attempt(folder: Path, trial_id: str) -> tuple[int, list[dict[str, 
             path.unlink()
     if saved is None:
         state.remove(folder / WORK)
+        shutil.rmtree(folder / TENSORBOARD, ignore_errors=True)  # curves of an attempt that is not continued
         return attempt, [], None
     store.atomic_write_text(folder / store.EVALS_FILE, store.evals_csv(rows))
     return attempt, rows, saved
@@ -192,6 +201,19 @@ def run_trial(job: Job) -> str:
     return str(record["status"])
 
 
+def tensorboard_scalars(row: Mapping[str, Any]) -> dict[str, float]:
+    """The numbers of an ``evals.csv`` row as TensorBoard tags: ``train/COLUMN`` (less a ``train_`` prefix) for
+    :data:`TRAINING_COLUMNS`, the charts of SB3's own ``train/`` statistics; ``eval/COLUMN`` for the rest (not
+    the step, the run's clock or the stage's name)."""
+    out = {}
+    for key, value in row.items():
+        if key in ("step", "wall_time_s") or isinstance(value, bool) or not isinstance(value, numbers.Real):
+            continue
+        tag = f"train/{key.removeprefix('train_')}" if key in TRAINING_COLUMNS else f"eval/{key}"
+        out[tag] = float(value)
+    return out
+
+
 def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -> Any:
     from methods.base import Budget
     from protocols.evaluation import CheckpointEvaluator
@@ -199,8 +221,12 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
     trial = job.trial
     module = importlib.import_module(job.methods_module)
     method = module.make_method(trial.registry_name, dict(trial.overrides))
+    board = None
     if job.tensorboard:
-        method.tensorboard_log = str(folder / "tensorboard")
+        from stable_baselines3.common.logger import configure
+
+        method.tensorboard_log = str(folder / TENSORBOARD)
+        board = configure(str(folder / TENSORBOARD / "runner"), ["tensorboard"])  # flushed at every dump
     budget = Budget(trial.total_steps, trial.eval_interval, dict(trial.stage_steps))
     scorer = CheckpointEvaluator(trial.eval_task, trial.eval_episodes, trial.eval_seed, trial.eval_delta)
 
@@ -223,6 +249,10 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
         row["eval_time_s"] = round(time.time() - t0, 3)
         rows.append(row)
         store.atomic_write_text(folder / store.EVALS_FILE, store.evals_csv(rows))
+        if board is not None:
+            for tag, value in tensorboard_scalars(row).items():
+                board.record(tag, value)
+            board.dump(row["step"])
         print(
             f"step {row['step']}: success {row['success']:.3f} (stage {row['stage']} at "
             f"{row['delta']:.4f}: {row['success_stage']:.3f})",
@@ -243,6 +273,8 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
             score(trial.total_steps, policy, last.get("stage"), last.get("delta"))
     finally:
         scorer.close()
+        if board is not None:
+            board.close()
     return policy
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import shlex
 import signal
 import socket
@@ -212,6 +213,39 @@ def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path: Path, capsys
     assert cli.main(["status", str(out)]) == 0
     status = capsys.readouterr().out
     assert "2 done, 2 failed" in status and "RuntimeError: fake failure" in status
+
+
+def tensorboard_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar of the TensorBoard event files in ``folder``: tag -> [(step, value), ...]."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(folder))
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
+def test_tensorboard_logs_the_runners_evaluations(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("tensorboard")  # the tensorboard extra
+    out = tmp_path / "out"
+    stale = out / "fake_flat/seed-0/tensorboard/runner/events.out.tfevents.0.stale"  # of an earlier attempt
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"")
+    path = protocol_file(tmp_path, re.sub(r"^seed = \d+$", "seed = 10000", FAKE, flags=re.M))  # evaluation seeds
+    args = ["run", str(path), "--out", str(out), "--methods", "fake_flat", "--seeds", "0"]
+    assert cli.main([*args, "--tensorboard"]) == 0
+    assert not stale.exists()  # a trial begun afresh logs afresh
+    rows = store.read_evals(out / "fake_flat/seed-0/evals.csv")
+    scalars = tensorboard_scalars(out / "fake_flat/seed-0/tensorboard/runner")
+    assert [step for step, _ in scalars["eval/success"]] == [100, 200, 300, 400]
+    assert [value for _, value in scalars["eval/success"]] == pytest.approx([float(r["success"]) for r in rows])
+    assert {"eval/success_stage", "eval/mean_return", "eval/delta", "eval/final_distance"} <= set(scalars)
+    # Ray trials run in scratch folders that do not come back whole: refused, one line, exit 2
+    capsys.readouterr()
+    assert cli.main([*args, "--tensorboard", "--backend", "ray"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "tatd run: error: --tensorboard: local backend only (a Ray trial runs in a scratch folder on its node and "
+        "sends back only its record, evaluations, policy and log)"
+    )
 
 
 def test_a_local_run_far_beyond_the_machine_starts_only_with_yes(
@@ -500,6 +534,25 @@ def test_a_trial_after_others_in_one_process_is_the_trial_in_a_fresh_one(
         assert run_trial(Job(trials[name], str(tmp_path / name))) == "done"
     assert scores(tmp_path / "ddpg") == scores(tmp_path / "fresh") and len(scores(tmp_path / "fresh")) == 3
     assert any(r["critic_loss"] for r in scores(tmp_path / "ddpg"))  # training statistics are compared too
+
+
+def test_tensorboard_of_a_real_her_trial_has_its_losses_and_the_runners_success(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pytest.importorskip("tensorboard")
+    monkeypatch.delenv("TATD_METHODS_MODULE")
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
+    # the smoke size with a fourth episode: SB3's logger writes every 4 episodes
+    smoke = Path(load_protocol("smoke").path).read_text()
+    path = protocol_file(tmp_path, smoke, **{"total_steps = 450": "total_steps = 600", "T = 150 }": "T = 300 }"})
+    out = tmp_path / "out"
+    assert cli.main(["run", str(path), "--methods", "her", "--out", str(out), "--workers", "1", "--tensorboard"]) == 0
+    board = out / "her/seed-0/tensorboard"
+    assert sorted(p.name for p in board.iterdir()) == ["DDPG_1", "runner"]
+    assert {"train/critic_loss", "train/actor_loss"} <= set(tensorboard_scalars(board / "DDPG_1"))  # SB3's own
+    runner = tensorboard_scalars(board / "runner")
+    assert [step for step, _ in runner["eval/success"]] == [150, 300, 450, 600]
+    assert [step for step, _ in runner["train/critic_loss"]] == [300, 450, 600]  # the last losses, once trained
 
 
 def test_smoke_protocol_end_to_end_with_the_real_methods(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
