@@ -33,7 +33,7 @@ class HerConfig:
 
     n_envs: int = 8
     """W: vectorised envs = emulated HER workers; each collects ``episodes_per_env`` episodes per cycle.
-    8 by measurement: one worker does not learn FetchPush in 300k steps, 8 do (README, "The core learns")."""
+    8 by measurement: one worker does not learn FetchPush in 300k steps, 8 do (results/README.md, "The core learns")."""
     episodes_per_env: int = 2
     """Episodes per env per training cycle (HER: 2 rollouts per worker)."""
     gradient_steps: int = 40

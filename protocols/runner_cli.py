@@ -49,7 +49,7 @@ trials would all be "already done"."""
 def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
     """Add this package's subcommands (and ``tatd bench`` targets) to the parser."""
     run = sub.add_parser("run", help="run a protocol's trials (methods x seeds) into a results store")
-    run.add_argument("protocol", help="protocol file, or the name of a shipped one (smoke, quick, paper)")
+    run.add_argument("protocol", help="protocol file, or the name of a shipped one (any protocols/NAME.toml)")
     run.add_argument("--methods", type=_names, help="comma-separated subset of the protocol's methods")
     run.add_argument("--seeds", type=_ints, help="comma-separated seeds instead of the protocol's")
     run.add_argument("--threads", type=int, default=1, help="torch threads per trial (default 1)")

@@ -52,7 +52,7 @@ NOMINAL_DELTA = 0.005
 """The paper's nominal success threshold (0.5 cm), used when a protocol does not set ``eval.delta``."""
 
 SHIPPED_DIR = Path(__file__).resolve().parent
-"""Where the shipped protocols (smoke, quick, paper) live; ``tatd run quick`` finds ``quick.toml`` here."""
+"""Where the shipped protocols (any protocols/NAME.toml) live; ``tatd run quick`` finds ``quick.toml`` here."""
 
 
 class ProtocolError(ValueError):
@@ -177,7 +177,7 @@ def resolve_path(path_or_name: str | Path) -> Path:
     shipped = SHIPPED_DIR / f"{path.name.removesuffix('.toml')}.toml"
     if path.parent == Path(".") and shipped.exists():
         return shipped
-    raise FileNotFoundError(f"{path}: no such protocol file (shipped: smoke, quick, paper)")
+    raise FileNotFoundError(f"{path}: no such protocol file (shipped: see protocols/*.toml)")
 
 
 def load_protocol(path_or_name: str | Path, check_method: MethodChecker | None = None) -> Protocol:

@@ -1,5 +1,5 @@
 """Committed reference curves (``results/reference/``): small CSVs cut from ``tatd train --out`` runs, and
-the figure of them shown in the README, so anyone can compare their machine's curves with ours.
+the figure of them shown in results/README.md, so anyone can compare their machine's curves with ours.
 
     python -m report.reference NAME RUN_DIR [RUN_DIR ...]   # writes results/reference/NAME.csv (+ .json)
     python -m report.reference --figure                      # results/reference/reference.png from all CSVs
