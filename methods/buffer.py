@@ -42,6 +42,8 @@ class CurriculumHerBuffer(HerReplayBuffer):
         (one per object) and each slice of a relabelled sample independently keeps the real desired slice
         with probability ``keep_real``, else takes the future achieved slice (one future index per sample).
     :param keep_real: that probability (Lanier et al.: 0.5).
+    :param slices_when: with ``goal_slices > 1``, relabel per slice only while this holds (e.g. while the
+        task's reward counts every slice); otherwise, and when ``None``, per slice always.
     :param swap: ``(probability, obs_permutation, goal_permutation, when)``: each sampled transition, with
         that probability and while ``when()`` holds, has its observations and goals permuted (the two cubes'
         slots exchanged), before its reward is computed; ``None``: no swapping.
@@ -56,6 +58,7 @@ class CurriculumHerBuffer(HerReplayBuffer):
         obs_dtype: type | None = np.float32,
         goal_slices: int = 1,
         keep_real: float = 0.5,
+        slices_when: Callable[[], bool] | None = None,
         swap: tuple[float, np.ndarray, np.ndarray, Callable[[], bool]] | None = None,
         **kwargs: Any,
     ) -> None:
@@ -64,6 +67,7 @@ class CurriculumHerBuffer(HerReplayBuffer):
             raise ValueError(f"need goal_slices >= 1 and keep_real in [0, 1], got {goal_slices}, {keep_real}")
         self.goal_slices = goal_slices
         self.keep_real = keep_real
+        self.slices_when = slices_when
         self.swap = swap
         self.compute_reward = compute_reward
         self.shaping = shaping
@@ -169,7 +173,7 @@ class CurriculumHerBuffer(HerReplayBuffer):
 
     def mix_slices(self, real: np.ndarray, future: np.ndarray) -> np.ndarray:
         """The relabelled goals: ``future`` whole (HER), or per slice ``real`` or ``future`` (multi-criteria)."""
-        if self.goal_slices == 1:
+        if self.goal_slices == 1 or (self.slices_when is not None and not self.slices_when()):
             return future
         n, dim = future.shape
         if dim % self.goal_slices:

@@ -143,7 +143,9 @@ class HerConfig:
     """A lever (not the paper's): "joint" is HER's 'future' relabelling, the whole goal from one future
     achieved goal; "per_cube" is multi-criteria HER (Lanier et al. 2019): each cube's goal slice of a
     relabelled sample independently keeps its real target (probability 1/2) or takes that cube's future
-    position, so "cube 1 on its real target, cube 2 wherever it went" becomes a rewarded goal."""
+    position, so "cube 1 on its real target, cube 2 wherever it went" becomes a rewarded goal. On A2 and T
+    only, whose reward counts both cubes; A1 (eq. 5, cube 1 alone) keeps HER's relabelling, so A1 trains as
+    without the lever (the first recipe runs, at commit eadf87e, mixed on A1 too)."""
     layout: str = "separated"
     """A lever (not the paper's): how training episodes draw cubes and targets (``envs.LAYOUTS``):
     "separated" keeps all four apart by 8 cm; "fetch" draws targets independently of the cubes, as
@@ -231,11 +233,12 @@ TWO_CUBE_LEVERS = (*ENV_LEVERS, "goal_norm", "relabel", "swap_cubes")
 def lever_buffer_kwargs(cfg: HerConfig, reward_env: Any) -> dict[str, Any]:
     """The replay buffer's arguments for the relabelling and symmetry levers (none when both are off)."""
     kwargs: dict[str, Any] = {}
+    symmetric = lambda: reward_env.task in envs.SYMMETRIC_TASKS  # noqa: E731  (the tasks whose reward counts both cubes)
     if cfg.swap_cubes > 0.0:
-        symmetric = lambda: reward_env.task in envs.SYMMETRIC_TASKS  # noqa: E731
         kwargs["swap"] = (cfg.swap_cubes, envs.CUBE_SWAP_OBS, envs.CUBE_SWAP_GOAL, symmetric)
     if cfg.relabel == "per_cube":
         kwargs["goal_slices"] = 2
+        kwargs["slices_when"] = symmetric
     return kwargs
 
 

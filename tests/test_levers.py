@@ -285,3 +285,25 @@ def test_placed_cube_either_places_cube_1_or_cube_2_on_a2_and_cube_1_on_t() -> N
     assert np.linalg.norm(obs["achieved_goal"][:3] - obs["desired_goal"][:3]) < 1e-6  # default: cube 1
     with pytest.raises(ValueError, match="unknown placed_cube"):
         TwoCubeEnv(placed_cube="cube2")
+
+
+def test_per_cube_relabelling_leaves_a1_to_her_s_relabelling() -> None:
+    """A1's reward counts cube 1 alone: there the lever samples exactly what HER's relabelling samples."""
+    goals = {}
+    for relabel in ("joint", "per_cube"):
+        method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["A1"], "relabel": relabel})
+        model, _ = method.build("A1", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
+        buf = model.replay_buffer
+        t = np.arange(H + 1, dtype=np.float64)[:, None]
+        buf.add_episode(
+            {
+                "obs": np.zeros((H + 1, envs.OBS_DIM)),
+                "achieved_goal": np.hstack([np.repeat(t, 3, 1), np.repeat(1000 + t, 3, 1)]),
+                "desired_goal": -np.ones((H + 1, 6)),
+                "actions": np.zeros((H, 4)),
+                "rewards": -np.ones(H),
+            }
+        )
+        np.random.seed(3)
+        goals[relabel] = buf.sample(500).observations["desired_goal"].numpy()
+    np.testing.assert_array_equal(goals["joint"], goals["per_cube"])
