@@ -320,5 +320,5 @@ def test_report_pdf_is_the_page_printed_by_chromium(tmp_path: Path) -> None:
     # the provenance: every trial's row once, none split across pages (each page's header, then a whole row)
     assert sum(t.count("0123abc") for t in texts[first["Provenance"] :]) == 2 * len(FINAL)
     for text in texts[first["Provenance"] :]:
-        after_header = re.search(r"\bcommand (\S+) (\d) done ", text)
+        after_header = re.search(r"\bcommand(?: method_module method_sha256)? (\S+) (\d) done ", text)
         assert after_header and after_header.group(1) in FINAL, text[:300]
