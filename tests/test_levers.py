@@ -33,17 +33,20 @@ def _indexed_buffer(goal_slices: int) -> CurriculumHerBuffer:
         compute_reward=lambda ag, g: np.zeros(len(ag), dtype=np.float32),
         goal_slices=goal_slices,
     )
-    t = np.arange(H + 1, dtype=np.float64)[:, None]
-    buf.add_episode(
-        {
-            "obs": np.zeros((H + 1, envs.OBS_DIM)),
-            "achieved_goal": np.hstack([np.repeat(t, 3, 1), np.repeat(1000 + t, 3, 1)]),
-            "desired_goal": -np.ones((H + 1, 6)),
-            "actions": np.zeros((H, 4)),
-            "rewards": -np.ones(H),
-        }
-    )
+    buf.add_episode(_indexed_episode())
     return buf
+
+
+def _indexed_episode() -> dict[str, np.ndarray]:
+    """One episode whose achieved goal at step t is (t, t, t, 1000 + t, ...), the real desired goal -1."""
+    t = np.arange(H + 1, dtype=np.float64)[:, None]
+    return {
+        "obs": np.zeros((H + 1, envs.OBS_DIM)),
+        "achieved_goal": np.hstack([np.repeat(t, 3, 1), np.repeat(1000 + t, 3, 1)]),
+        "desired_goal": -np.ones((H + 1, 6)),
+        "actions": np.zeros((H, 4)),
+        "rewards": -np.ones(H),
+    }
 
 
 @pytest.mark.parametrize("slices", [1, 2])
@@ -294,16 +297,7 @@ def test_per_cube_relabelling_leaves_a1_to_her_s_relabelling() -> None:
         method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["A1"], "relabel": relabel})
         model, _ = method.build("A1", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
         buf = model.replay_buffer
-        t = np.arange(H + 1, dtype=np.float64)[:, None]
-        buf.add_episode(
-            {
-                "obs": np.zeros((H + 1, envs.OBS_DIM)),
-                "achieved_goal": np.hstack([np.repeat(t, 3, 1), np.repeat(1000 + t, 3, 1)]),
-                "desired_goal": -np.ones((H + 1, 6)),
-                "actions": np.zeros((H, 4)),
-                "rewards": -np.ones(H),
-            }
-        )
+        buf.add_episode(_indexed_episode())
         np.random.seed(3)
         goals[relabel] = buf.sample(500).observations["desired_goal"].numpy()
     np.testing.assert_array_equal(goals["joint"], goals["per_cube"])
