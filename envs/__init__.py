@@ -128,7 +128,7 @@ def make_env(task_or_env_id: str, **kwargs: Any) -> gym.Env:
     :param task_or_env_id: a task of the family, or an id such as ``"TwoCube-T-v0"`` or ``"FetchPush-v4"``.
     :param kwargs: passed to :func:`gymnasium.make` (e.g. ``delta``, ``render_mode``).
     """
-    return gym.make(env_id(task_or_env_id) if task_or_env_id in TASKS else task_or_env_id, **kwargs)
+    return gym.make(gym_id(task_or_env_id), **kwargs)
 
 
 def render_frames(env: gym.Env, policy_fn: Callable[[Any], np.ndarray], seed: int, every: int = 10) -> list[np.ndarray]:

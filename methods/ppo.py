@@ -106,7 +106,7 @@ class PPOMethod(Method):
         workdir: str | Path | None = None,
     ) -> Policy:
         cfg = self.config
-        env_id = envs.env_id(task) if task in envs.TASKS else task
+        env_id = envs.gym_id(task)
         vec_env = make_vec_env(
             envs.make_env,
             n_envs=cfg.n_envs,
