@@ -70,17 +70,23 @@ class Summary:
     """Finished in this run."""
     failed: dict[str, tuple[Trial, str]] = field(default_factory=dict)
     """Trial id -> (trial, one-line error)."""
+    interrupted: dict[str, tuple[Trial, str]] = field(default_factory=dict)
+    """Trial id -> (trial, where its state is saved): stopped by a signal, resumed by a rerun."""
 
     @property
     def ok(self) -> bool:
-        """No trial failed."""
-        return not self.failed
+        """Every trial finished: none failed or was interrupted."""
+        return not self.failed and not self.interrupted
 
     def lines(self) -> list[str]:
         """Human summary."""
         out = [f"{len(self.done)} done, {len(self.skipped)} already done, {len(self.failed)} failed"]
+        if self.interrupted:
+            out[0] += f", {len(self.interrupted)} interrupted (rerun the same command to resume them)"
         for trial, error in self.failed.values():
             out.append(f"  FAILED {trial.method} seed {trial.seed}: {error}")
+        for trial, where in self.interrupted.values():
+            out.append(f"  interrupted {trial.method} seed {trial.seed}: {where}")
         return out
 
 
@@ -221,6 +227,8 @@ def _conclude(trial: Trial, folder: Path, summary: Summary, progress: Progress, 
     status = record.get("status")
     if status == "done" and record.get("id") == trial.id:
         summary.done.append(trial)
+    elif status == "interrupted" and record.get("id") == trial.id:
+        summary.interrupted[trial.id] = (trial, str(record.get("error", "interrupted")))
     else:
         if status != "failed" or record.get("id") != trial.id:
             record.update(
@@ -319,7 +327,7 @@ def _run_pool(todo: Sequence[Trial], options: RunOptions, summary: Summary, prog
                     continue
                 trial_log.close()
                 del running[trial_id]
-                clean = returncode == 0 or record.get("status") == "failed"
+                clean = returncode == 0 or record.get("status") in ("failed", "interrupted")
                 _conclude(trial, folder, summary, progress, None if clean else _death(returncode))
     finally:
         # interrupted: SIGTERM every trial we started (a resumable one saves its state), then wait for them

@@ -157,7 +157,10 @@ def _previous_attempt(folder: Path, trial_id: str) -> tuple[int, list[dict[str, 
 
 
 def run_trial(job: Job) -> str:
-    """Run ``job``; returns the final status (``done`` or ``failed``) that its ``trial.json`` records."""
+    """Run ``job``; returns the final status that its ``trial.json`` records: ``done``, ``interrupted`` (a
+    SIGTERM or SIGINT stopped training with its state saved: a rerun resumes it) or ``failed``."""
+    from methods.base import TrainingInterrupted
+
     trial = job.trial
     folder = Path(job.folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -190,6 +193,10 @@ def run_trial(job: Job) -> str:
         record["policy_file"] = _save_policy(policy, folder)
         record["policy_class"] = f"{type(policy).__module__}:{type(policy).__qualname__}"
         record["status"] = "done"
+    except TrainingInterrupted as stop:  # not a failure: the state is saved and the next attempt resumes it
+        record["status"] = "interrupted"
+        record["error"] = str(stop)
+        record["saved_state"] = {"step": stop.step, "path": str(stop.state)}
     except Exception as exc:
         record["status"] = "failed"
         record["error"] = f"{type(exc).__name__}: {exc}"

@@ -240,9 +240,11 @@ def test_the_runner_resumes_a_stopped_trial_from_its_state(tmp_path: Path, monke
         return score(self, policy, stage)
 
     monkeypatch.setattr(CheckpointEvaluator, "__call__", sigterm_at_the_second)
-    assert run_trial(job) == "failed"
+    assert run_trial(job) == "interrupted"  # not failed: its state is saved for the next attempt
     record = store.read_json(tmp_path / store.TRIAL_FILE) or {}
-    assert "TrainingInterrupted" in record["error"] and state.saved_progress(tmp_path / WORK) is not None
+    saved = state.saved_progress(tmp_path / WORK)
+    assert saved is not None and record["saved_state"]["step"] == saved["step"] and "traceback" not in record
+    assert store.trial_state(tmp_path).status == "interrupted"
     monkeypatch.setattr(CheckpointEvaluator, "__call__", score)
 
     assert run_trial(job) == "done"
@@ -284,7 +286,7 @@ def test_sigterm_to_the_runner_stops_its_trials_with_their_state_and_the_rerun_r
     saved = state.saved_progress(folder / "work")
     assert saved is not None and saved["step"] >= 150, output
     record = json.loads((folder / store.TRIAL_FILE).read_text())
-    assert "TrainingInterrupted" in record["error"]
+    assert record["status"] == "interrupted" and record["saved_state"]["step"] == saved["step"], record
 
     rerun = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600, check=False)  # the same
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr

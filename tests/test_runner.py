@@ -227,6 +227,21 @@ def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path: Path, capsys
     assert "2 done, 2 failed" in status and "RuntimeError: fake failure" in status
 
 
+def test_a_trial_stopped_with_its_state_saved_is_interrupted_not_failed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = protocol_file(tmp_path, **{"final_gain = 0.9": "interrupt_at_step = 200"})
+    out = tmp_path / "out"
+    assert cli.main(["run", str(path), "--out", str(out), "--workers", "2"]) == 1  # not finished: not ok
+    printed = capsys.readouterr().out
+    assert "2 done, 0 already done, 0 failed, 2 interrupted (rerun the same command to resume them)" in printed
+    assert "interrupted fake_flat seed 0: training stopped at step 200" in printed
+    record = json.loads((out / "fake_flat/seed-0/trial.json").read_text())
+    assert record["status"] == "interrupted" and record["saved_state"]["step"] == 200
+    assert "traceback" not in record
+    assert store.trial_state(out / "fake_flat/seed-0").status == "interrupted"
+
+
 def tensorboard_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
     """Every scalar of the TensorBoard event files in ``folder``: tag -> [(step, value), ...]."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
