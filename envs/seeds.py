@@ -5,8 +5,9 @@ seed). Plain integers and ranges, no imports: the runner and the protocol parser
 - training: a trial with seed ``s`` and ``W`` vectorised envs resets env ``i`` first with ``s + i``
   (SB3's ``make_vec_env``); later episodes continue each env's random stream;
 - demonstrations: trial seed ``s`` collects its demonstrations with :func:`demo_seeds`;
-- evaluation: episode ``i`` of a protocol's evaluation is reset with ``eval.seed + i``, and of
-  ``tatd train``'s with ``TRAIN_CLI_EVAL + i``, both inside :data:`EVAL`.
+- evaluation: episode ``i`` of a protocol's evaluation (``tatd train``'s too) is reset with
+  ``eval.seed + i``; the committed reference runs, made with the ``tatd train`` of before it became a
+  one-trial protocol run, were scored with ``REFERENCE_EVAL + i``; both inside :data:`EVAL`.
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ DEMOS_PER_SEED = 1_000
 """Most demonstrations a trial can collect with seeds of its own."""
 PROTOCOL_EVAL = 10_000
 """Default first evaluation seed of a protocol (``eval.seed``)."""
-TRAIN_CLI_EVAL = 1_000_000
-"""First evaluation seed of ``tatd train``."""
+REFERENCE_EVAL = 1_000_000
+"""First evaluation seed of the committed reference runs (``results/reference``), which the old ``tatd
+train`` scored; their probes (``report.reference``) replay those episodes."""
 
 
 def _inside(first: int, count: int, allowed: range) -> bool:

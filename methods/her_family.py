@@ -164,7 +164,7 @@ class HerConfig:
     stage_snapshots: bool = False
     """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's
     end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
-    Needs a workdir (``tatd train --out``); each copy holds the replay buffer (up to ~1 GB)."""
+    Needs a workdir (the runner gives every trial one, ``METHOD/seed-S/work``); each copy holds the replay buffer (up to ~1 GB)."""
 
     def __post_init__(self) -> None:
         _check(self)
@@ -413,7 +413,9 @@ class HerFamilyMethod(Method):
         :class:`TrainingInterrupted`; a run that ends its budget deletes the state."""
         work = Path(workdir) if workdir is not None else None
         if work is None and self.config.stage_snapshots:
-            raise ValueError("stage_snapshots needs a workdir (tatd train --out) to keep the snapshots in")
+            raise ValueError(
+                "stage_snapshots needs a workdir (a trial's, as the runner gives) to keep the snapshots in"
+            )
         setup = state.clock()  # the run's clock counts its setup too, as the caller's (`tatd train`'s) does
         model, curriculum = self.build(task, budget, seed, work)
         callback = TrainingCallback(budget.eval_interval, on_checkpoint, curriculum, task=task)

@@ -198,16 +198,26 @@ def lineage(source: str | Path) -> list[dict[str, Any]]:
     return _lineage(*_source(source))
 
 
+RECORDS = (("run.json", "."), ("trial.json", ".."))
+"""Where the run that saved a state recorded its command and commit, relative to its workdir: an old
+``tatd train --out`` folder's ``run.json`` in the workdir itself, or the runner's ``trial.json`` one level
+up (a trial's workdir is ``METHOD/seed-S/work``). Read as plain JSON: this package imports no runner."""
+
+
 def _lineage(path: Path, progress: dict[str, Any]) -> list[dict[str, Any]]:
     path = path.resolve()
     entry: dict[str, Any] = {"state": str(path), "step": int(progress["num_timesteps"])}
-    run = path.parent / "run.json"  # beside the run's own state, <out>/state
-    if path.parent.parent.name == SNAPSHOTS:  # a stage's snapshot, <out>/stages/<task>/state
-        run = path.parents[2] / "run.json"
-    if run.exists():
-        with contextlib.suppress(ValueError, OSError):
-            meta = json.loads(run.read_text())
-            entry |= {k: meta[k] for k in ("command", "commit") if k in meta}
+    workdir = path.parent  # beside the run's own state, <workdir>/state
+    if path.parent.parent.name == SNAPSHOTS:  # a stage's snapshot, <workdir>/stages/<task>/state
+        workdir = path.parents[2]
+    for name, where in RECORDS:
+        record = workdir / where / name
+        if record.exists():
+            with contextlib.suppress(ValueError, OSError):
+                meta = json.loads(record.read_text())
+                commit = meta.get("commit", meta.get("git_commit"))
+                entry |= {k: meta[k] for k in ("command",) if k in meta} | ({"commit": commit} if commit else {})
+            break
     return [*progress.get("lineage", []), entry]
 
 

@@ -11,7 +11,6 @@ from protocols import store
 
 def build_parser() -> argparse.ArgumentParser:
     from envs import cli as envs_cli
-    from methods import cli as methods_cli
     from protocols import runner_cli
     from report import cli as report_cli
 
@@ -19,7 +18,6 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     bench = sub.add_parser("bench", help="speed benchmarks").add_subparsers(dest="what", required=True)
     envs_cli.add_parsers(sub, bench)
-    methods_cli.add_parsers(sub, bench)
     runner_cli.add_parsers(sub, bench)
     report_cli.add_parsers(sub, bench)
     return parser

@@ -1,4 +1,5 @@
-"""Subcommands of ``tatd`` owned by this package: ``tatd run`` and ``tatd status``."""
+"""Subcommands of ``tatd`` owned by this package: ``tatd run``, ``tatd train`` (``protocols.train_cli``),
+``tatd status``, ``tatd methods`` and ``tatd bench train``."""
 
 from __future__ import annotations
 
@@ -9,9 +10,13 @@ import shlex
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from protocols.cost import LOCAL_LIMIT_HOURS
+
+if TYPE_CHECKING:
+    from protocols.spec import Protocol
+    from protocols.trials import Trial
 
 METHODS_MODULE_ENV = "TATD_METHODS_MODULE"
 """Environment variable naming the module with ``REGISTRY``/``make_method`` (default ``methods``; tests
@@ -41,6 +46,22 @@ def load_methods_modules(modules: list[str]) -> None:
             raise ValueError(f"--methods-module: {exc}") from None
 
 
+def list_methods(args: argparse.Namespace) -> int:
+    """``tatd methods``: every registered method, with the module it came from if not the suite's."""
+    from methods import REGISTRY, SOURCES
+
+    load_methods_modules(args.methods_modules)
+    for name, cls in REGISTRY.items():
+        print(f"{name:18s} {cls.description}" + (f" [{SOURCES[name]}]" if name in SOURCES else ""))
+    return 0
+
+
+def bench_train(args: argparse.Namespace) -> int:
+    from protocols.bench import run
+
+    return run(args)
+
+
 LOCAL_RESULTS = Path("results") / "local"
 """Where a run goes without ``--out``: never into a committed store such as ``results/quick``, whose
 trials would all be "already done"."""
@@ -48,6 +69,24 @@ trials would all be "already done"."""
 
 def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
     """Add this package's subcommands (and ``tatd bench`` targets) to the parser."""
+    from protocols import train_cli
+
+    p = sub.add_parser("methods", help="list the registered methods")
+    add_methods_module_option(p)
+    p.set_defaults(func=list_methods)
+    train_cli.add_parsers(sub)
+
+    p = bench.add_parser("train", help="training speed of the DDPG+HER core vs SB3's stock path and the compute limit")
+    p.add_argument("--seconds", type=float, default=150.0, help="target wall time of the whole bench")
+    p.add_argument("--n-envs", type=int, default=8, help="W: envs (emulated HER workers); the batch is 256*W")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of every in-process row")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-rounds", type=int, default=50, help="at most this many interleaved rounds")
+    p.add_argument("--no-packing", action="store_true", help="skip the packing row (three subprocesses)")
+    p.add_argument("--no-memory", action="store_true", help="skip the memory rows (two subprocesses)")
+    p.add_argument("--json", default=None, help="also write the numbers to this file")
+    p.set_defaults(func=bench_train)
+
     run = sub.add_parser("run", help="run a protocol's trials (methods x seeds) into a results store")
     run.add_argument("protocol", help="protocol file, or the name of a shipped one (any protocols/NAME.toml)")
     run.add_argument("--methods", type=_names, help="comma-separated subset of the protocol's methods")
@@ -125,7 +164,6 @@ def check_tensorboard(backend: str) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """``tatd run``: validate everything first (nothing is written on bad input), then run."""
-    from protocols import cost, runner
     from protocols.spec import load_protocol, registry_checker
     from protocols.trials import expand
 
@@ -133,6 +171,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     load_methods_modules(args.methods_modules)
     protocol = load_protocol(args.protocol, registry_checker(module))
     trials = expand(protocol, args.methods, args.seeds, module)
+    return launch(protocol, trials, args, module, ray_command(args, args.out or LOCAL_RESULTS / protocol.name))
+
+
+def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, module: str, ray: str) -> int:
+    """Run validated ``trials`` of ``protocol`` as ``args`` say (``out``, ``threads``, ``workers``, ``backend``,
+    ``address``, ``tensorboard``, ``dry_run``, ``yes``): print the estimate (and ``ray``, the command that
+    runs them on a cluster; empty: none), refuse a long local run without ``yes``, then run and print the summary.
+    ``tatd run`` and ``tatd train`` (a one-trial protocol) both come here."""
+    from protocols import cost, runner
+
     if args.threads <= 0:
         raise ValueError(f"--threads: must be positive, got {args.threads}")
     if args.tensorboard:
@@ -150,10 +198,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     slots = min(workers, cores) if args.backend == "local" else len(todo)
     print(estimate.line(slots))
-    if args.backend == "local" and todo:
+    if args.backend == "local" and todo and ray:
         print(
             f"on a Ray cluster, one CPU per trial (about {estimate.wall_hours(len(todo)):.2f} h on {len(todo)} "
-            f"CPUs): `ray start --head --num-cpus {len(todo)}`, then `{ray_command(args, out)}`"
+            f"CPUs): `ray start --head --num-cpus {len(todo)}`, then `{ray}`"
         )
     if args.backend == "local" and not args.dry_run and not args.yes and estimate.wall_hours(slots) > LOCAL_LIMIT_HOURS:
         raise ValueError(
@@ -166,7 +214,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"  {trial.id}  {trial.method:<18} seed {trial.seed}  {trial.total_steps} steps")
         return 0
     provenance: dict[str, Any] = {
-        "protocol_file": str(Path(protocol.path).resolve()),
+        "protocol_file": str(Path(protocol.path).resolve()) if Path(protocol.path).is_file() else protocol.path,
         "command": shlex.join(["tatd", *sys.argv[1:]]) if sys.argv[0].endswith("tatd") else shlex.join(sys.argv),
         "git_commit": git_commit(Path(__file__).resolve().parent.parent),
         "backend": args.backend,

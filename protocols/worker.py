@@ -185,6 +185,11 @@ def run_trial(job: Job) -> str:
         "resumed_at_step": saved["step"] if saved else None,
         **dict(job.provenance),
     }
+    if trial.config.get("init_from"):  # a warm start: the states it descends from, with their commands
+        from methods import state
+
+        with contextlib.suppress(FileNotFoundError, ValueError, OSError):  # training itself says what is wrong
+            record["warm_start"] = state.lineage(str(trial.config["init_from"]))
     store.atomic_write_json(folder / store.TRIAL_FILE, record)
     try:
         if trial.module:

@@ -149,7 +149,7 @@ def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = Non
     distance on the table, the final distance, and how far the object moved. Tells which goals fail."""
     import numpy as np
 
-    from methods.cli import EVAL_SEED
+    from envs.seeds import REFERENCE_EVAL as EVAL_SEED
     from methods.policy import SB3Policy
     from protocols.evaluation import Evaluator
 
@@ -192,8 +192,8 @@ def probe(policy: Policy, n: int = 50, seed: int | None = None) -> pd.DataFrame:
     import numpy as np
 
     from envs import NOMINAL_DELTA, make_env
+    from envs.seeds import REFERENCE_EVAL as EVAL_SEED
     from envs.two_cube import MOVED, OBS_CUBE1_REL_POS, OBS_GRIPPER_STATE
-    from methods.cli import EVAL_SEED
     from protocols.evaluation import Evaluator
 
     rows = []

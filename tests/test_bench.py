@@ -11,8 +11,8 @@ from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 import envs
 import methods
 from methods.base import Budget
-from methods.bench import LimitLoop
 from methods.buffer import CurriculumHerBuffer
+from protocols.bench import LimitLoop
 
 
 @pytest.mark.parametrize("bf16", [False, True])

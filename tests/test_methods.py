@@ -405,48 +405,40 @@ def state_vector(state: dict, model) -> np.ndarray:  # type: ignore[no-untyped-d
     return np.concatenate([state[k].numpy().ravel() for k in params])
 
 
-def test_tatd_train_cli_writes_evals_run_and_policy(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_tatd_train_is_a_one_trial_protocol_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`tatd train` writes the trial `tatd run` writes for the same settings: the same id, folder, files,
+    evaluation seeds and provenance, so a rerun resumes and `tatd run` finds it done."""
+    from envs import seeds
+    from protocols import store
     from protocols.cli import main
 
-    tiny = [f"--set={k}={v}" for k, v in TINY_HER.items()]
-    args = ["train", "tatd_her", "--task", "A1", "--set", "stages=['A1']", *tiny]
-    rc = main([*args, "--steps", "300", "--eval-interval", "150", "--eval-episodes", "2", "--out", str(tmp_path)])
-    assert rc == 0
-    import pandas as pd
-
-    evals = pd.read_csv(tmp_path / "evals.csv")
-    assert evals["step"].tolist() == [150, 300] and set(evals["stage"]) == {"A1"}
-    assert {"success", "success_stage", "delta", "minutes", "seed"} <= set(evals.columns)
-    run = json.loads((tmp_path / "run.json").read_text())
-    assert run["config"]["stages"] == ["A1"] and run["commit"]
-    SB3Policy.load(tmp_path / "policy.pt").act(_obs())
-    assert "tatd_her on A1: success" in capsys.readouterr().out
-    assert main(["train", "nope", "--steps", "10"]) == 2
-    assert "unknown method 'nope'" in capsys.readouterr().err
-
-
-def test_tatd_train_keeps_the_last_checkpoint_when_cut_short(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from protocols.cli import main
-    from protocols.evaluation import CheckpointEvaluator
-
-    score = CheckpointEvaluator.__call__
-    calls: list[int] = []
-
-    def cut_at_the_second(self, policy, stage):  # type: ignore[no-untyped-def]
-        calls.append(1)
-        if len(calls) == 2:
-            raise KeyboardInterrupt  # as a time box's signal would, mid-run
-        return score(self, policy, stage)
-
-    monkeypatch.setattr(CheckpointEvaluator, "__call__", cut_at_the_second)
     tiny = [f"--set={k}={v}" for k, v in TINY_HER.items()]
     args = ["train", "tatd_her", "--task", "A1", "--set", "stages=['A1']", *tiny, "--steps", "300"]
-    with pytest.raises(KeyboardInterrupt):
-        main([*args, "--eval-interval", "150", "--eval-episodes", "2", "--out", str(tmp_path)])
-    import pandas as pd
+    args += ["--eval-interval", "150", "--eval-episodes", "2", "--out", str(tmp_path)]
+    assert main(args) == 0
+    assert "tatd_her on A1: success" in capsys.readouterr().out
+    folder = tmp_path / "tatd_her" / "seed-0"
+    assert {p.name for p in folder.iterdir()} >= {store.TRIAL_FILE, store.EVALS_FILE, store.LOG_FILE, "policy.pt"}
+    record = json.loads((folder / store.TRIAL_FILE).read_text())
+    assert record["status"] == "done" and record["protocol"] == "train" and record["git_commit"]
+    assert record["trial"]["eval_seed"] == seeds.PROTOCOL_EVAL and record["settings"]["config"]["stages"] == ["A1"]
+    rows = store.read_evals(folder / store.EVALS_FILE)
+    assert [r["step"] for r in rows] == ["150", "300"] and {r["stage"] for r in rows} == {"A1"}
+    SB3Policy.load(folder / "policy.pt").act(_obs())
 
-    assert pd.read_csv(tmp_path / "evals.csv")["step"].tolist() == [150]
-    SB3Policy.load(tmp_path / "policy.pt").act(_obs())
+    protocol = tmp_path / "same.toml"  # the protocol file of the same settings
+    settings = "\n".join(f"{k} = {v}" for k, v in TINY_HER.items())
+    protocol.write_text(
+        'name = "mine"\ntask = "A1"\nseeds = [0]\n[budget]\ntotal_steps = 300\n'
+        '[eval]\ninterval = 150\nepisodes = 2\ntask = "A1"\n'
+        f'[methods.tatd_her]\nstages = ["A1"]\n{settings}\n'
+    )
+    assert main(["run", str(protocol), "--out", str(tmp_path)]) == 0
+    assert "0 done, 1 already done" in capsys.readouterr().out
+    assert main(args) == 0  # and a rerun of the same command trains nothing again
+    assert "1 trials, 1 already done, 0 to run" in capsys.readouterr().out
+    assert main(["train", "nope", "--steps", "10"]) == 2
+    assert "unknown method 'nope'" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
@@ -459,7 +451,7 @@ def test_tatd_train_keeps_the_last_checkpoint_when_cut_short(tmp_path: Path, mon
         (["--steps", "0"], "--steps must be >= 1, got 0"),
         (["--eval-interval", "0"], "--eval-interval must be >= 1, got 0"),
         (["--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
-        (["--seed", "-1"], "--seed must be >= 0, got -1"),
+        (["--seed", "-1"], "--seed: training seeds must lie in [0, 10000), got [-1]"),
     ],
 )
 def test_tatd_train_refuses_bad_arguments_in_one_line_before_anything_runs(
@@ -495,7 +487,8 @@ def test_a_budget_is_rounded_up_to_whole_cycles_and_tatd_train_says_so(
     assert "after 150 steps" in out
     import pandas as pd
 
-    assert pd.read_csv(tmp_path / "evals.csv")["step"].tolist() == [150]
+    # the interval is the budget's when longer than it; the last checkpoint is the whole cycle's
+    assert pd.read_csv(tmp_path / "her" / "seed-0" / "evals.csv")["step"].tolist() == [100, 150]
     assert main([*args, "--steps", "300", "--out", str(tmp_path / "b")]) == 0
     assert "rounded up" not in capsys.readouterr().out  # a whole number of cycles: nothing to say
 
@@ -533,14 +526,15 @@ def test_a_trial_trains_with_the_runner_s_threads(name: str, tmp_path: Path, tor
     assert torch_threads_seen == [2]
 
 
-def test_tatd_train_trains_with_its_threads(tmp_path: Path, torch_threads_seen: list[int]) -> None:
+def test_tatd_train_trains_with_its_threads(tmp_path: Path) -> None:
+    """`tatd train --threads 2` is the runner's `--threads 2` (whose trials train with them, tested above)."""
     from protocols.cli import main
 
-    th.set_num_threads(1)
     tiny = [f"--set={k}={v}" for k, v in TINY_HER.items()]
-    assert main(["train", "her", *tiny, "--steps", "150", "--eval-episodes", "1", "--threads", "2"]) == 0
-    assert torch_threads_seen == [2]
-    assert main(["train", "her", "--steps", "150", "--threads", "0"]) == 2
+    args = ["train", "her", *tiny, "--steps", "150", "--eval-episodes", "1", "--out", str(tmp_path)]
+    assert main([*args, "--threads", "2"]) == 0
+    assert json.loads((tmp_path / "her" / "seed-0" / "trial.json").read_text())["threads"] == 2
+    assert main([*args, "--threads", "0"]) == 2
 
 
 def test_torch_threads_is_no_setting_and_committed_trial_ids_keep_it() -> None:

@@ -146,9 +146,9 @@ def test_tatd_train_takes_the_method_and_records_its_module(tmp_path: Path, monk
     out = tmp_path / "run"
     args = ["train", "her_big_batch", "--steps", "150", "--eval-interval", "150", "--eval-episodes", "1"]
     assert cli.main([*args, *sizes, "--methods-module", EXAMPLE, "--out", str(out)]) == 0
-    meta = json.loads((out / "run.json").read_text())
-    assert meta["method_module"] == EXAMPLE and meta["config"]["batch_scale"] == 4
-    assert (out / "policy.pt").exists()
+    meta = json.loads((out / "her_big_batch" / "seed-0" / "trial.json").read_text())
+    assert meta["method_source"]["module"] == EXAMPLE and meta["settings"]["config"]["batch_scale"] == 4
+    assert (out / "her_big_batch" / "seed-0" / meta["policy_file"]).exists()
 
 
 ZERO = '[methods.zero]\nmethod = "her_big_batch"\nbatch_scale = 0\n'

@@ -75,8 +75,8 @@ def test_milestones_find_the_first_evaluation_past_each_threshold_per_stage() ->
 
 def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path) -> None:
     import methods
+    from envs.seeds import REFERENCE_EVAL as EVAL_SEED
     from methods.base import Budget
-    from methods.cli import EVAL_SEED
     from protocols.evaluation import evaluate
     from report.reference import episodes
 

@@ -1,5 +1,5 @@
 """A run stopped by SIGTERM saves its state and resumes where it stopped: through the method, through
-``tatd train --resume`` and through the runner's trial worker."""
+the runner's trial worker, and ``tatd train`` (a one-trial run of that runner)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 import pytest
 
 import methods
@@ -153,74 +152,57 @@ def test_stage_snapshots_keep_the_state_at_each_stage_end_to_start_other_runs_fr
         methods.make_method("tatd_her", settings).train("A2", budget, 0)
 
 
-def test_tatd_train_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
-    from protocols.cli import main
+def test_tatd_train_resumes_its_trial_and_a_warm_start_names_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`tatd train` is a one-trial protocol run: a trial of its settings stopped with its state saved is
+    resumed by the same command, and a run warm-started from a saved state records where it came from."""
+    from protocols.cli import build_parser, main
+    from protocols.spec import parse_protocol
+    from protocols.train_cli import train_protocol
+    from protocols.trials import expand
+    from protocols.worker import WORK, Job, run_trial
 
+    tiny = [f"--set={k}={v}" for k, v in TINY.items()]
+    args = ["train", "her", "--task", "A1", *tiny, "--steps", "1200", "--eval-interval", "300", "--eval-episodes", "2"]
+    args += ["--out", str(tmp_path)]
+    (trial,) = expand(parse_protocol(train_protocol(build_parser().parse_args(args)), "tatd train her"))
+    folder = tmp_path / trial.relpath
     score, calls = CheckpointEvaluator.__call__, []
 
     def sigterm_at_the_second(self, policy, stage):  # type: ignore[no-untyped-def]
         calls.append(1)
-        with pytest.raises(store.FolderBusy):  # the run holds its --out's lock while it trains
-            with store.run_lock(tmp_path):
-                pass
         if len(calls) == 2:
             os.kill(os.getpid(), signal.SIGTERM)  # as `timeout` does at the end of its time box
         return score(self, policy, stage)
 
     monkeypatch.setattr(CheckpointEvaluator, "__call__", sigterm_at_the_second)
-    tiny = [f"--set={k}={v}" for k, v in TINY.items()]
-    args = ["train", "her", "--task", "A1", *tiny, "--steps", "1200", "--eval-interval", "300", "--eval-episodes", "2"]
-    args += ["--out", str(tmp_path)]
-    assert main(args) == 3
-    assert "rerun the same command with --resume" in capsys.readouterr().out
-    assert pd.read_csv(tmp_path / "evals.csv")["step"].tolist() == [300, 600]
+    stopped = Job(trial=trial, folder=str(folder), provenance={"command": "tatd train her (stopped)"})
+    assert run_trial(stopped) == "interrupted"
     monkeypatch.setattr(CheckpointEvaluator, "__call__", score)
+    assert [r["step"] for r in store.read_evals(folder / store.EVALS_FILE)] == ["300", "600"]
 
-    # a run warm-started from the stopped one names it in its run.json: path, step, the source's command
-    warm = [*args[:-4], "--steps", "300", "--set", f"init_from={tmp_path}", "--out", str(tmp_path / "warm")]
+    # a run warm-started from the stopped one names it in its trial.json: path, step, the source's command
+    warm = [*args[:-1], str(tmp_path / "warm"), "--steps", "300", "--set", f"init_from={folder / WORK}"]
     assert main(warm) == 0
-    (source,) = json.loads((tmp_path / "warm" / "run.json").read_text())["warm_start"]
-    assert source["step"] == 600 and source["command"] == json.loads((tmp_path / "run.json").read_text())["command"]
-    assert main([*warm[:-1], str(tmp_path / "cold"), "--set", f"init_from={tmp_path / 'none'}"]) == 2
-    assert "no saved training state in" in capsys.readouterr().err
-
-    before = {f: (tmp_path / f).read_bytes() for f in ("run.json", "evals.csv")}
-    with store.run_lock(tmp_path):  # a run still writing there: a second run on its --out is refused, touching nothing
-        assert main([*args, "--resume"]) == 2
-        assert main(args) == 2
-    assert capsys.readouterr().err.count(f"pid: {socket.gethostname()} {os.getpid()}) is writing here") == 2
-    assert {f: (tmp_path / f).read_bytes() for f in before} == before
-    assert main([*args[:-1], str(tmp_path / "new"), "--resume"]) == 2  # nothing to resume: no folder left behind
-    assert not (tmp_path / "new").exists()
+    (source,) = json.loads((tmp_path / "warm" / trial.relpath / store.TRIAL_FILE).read_text())["warm_start"]
+    assert source["step"] == 600 and source["command"] == "tatd train her (stopped)"
+    assert main([*warm[:-1], f"init_from={tmp_path / 'none'}", "--out", str(tmp_path / "cold")]) == 1
+    cold = json.loads((tmp_path / "cold" / trial.relpath / store.TRIAL_FILE).read_text())
+    assert cold["status"] == "failed" and "no saved training state in" in cold["error"]
     capsys.readouterr()
-    assert main(args) == 2  # without --resume the saved state is not overwritten
-    assert "pass --resume to continue it" in capsys.readouterr().err
-    assert main([*args, "--resume", "--seed", "1"]) == 2
-    assert "--resume with another seed than the saved run: 0 != 1" in capsys.readouterr().err
-    assert main([*args[:-2], "--resume"]) == 2
-    assert "--resume needs --out" in capsys.readouterr().err
-    longer = [a if a != "1200" else "1500" for a in args]
-    assert main([*longer, "--resume"]) == 2  # its δ schedule follows from the budget: not extendable
-    assert "--steps must stay 1200" in capsys.readouterr().err
 
-    assert main([*args, "--resume", "--set=placed_start=0.5"]) == 2
-    assert "--resume with another config" in capsys.readouterr().err
-    saved = json.loads((tmp_path / "run.json").read_text())
-    for name in methods.HerConfig.SET_ONLY:  # as in a run saved before these fields existed: it still resumes
-        del saved["config"][name]
-    saved["config"]["torch_threads"] = 1  # and before this one was removed
-    (tmp_path / "run.json").write_text(json.dumps(saved))
+    before = {f: (folder / f).read_bytes() for f in (store.TRIAL_FILE, store.EVALS_FILE)}
+    with store.run_lock(tmp_path):  # a run still writing there: a second run on its --out is refused, touching nothing
+        assert main(args) == 2
+    assert f"pid: {socket.gethostname()} {os.getpid()}) is writing here" in capsys.readouterr().err
+    assert {f: (folder / f).read_bytes() for f in before} == before
 
-    assert main([*args, "--resume"]) == 0
-    evals = pd.read_csv(tmp_path / "evals.csv")
-    assert evals["step"].tolist() == [300, 600, 900, 1200] and evals["minutes"].is_monotonic_increasing
-    run = json.loads((tmp_path / "run.json").read_text())
-    assert [r["at_step"] for r in run["resumes"]] == [600] and run["seed"] == 0
-    assert not (tmp_path / state.STATE).exists() and (tmp_path / "policy.pt").exists()
-    assert main([*args, "--resume"]) == 2
-    assert "no saved state" in capsys.readouterr().err
-    assert main(["train", "ppo", "--steps", "10", "--resume", "--out", str(tmp_path)]) == 2
-    assert "ppo cannot resume" in capsys.readouterr().err
+    assert main(args) == 0  # the same command resumes it
+    record = json.loads((folder / store.TRIAL_FILE).read_text())
+    assert record["status"] == "done" and record["attempt"] == 2 and record["resumed_at_step"] == 600
+    assert [int(r["step"]) for r in store.read_evals(folder / store.EVALS_FILE)] == [300, 600, 900, 1200]
+    assert state.saved_progress(folder / WORK) is None and (folder / record["policy_file"]).exists()
 
 
 def test_the_runner_resumes_a_stopped_trial_from_its_state(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -407,7 +407,7 @@ def packing_worker(n_envs: int, seconds: float, threads: int, seed: int) -> dict
 
 def _spawn(*args: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, "-m", "methods.bench", *args],
+        [sys.executable, "-m", "protocols.bench", *args],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
