@@ -164,7 +164,8 @@ class HerConfig:
     stage_snapshots: bool = False
     """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's
     end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
-    Needs a workdir (the runner gives every trial one, ``METHOD/seed-S/work``); each copy holds the replay buffer (up to ~1 GB)."""
+    Needs a workdir (the runner gives every trial one, ``METHOD/seed-S/work``); each copy holds the replay
+    buffer (up to ~1 GB)."""
 
     def __post_init__(self) -> None:
         _check(self)

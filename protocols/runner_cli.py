@@ -218,6 +218,7 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
         "command": shlex.join(["tatd", *sys.argv[1:]]) if sys.argv[0].endswith("tatd") else shlex.join(sys.argv),
         "git_commit": git_commit(Path(__file__).resolve().parent.parent),
         "backend": args.backend,
+        "protocol_methods": [m.name for m in protocol.methods],  # the report's order
     }
     options = runner.RunOptions(
         out=out,

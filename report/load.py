@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from methods import PAPER_ORDER
 from protocols import store
-
-FIGURE_ORDER = PAPER_ORDER
-"""The paper's Fig. 1(d) order, then the two extra ablations; other methods follow alphabetically."""
 
 TRIAL_COLUMNS = (
     "method",
@@ -42,10 +40,32 @@ TRIAL_COLUMNS = (
 set for a method from outside the suite (``methods.add_methods``): its module and that file's SHA-256."""
 
 
-def method_order(methods: Sequence[str]) -> list[str]:
-    """``methods`` in :data:`FIGURE_ORDER`, unknown ones after it, alphabetically."""
-    known = [m for m in FIGURE_ORDER if m in methods]
-    return known + sorted(set(methods) - set(FIGURE_ORDER))
+def method_order(methods: Sequence[str], records: Sequence[Mapping[str, Any]] = ()) -> list[str]:
+    """``methods`` in the order their protocols list them (``paper``'s is Fig. 1(d)'s), those of no
+    protocol after them, alphabetically. A trial's record says its protocol's order (``protocol_methods``);
+    a record from before it did names its protocol, whose shipped file gives the order (read as text:
+    the report imports no method)."""
+    order: list[str] = []
+    for record in records:
+        listed = record.get("protocol_methods")
+        if not isinstance(listed, list):
+            listed = _shipped_order(str(record.get("protocol", "")))
+        order += [m for m in listed if m in methods and m not in order]
+    return order + sorted(set(methods) - set(order))
+
+
+@functools.cache
+def _shipped_order(name: str) -> list[str]:
+    """The methods of the shipped protocol ``name``, in its order; none if there is no such file."""
+    from protocols.spec import SHIPPED_DIR, load_protocol
+
+    path = SHIPPED_DIR / f"{name}.toml"
+    if not name or not path.is_file():
+        return []
+    try:
+        return [m.name for m in load_protocol(path).methods]
+    except ValueError:
+        return []
 
 
 def load_store(root: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -87,7 +107,7 @@ def load_store(root: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     trials = pd.DataFrame(trial_rows, columns=list(TRIAL_COLUMNS))
     columns = ["method", "seed", *store.EVALS_HEADER, "status"]
     evals_all = pd.concat(eval_frames, ignore_index=True) if eval_frames else pd.DataFrame(columns=columns)
-    order = method_order(trials["method"].unique().tolist())
+    order = method_order(trials["method"].unique().tolist(), [s.record for s in states])
     trials["method"] = pd.Categorical(trials["method"], categories=order, ordered=True)
     trials = trials.sort_values(["method", "seed"]).reset_index(drop=True)
     return trials, evals_all

@@ -116,6 +116,23 @@ def images(text: str) -> list[str]:
     return re.findall(r"<img alt='([^']+)' src='data:image/png;base64,[A-Za-z0-9+/=]{100,}'>", text)
 
 
+def test_the_report_orders_methods_as_their_protocol_lists_them_and_imports_no_method() -> None:
+    from report.load import method_order
+
+    methods = ["zeta", "her", "mine", "tatd_her"]
+    mine = [{"protocol_methods": ["mine", "her"]}, {"protocol": "paper"}]  # a record of before it was kept
+    assert method_order(methods, mine) == ["mine", "her", "tatd_her", "zeta"]
+    assert method_order(methods, [{"protocol": "paper"}]) == ["tatd_her", "her", "mine", "zeta"]
+    assert method_order(methods, [{"protocol": "no_such"}]) == sorted(methods)
+    code = (
+        "import sys; from pathlib import Path; from report import build, cli, load;"
+        "load.load_store(Path('results/quick'));"
+        "print(sorted(m for m in ('torch', 'stable_baselines3', 'methods') if m in sys.modules))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]", done.stdout + done.stderr  # the report reads stores, it runs nothing
+
+
 def test_report_from_a_fixture_store(tmp_path: Path, fixture_env: None) -> None:
     root = make_store(tmp_path / "res", running=("her", 2), policy=True)
     report = build(root, reps=REPS)

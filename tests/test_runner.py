@@ -221,6 +221,7 @@ def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path: Path, capsys
     failed = json.loads((out / "fake_flat/seed-0/trial.json").read_text())
     assert failed["status"] == "failed" and "fake failure at step 200" in failed["traceback"]
     assert "Traceback" in failed["traceback"]
+    assert failed["protocol_methods"] == ["fake_curriculum", "fake_flat"]  # the report's order
     assert json.loads((out / "fake_curriculum/seed-1/trial.json").read_text())["status"] == "done"
     assert cli.main(["status", str(out)]) == 0
     status = capsys.readouterr().out
