@@ -38,10 +38,12 @@ lint: $(STAMP)
 # sets the committed results/NAME beside it where there is one. `tatd run` prints its cost and the Ray command
 # first, and starts an estimate beyond 2 h here only with YES=1. When some trials fail (exit 1) the report is
 # still built from what finished, listing them, and make then fails; bad input or a refused estimate (exit 2)
-# stops before the report.
+# stops before the report. `tatd probe film` renders the TATD-HER policy's frames into the store first (the
+# report only reads stores; without a renderer the report says so).
 run_and_report = rc=0; \
 	$(BIN)/tatd run protocols/$(1).toml --workers $(WORKERS) --out $(LOCAL)/$(1) \
 	  $(if $(METHOD),--methods $(METHOD)) $(if $(YES),--yes) || rc=$$?; \
+	test $$rc -gt 1 || $(BIN)/tatd probe film $(LOCAL)/$(1) || true; \
 	test $$rc -gt 1 || $(BIN)/tatd report $(LOCAL)/$(1) \
 	  $(if $(wildcard results/$(1)/*/seed-*/trial.json),--reference results/$(1)) || rc=$$?; \
 	exit $$rc
@@ -58,7 +60,8 @@ quick: $(STAMP)
 report: $(STAMP)
 	@for d in results/*/ $(LOCAL)/*/; do \
 	  ls $$d*/seed-*/trial.json >/dev/null 2>&1 || continue; ref=; \
-	  case $$d in $(LOCAL)/*) r=results/$$(basename $$d); ls $$r/*/seed-*/trial.json >/dev/null 2>&1 && ref="--reference $$r";; esac; \
+	  case $$d in $(LOCAL)/*) r=results/$$(basename $$d); ls $$r/*/seed-*/trial.json >/dev/null 2>&1 && ref="--reference $$r"; \
+	    $(BIN)/tatd probe film "$$d" || true;; esac; \
 	  $(BIN)/tatd report "$$d" $$ref || exit 1; \
 	done
 

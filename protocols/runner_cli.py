@@ -1,5 +1,5 @@
 """Subcommands of ``tatd`` owned by this package: ``tatd run``, ``tatd train`` (``protocols.train_cli``),
-``tatd status``, ``tatd methods`` and ``tatd bench train``."""
+``tatd probe`` (``protocols.probes``), ``tatd status``, ``tatd methods`` and ``tatd bench train``."""
 
 from __future__ import annotations
 
@@ -69,12 +69,13 @@ trials would all be "already done"."""
 
 def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
     """Add this package's subcommands (and ``tatd bench`` targets) to the parser."""
-    from protocols import train_cli
+    from protocols import probes, train_cli
 
     p = sub.add_parser("methods", help="list the registered methods")
     add_methods_module_option(p)
     p.set_defaults(func=list_methods)
     train_cli.add_parsers(sub)
+    probes.add_parsers(sub)
 
     p = bench.add_parser("train", help="training speed of the DDPG+HER core vs SB3's stock path and the compute limit")
     p.add_argument("--seconds", type=float, default=150.0, help="target wall time of the whole bench")

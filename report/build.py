@@ -32,7 +32,7 @@ from protocols.runner_cli import DIRTY_SUFFIX
 from protocols.spec import load_protocol
 from report import figures
 from report.claims import Claim, check_claims
-from report.filmstrip import Filmstrip, render
+from report.filmstrip import Filmstrip, stored
 from report.load import final_scores, load_store
 from report.stats import REPS, aggregates, median_steps, probability_of_improvement, steps_to_threshold
 
@@ -223,15 +223,7 @@ def _filmstrip(trials: pd.DataFrame, root: Path) -> Filmstrip:
     if with_policy.empty:
         return Filmstrip([], f"filmstrip skipped: no finished {REFERENCE} trial recorded a policy file")
     best = with_policy.sort_values(["final_success", "seed"], ascending=[False, True]).iloc[0]
-    folder = root / REFERENCE / f"seed-{int(best['seed'])}"
-    record = store.read_json(folder / store.TRIAL_FILE) or {}
-    evaluation = record.get("settings", {}).get("eval", {})
-    return render(
-        str(best["policy_class"]),
-        folder / str(best["policy_file"]),
-        evaluation.get("task", "T"),
-        int(evaluation.get("seed", 0)),
-    )
+    return stored(root / REFERENCE / f"seed-{int(best['seed'])}", root)
 
 
 BAR_TITLE = "Fig. 1(d): final success per method"

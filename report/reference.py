@@ -4,8 +4,10 @@ the figure of them shown in results/README.md, so anyone can compare their machi
     python -m report.reference NAME RUN_DIR [RUN_DIR ...]   # writes results/reference/NAME.csv (+ .json)
     python -m report.reference --figure                      # results/reference/reference.png from all CSVs
     python -m report.reference --milestones NAME             # steps and minutes to 0.5 and 0.9, per run and stage
-    python -m report.reference --episodes ENV RUN_DIR        # the run's policy on its evaluation episodes, one row each
-    python -m report.reference --probe RUN_DIR [...]         # two-cube policies on A1 goals, A2 goals, placed starts
+
+Probes of the runs' policies (their evaluation episodes, the two-cube probe) run policies, so they are
+runner commands that store their output beside the policy: ``tatd probe episodes`` and ``tatd probe cubes``
+(``protocols.probes``).
 """
 
 from __future__ import annotations
@@ -14,12 +16,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import pandas as pd
-
-if TYPE_CHECKING:
-    from methods.base import Policy
 
 REFERENCE = Path("results/reference")
 COLUMNS = [
@@ -143,117 +141,13 @@ def warm_started(meta: Path) -> set[str]:
     return {e.get("run", "") for e in entries if e.get("warm_start") or "init_from=" in str(e.get("command", ""))}
 
 
-def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = None) -> pd.DataFrame:
-    """One row per evaluation episode of a saved policy on a gymnasium-robotics Fetch task, on the episodes
-    ``tatd train`` scores: success at the last step, the goal's height above the object's start and its
-    distance on the table, the final distance, and how far the object moved. Tells which goals fail."""
-    import numpy as np
-
-    from envs.seeds import REFERENCE_EVAL as EVAL_SEED
-    from methods.policy import SB3Policy
-    from protocols.evaluation import Evaluator
-
-    evaluator = Evaluator(env_id)
-    try:
-        records = evaluator.episodes(SB3Policy.load(policy_file), n, EVAL_SEED if seed is None else seed)
-    finally:
-        evaluator.close()
-    rows = []
-    for i, e in enumerate(records):
-        start, goal, end = e.first_obs["achieved_goal"], e.first_obs["desired_goal"], e.last_obs["achieved_goal"]
-        rows.append(
-            {
-                "episode": i,
-                "success": bool(e.success),
-                "goal_height": float(goal[2] - start[2]),
-                "goal_xy": float(np.linalg.norm(goal[:2] - start[:2])),
-                "final_distance": float(np.linalg.norm(end - goal)),
-                "moved": float(np.linalg.norm(end - start)),
-            }
-        )
-    return pd.DataFrame(rows)
-
-
-PROBES = (("A1 goals", "A1", 0.0), ("A2 goals", "A2", 0.0), ("A2, cube 1 placed", "A2", 1.0))
-"""The probe's conditions: (name, task, placed_start). The A1 and A2 episodes share cube layouts and cube 1's
-target (a seed draws one layout for every task); only cube 2's target differs: its start in A1."""
-
-HELD = 0.03
-"""Cube 1 counts as held at the end when it is within 3 cm of the grip point with the fingers closed on it."""
-
-
-def probe(policy: Policy, n: int = 50, seed: int | None = None) -> pd.DataFrame:
-    """A two-cube policy on the same episodes under :data:`PROBES`, through the evaluation routine, one row
-    each: success at 0.5 cm, cube 1 on its target (< 0.5 cm) and held at the last step, cube 2's median final
-    distance and share moved. Tells whether a policy that leaves cube 1 off its target on A2 goals has lost
-    the skill (it fails on A1 goals too) or withholds it when cube 2 has to move. A diagnostic, never a score."""
-    from functools import partial
-
-    import numpy as np
-
-    from envs import NOMINAL_DELTA, make_env
-    from envs.seeds import REFERENCE_EVAL as EVAL_SEED
-    from envs.two_cube import MOVED, OBS_CUBE1_REL_POS, OBS_GRIPPER_STATE
-    from protocols.evaluation import Evaluator
-
-    rows = []
-    for name, task, placed in PROBES:
-        evaluator = Evaluator(task, factory=partial(make_env, placed_start=placed))
-        try:
-            records = evaluator.episodes(policy, n, EVAL_SEED if seed is None else seed)
-        finally:
-            evaluator.close()
-        obs = np.stack([e.last_obs["observation"] for e in records])
-        width = obs[:, OBS_GRIPPER_STATE].sum(axis=1)  # ~5 cm when closed on a 5 cm cube, ~10 cm open
-        held = (np.linalg.norm(obs[:, OBS_CUBE1_REL_POS], axis=1) < HELD) & (width > 0.02) & (width < 0.06)
-        info = [e.last_info for e in records]
-        rows.append(
-            {
-                "probe": name,
-                "success": float(np.mean([e.success for e in records])),
-                "cube1_placed": float(np.mean([i["dist_cube1"] < NOMINAL_DELTA for i in info])),
-                "cube1_held": float(held.mean()),
-                "dist_cube2": float(np.median([i["dist_cube2"] for i in info])),
-                "moved_cube2": float(np.mean([i["moved_cube2"] > MOVED for i in info])),
-            }
-        )
-    return pd.DataFrame(rows)
-
-
-def print_probe(runs: list[Path]) -> int:
-    from methods.policy import SB3Policy
-
-    for run in runs:
-        print(f"{run.name}:\n{probe(SB3Policy.load(run / 'policy.pt')).round(3).to_string(index=False)}")
-    return 0
-
-
-def print_episodes(env_id: str, policy_file: Path) -> int:
-    table = episodes(env_id, policy_file)
-    print(table.round(3).to_string(index=False))
-    failed = sorted(table.goal_height[~table.success].round(3))
-    print(f"success {table.success.mean():.2f}; goal heights of the failed episodes (m): {failed}")
-    return 0
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m report.reference")
     parser.add_argument("name", nargs="?")
     parser.add_argument("runs", nargs="*", type=Path)
     parser.add_argument("--figure", action="store_true")
     parser.add_argument("--milestones", action="store_true", help="print NAME's milestones instead of collecting")
-    parser.add_argument("--episodes", action="store_true", help="NAME is a Fetch env id, RUNS one run folder")
-    parser.add_argument("--probe", action="store_true", help="NAME and RUNS are two-cube run folders with policy.pt")
     args = parser.parse_args(argv)
-    if args.probe:
-        runs = [Path(args.name), *args.runs] if args.name else []
-        if not runs or not all((r / "policy.pt").is_file() for r in runs):
-            parser.error("--probe needs two-cube run folders holding policy.pt")
-        return print_probe(runs)
-    if args.episodes:
-        if not args.name or len(args.runs) != 1 or not (args.runs[0] / "policy.pt").is_file():
-            parser.error("--episodes needs ENV and one run folder holding policy.pt")
-        return print_episodes(args.name, args.runs[0] / "policy.pt")
     if args.milestones:
         if not args.name:
             parser.error("--milestones needs NAME (a CSV under results/reference/)")

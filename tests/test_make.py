@@ -47,10 +47,14 @@ pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="make not i
 def test_reproduce_runs_into_its_own_folder_and_reports_even_when_trials_failed(tmp_path: Path) -> None:
     assert make(tmp_path, "reproduce") == (
         0,
-        ["run protocols/paper.toml --workers 2 --out results/local/paper", "report results/local/paper"],
+        [
+            "run protocols/paper.toml --workers 2 --out results/local/paper",
+            "probe film results/local/paper",  # the frames the report shows, stored first: the report only reads
+            "report results/local/paper",
+        ],
     )
     status, lines = make(tmp_path, "reproduce", run_rc=1)  # some trials failed
-    assert status != 0 and lines[1] == "report results/local/paper"  # the report anyway, then make fails
+    assert status != 0 and lines[2] == "report results/local/paper"  # the report anyway, then make fails
     status, lines = make(tmp_path, "reproduce", run_rc=2)  # bad input, or an estimate refused without YES=1
     assert status != 0 and lines == ["run protocols/paper.toml --workers 2 --out results/local/paper"]
     _, lines = make(tmp_path, "reproduce", "YES=1", "PROTOCOL=paper_working")
@@ -63,6 +67,7 @@ def test_quick_trains_beside_the_committed_results_never_into_them(tmp_path: Pat
         0,
         [
             "run protocols/quick.toml --workers 2 --out results/local/quick --methods her",
+            "probe film results/local/quick",
             "report results/local/quick --reference results/quick",
         ],
     )

@@ -77,8 +77,9 @@ def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path
     import methods
     from envs.seeds import REFERENCE_EVAL as EVAL_SEED
     from methods.base import Budget
+    from protocols.cli import main
     from protocols.evaluation import evaluate
-    from report.reference import episodes
+    from protocols.probes import EPISODES_FILE, episodes
 
     tiny = {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 16, "buffer_size": 500}
     policy = methods.make_method("her", tiny).train("FetchReach-v4", Budget(100, 100), 0)
@@ -90,6 +91,11 @@ def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path
     scored = evaluate(policy, "FetchReach-v4", 3, EVAL_SEED)  # the episodes `tatd train` scores, the same way
     assert scored["success"] == table["success"].mean()
     assert scored["final_distance"] == pytest.approx(table["final_distance"].median())
+    assert main(["probe", "episodes", "FetchReach-v4", str(tmp_path), "--seed", str(EVAL_SEED)]) == 0  # stored
+    assert (
+        pd.read_csv(tmp_path / EPISODES_FILE)["success"].tolist()
+        == episodes("FetchReach-v4", tmp_path / "policy.pt", n=50)["success"].tolist()
+    )
 
 
 class _Still:
@@ -100,9 +106,9 @@ class _Still:
 
 
 def test_probe_tells_the_three_conditions_apart() -> None:
-    from report.reference import PROBES, probe
+    from protocols.probes import PROBES, cubes
 
-    table = probe(_Still(), n=12).set_index("probe")
+    table = cubes(_Still(), n=12).set_index("probe")
     assert table.index.tolist() == [name for name, _, _ in PROBES]
     assert (table["success"] == 0.0).all() and (table["cube1_held"] == 0.0).all()
     assert (table["moved_cube2"] == 0.0).all()  # a still arm touches nothing

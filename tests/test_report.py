@@ -135,6 +135,10 @@ def test_the_report_orders_methods_as_their_protocol_lists_them_and_imports_no_m
 
 def test_report_from_a_fixture_store(tmp_path: Path, fixture_env: None) -> None:
     root = make_store(tmp_path / "res", running=("her", 2), policy=True)
+    assert build(root, reps=REPS).notes == [
+        f"filmstrip skipped: none stored for tatd_her seed-0 (tatd probe film {root})"
+    ]  # the report runs no policy: a probe renders the frames into the store, the report reads them
+    assert cli.main(["probe", "film", str(root)]) == 0
     report = build(root, reps=REPS)
     html_path, pdf_path = write(report)
     text = html_path.read_text()
@@ -166,6 +170,8 @@ def test_report_from_a_fixture_store(tmp_path: Path, fixture_env: None) -> None:
 
 def test_report_without_policy_or_renderer_says_why(tmp_path: Path) -> None:
     root = make_store(tmp_path / "res", seeds=(0,), total_steps=10**9)
+    assert cli.main(["probe", "film", str(root)]) == 1  # nothing to render: it says so, and writes nothing
+    assert not list(root.rglob("filmstrip.npz"))
     report = build(root, reps=REPS)
     assert report.notes == ["filmstrip skipped: no finished tatd_her trial recorded a policy file"]
     assert "Final TATD-HER policy on T (cf. Fig. 1(b))" not in report.figures

@@ -1,0 +1,262 @@
+"""Probes of trained policies: runner commands that run a stored policy and store what they saw beside it,
+so that the report only reads (``tatd probe ...``).
+
+- ``tatd probe film STORE``: frames of the best finished TATD-HER trial's policy on its evaluation task,
+  stored as ``filmstrip.npz`` in its trial folder; the report shows them (cf. Fig. 1(b)).
+- ``tatd probe episodes ENV FOLDER``: one row per evaluation episode of a Fetch policy (``episodes.csv``).
+- ``tatd probe cubes FOLDER...``: a two-cube policy on A1 goals, A2 goals and placed starts (``probe.csv``).
+
+Rendering runs in its own process (``python -m protocols.probes``) so that the renderer is chosen before
+MuJoCo is imported (``MUJOCO_GL=egl``, ``PYOPENGL_PLATFORM=egl`` unless set) and so that a renderer that
+crashes or hangs costs a note, not the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocols import store
+
+FILMSTRIP_FILE = "filmstrip.npz"
+"""Frames of a trial's policy, in its trial folder: ``frames`` (N x H x W x 3 uint8), ``steps``, ``note``."""
+FRAMES = 6
+"""Frames kept for the strip."""
+TIMEOUT_S = 180
+"""Longest the rendering child may take."""
+FILMED = "tatd_her"
+"""The method whose policy the report's filmstrip shows."""
+EPISODES_FILE = "episodes.csv"
+CUBES_FILE = "probe.csv"
+
+
+def film_trial(folder: Path, frames: int = FRAMES) -> str:
+    """Render ``frames`` frames of the policy of the finished trial in ``folder`` on one episode of its
+    evaluation task (its first evaluation seed) and store them in ``folder/filmstrip.npz``; returns what was
+    done, or why nothing was (then nothing is written)."""
+    record = store.read_json(folder / store.TRIAL_FILE) or {}
+    policy_file, policy_class = record.get("policy_file"), record.get("policy_class")
+    if record.get("status") != "done" or not policy_file or not policy_class:
+        return f"no filmstrip: {folder} holds no finished trial with a policy file"
+    evaluation = record.get("settings", {}).get("eval", {})
+    env_id, seed = str(evaluation.get("task", "T")), int(evaluation.get("seed", 0))
+    env = {**os.environ}
+    env.setdefault("MUJOCO_GL", "egl")
+    env.setdefault("PYOPENGL_PLATFORM", "egl")
+    with tempfile.TemporaryDirectory(prefix="tatd-film-") as scratch:
+        out = Path(scratch) / FILMSTRIP_FILE
+        command = [
+            sys.executable, "-m", "protocols.probes", str(policy_class), str(folder / policy_file), env_id,
+            str(seed), str(frames), str(out),
+        ]  # fmt: skip
+        try:
+            done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            return f"no filmstrip: rendering took over {TIMEOUT_S} s"
+        if done.returncode != 0 or not out.exists():
+            lines = (done.stderr or done.stdout).strip().splitlines()
+            return f"no filmstrip: no renderer ({lines[-1] if lines else f'exit code {done.returncode}'})"
+        note = f"{folder.parent.name} {folder.name} on {env_id}, episode seed {seed}"
+        with np.load(out) as data:
+            payload = {"frames": data["frames"], "steps": data["steps"], "note": np.array(note)}
+        tmp = folder / f".{FILMSTRIP_FILE}.tmp"
+        with tmp.open("wb") as f:
+            np.savez_compressed(f, **payload)
+        os.replace(tmp, folder / FILMSTRIP_FILE)
+    return f"filmstrip of {note}: {folder / FILMSTRIP_FILE}"
+
+
+def film_store(root: Path, method: str = FILMED) -> str:
+    """:func:`film_trial` on the best finished trial of ``method`` with a policy file in the store ``root``
+    (highest final success, then lowest seed): the one the report shows."""
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such results folder")
+    done = [s for s in store.scan(root) if s.method == method and s.status == "done"]
+    if not done:
+        return f"no filmstrip: no finished {method} trial in {root}"
+    done = [s for s in done if s.record.get("policy_file") and s.record.get("policy_class")]
+    if not done:
+        return f"no filmstrip: no finished {method} trial in {root} recorded a policy file"
+    best = min(done, key=lambda s: (-(s.last_success or 0.0), s.seed))
+    return film_trial(best.path)
+
+
+def _pick(count: int, n: int) -> np.ndarray:
+    """``n`` evenly spaced indices of ``count`` frames, first and last included."""
+    return np.linspace(0, count - 1, num=min(n, count)).round().astype(int)
+
+
+def _load_policy(policy_class: str, policy_file: Path) -> Any:
+    module_name, _, qualname = policy_class.partition(":")
+    cls: Any = importlib.import_module(module_name)
+    for part in qualname.split("."):
+        cls = getattr(cls, part)
+    return cls.load(policy_file)
+
+
+def _render_child(argv: list[str]) -> int:
+    """Child: load the policy, run one episode with ``rgb_array`` rendering, save the frames."""
+    parser = argparse.ArgumentParser(prog="python -m protocols.probes")
+    for name in ("policy_class", "policy_file", "env_id"):
+        parser.add_argument(name)
+    parser.add_argument("seed", type=int)
+    parser.add_argument("frames", type=int)
+    parser.add_argument("out")
+    args = parser.parse_args(argv)
+    policy = _load_policy(args.policy_class, Path(args.policy_file))
+    from envs import render_frames
+    from protocols.evaluation import make_env
+
+    try:
+        env = make_env(args.env_id, render_mode="rgb_array")
+    except TypeError:
+        env = make_env(args.env_id)
+    frames = render_frames(env, lambda obs: np.asarray(policy.act(obs, deterministic=True)), args.seed, every=1)
+    index = _pick(len(frames), args.frames)
+    np.savez(args.out, frames=np.stack([frames[i] for i in index]).astype(np.uint8), steps=index)
+    return 0
+
+
+def _policy_file(folder: Path) -> Path:
+    """The policy of a trial folder (its ``trial.json``'s ``policy_file``) or of an old ``tatd train`` run
+    folder (``policy.pt``)."""
+    record = store.read_json(folder / store.TRIAL_FILE) or {}
+    path = folder / str(record.get("policy_file") or "policy.pt")
+    if not path.is_file():
+        raise FileNotFoundError(f"{folder}: no policy file ({path.name})")
+    return path
+
+
+def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = None) -> Any:
+    """One row per evaluation episode of a saved policy on a gymnasium-robotics Fetch task (episodes seeded
+    from ``seed``, default the reference runs' ``envs.seeds.REFERENCE_EVAL``): success at the last step, the
+    goal's height above the object's start and its distance on the table, the final distance, and how far
+    the object moved. Tells which goals fail."""
+    import pandas as pd
+
+    from envs.seeds import REFERENCE_EVAL
+    from methods.policy import SB3Policy
+    from protocols.evaluation import Evaluator
+
+    evaluator = Evaluator(env_id)
+    try:
+        records = evaluator.episodes(SB3Policy.load(policy_file), n, REFERENCE_EVAL if seed is None else seed)
+    finally:
+        evaluator.close()
+    rows = []
+    for i, e in enumerate(records):
+        start, goal, end = e.first_obs["achieved_goal"], e.first_obs["desired_goal"], e.last_obs["achieved_goal"]
+        rows.append(
+            {
+                "episode": i,
+                "success": bool(e.success),
+                "goal_height": float(goal[2] - start[2]),
+                "goal_xy": float(np.linalg.norm(goal[:2] - start[:2])),
+                "final_distance": float(np.linalg.norm(end - goal)),
+                "moved": float(np.linalg.norm(end - start)),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+PROBES = (("A1 goals", "A1", 0.0), ("A2 goals", "A2", 0.0), ("A2, cube 1 placed", "A2", 1.0))
+"""The probe's conditions: (name, task, placed_start). The A1 and A2 episodes share cube layouts and cube 1's
+target (a seed draws one layout for every task); only cube 2's target differs: its start in A1."""
+
+HELD = 0.03
+"""Cube 1 counts as held at the end when it is within 3 cm of the grip point with the fingers closed on it."""
+
+
+def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
+    """A two-cube policy on the same episodes under :data:`PROBES`, through the evaluation routine, one row
+    each: success at 0.5 cm, cube 1 on its target (< 0.5 cm) and held at the last step, cube 2's median final
+    distance and share moved. Tells whether a policy that leaves cube 1 off its target on A2 goals has lost
+    the skill (it fails on A1 goals too) or withholds it when cube 2 has to move. A diagnostic, never a score."""
+    from functools import partial
+
+    import pandas as pd
+
+    from envs import NOMINAL_DELTA, make_env
+    from envs.seeds import REFERENCE_EVAL
+    from envs.two_cube import MOVED, OBS_CUBE1_REL_POS, OBS_GRIPPER_STATE
+    from protocols.evaluation import Evaluator
+
+    rows = []
+    for name, task, placed in PROBES:
+        evaluator = Evaluator(task, factory=partial(make_env, placed_start=placed))
+        try:
+            records = evaluator.episodes(policy, n, REFERENCE_EVAL if seed is None else seed)
+        finally:
+            evaluator.close()
+        obs = np.stack([e.last_obs["observation"] for e in records])
+        width = obs[:, OBS_GRIPPER_STATE].sum(axis=1)  # ~5 cm when closed on a 5 cm cube, ~10 cm open
+        held = (np.linalg.norm(obs[:, OBS_CUBE1_REL_POS], axis=1) < HELD) & (width > 0.02) & (width < 0.06)
+        info = [e.last_info for e in records]
+        rows.append(
+            {
+                "probe": name,
+                "success": float(np.mean([e.success for e in records])),
+                "cube1_placed": float(np.mean([i["dist_cube1"] < NOMINAL_DELTA for i in info])),
+                "cube1_held": float(held.mean()),
+                "dist_cube2": float(np.median([i["dist_cube2"] for i in info])),
+                "moved_cube2": float(np.mean([i["moved_cube2"] > MOVED for i in info])),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """Add ``tatd probe {film,episodes,cubes}``."""
+    probe = sub.add_parser("probe", help="run a stored policy and store what it did beside it (the report reads it)")
+    kinds = probe.add_subparsers(dest="probe", required=True)
+    p = kinds.add_parser("film", help=f"frames of the best finished {FILMED} trial of a store, for its report")
+    p.add_argument("store", type=Path)
+    p.add_argument("--method", default=FILMED)
+    p.set_defaults(func=cmd_film)
+    p = kinds.add_parser("episodes", help="a Fetch policy's evaluation episodes, one row each (episodes.csv)")
+    p.add_argument("env")
+    p.add_argument("folder", type=Path, help="a trial folder (or an old tatd train run folder)")
+    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the reference runs')")
+    p.set_defaults(func=cmd_episodes)
+    p = kinds.add_parser("cubes", help="two-cube policies on A1 goals, A2 goals and placed starts (probe.csv)")
+    p.add_argument("folders", type=Path, nargs="+")
+    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the reference runs')")
+    p.set_defaults(func=cmd_cubes)
+
+
+def cmd_film(args: argparse.Namespace) -> int:
+    line = film_store(args.store, args.method)
+    print(line)
+    return 0 if line.startswith("filmstrip") else 1
+
+
+def cmd_episodes(args: argparse.Namespace) -> int:
+    table = episodes(args.env, _policy_file(args.folder), seed=args.seed)
+    store.atomic_write_text(args.folder / EPISODES_FILE, table.to_csv(index=False))
+    print(table.round(3).to_string(index=False))
+    failed = sorted(table.goal_height[~table.success].round(3))
+    print(f"success {table.success.mean():.2f}; goal heights of the failed episodes (m): {failed}")
+    print(f"stored in {args.folder / EPISODES_FILE}")
+    return 0
+
+
+def cmd_cubes(args: argparse.Namespace) -> int:
+    from methods.policy import SB3Policy
+
+    for folder in args.folders:
+        table = cubes(SB3Policy.load(_policy_file(folder)), seed=args.seed)
+        store.atomic_write_text(folder / CUBES_FILE, table.to_csv(index=False))
+        print(f"{folder.name} ({folder / CUBES_FILE}):\n{table.round(3).to_string(index=False)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_render_child(sys.argv[1:]))
