@@ -82,9 +82,9 @@ class HerConfig:
     """Apply the BC loss only where Q(s, a_demo) > Q(s, pi(s)) (Nair et al.)."""
     stages: tuple[str, ...] = ("T",)
     """Curriculum stages in order; the last one is the task trained until the budget ends."""
-    delta_start: float = 0.005
+    delta_start: float = envs.NOMINAL_DELTA
     """D_k0 of eq. (1): the threshold at the start of each stage (0.005 = no annealing)."""
-    delta_end: float = 0.005
+    delta_end: float = envs.NOMINAL_DELTA
     """D_kn of eq. (1): the nominal threshold each stage anneals to (0.5 cm)."""
     anneal_fraction: float = 0.5
     """I_k as a fraction of each stage's budget, in cycles (the paper does not give I_k)."""

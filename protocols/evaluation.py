@@ -15,6 +15,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from envs import NOMINAL_DELTA
 from methods.base import Policy
 
 EnvFactory = Callable[..., gym.Env]
@@ -108,7 +109,7 @@ class Evaluator:
         seed: int,
         *,
         task: str | None = None,
-        delta: float = 0.005,
+        delta: float = NOMINAL_DELTA,
         success_key: str = NOMINAL_KEY,
     ) -> list[Episode]:
         """Run ``episodes`` deterministic episodes seeded ``seed + i`` and return one record per episode."""
@@ -153,7 +154,7 @@ class CheckpointEvaluator:
     nominal 0.5 cm) on the evaluation task, and on the current curriculum stage, the number that ends a
     stage early. Two sets of env copies: one stays on the evaluation task, one follows the stage."""
 
-    def __init__(self, eval_task: str, episodes: int, seed: int, delta: float = 0.005) -> None:
+    def __init__(self, eval_task: str, episodes: int, seed: int, delta: float = NOMINAL_DELTA) -> None:
         self.eval_task, self.episodes, self.seed, self.delta = eval_task, episodes, seed, delta
         self.main, self.staged = Evaluator(eval_task), Evaluator(eval_task)
 
@@ -179,7 +180,7 @@ def evaluate(
     seed: int,
     *,
     task: str | None = None,
-    delta: float = 0.005,
+    delta: float = NOMINAL_DELTA,
     success_key: str = NOMINAL_KEY,
 ) -> dict[str, float]:
     """Success rate and mean return of ``policy`` acting deterministically.

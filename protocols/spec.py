@@ -48,8 +48,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-NOMINAL_DELTA = 0.005
-"""The paper's nominal success threshold (0.5 cm), used when a protocol does not set ``eval.delta``."""
+from envs import NOMINAL_DELTA  # the paper's 0.5 cm, the default of ``eval.delta``: one value, the envs'
 
 SHIPPED_DIR = Path(__file__).resolve().parent
 """Where the shipped protocols (any protocols/NAME.toml) live; ``tatd run quick`` finds ``quick.toml`` here."""

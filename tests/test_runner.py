@@ -500,7 +500,7 @@ def test_a_trial_is_queued_until_a_worker_begins_it(tmp_path: Path, backend: str
 
 
 def test_progress_bars_on_a_terminal_and_lines_elsewhere(tmp_path: Path) -> None:
-    from protocols.runner import Progress
+    from protocols.progress import Progress
 
     protocol = load_protocol(FIXTURES / "fake.toml", registry_checker("fake_methods"))
     a, b, c = expand(protocol, methods_module="fake_methods")[:3]

@@ -1,0 +1,99 @@
+"""The runner's Ray backend: one Ray task per trial, run in a scratch folder on its node, its files sent
+back to the store."""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import os
+import socket
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from protocols import store
+from protocols.progress import Progress
+from protocols.runner import RunOptions, Summary, conclude, make_job
+from protocols.trials import Trial
+from protocols.worker import Job, run_trial, thread_env
+
+
+def _ray_trial(job_json: Mapping[str, Any]) -> Iterator[dict[str, Any]]:
+    """Body of a Ray task, a generator: first where and when a worker began the trial (``host``, ``pid``,
+    ``started_at``), then, once it ran in a scratch folder on its node, its files' bytes (``files``).
+
+    The worker process goes on to its next trial: what this one held (a replay buffer) is freed first."""
+    yield {"host": socket.gethostname(), "pid": os.getpid(), "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    with tempfile.TemporaryDirectory(prefix="tatd-trial-") as scratch:
+        job = Job.from_json({**job_json, "folder": scratch})
+        for key, value in thread_env(job.threads).items():
+            os.environ[key] = value
+        log_path = Path(scratch) / store.LOG_FILE
+        with log_path.open("w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+            run_trial(job)
+        files = {}
+        for path in Path(scratch).iterdir():
+            if path.is_file() and not path.name.startswith("."):
+                files[path.name] = path.read_bytes()
+    gc.collect()  # the trial's objects, cycles included, before the next trial in this process allocates its own
+    yield {"files": files}
+
+
+def _commit_files(folder: Path, files: Mapping[str, bytes]) -> None:
+    """Write a Ray trial's files into the store atomically, ``trial.json`` last."""
+    for name in sorted(files, key=lambda n: n == store.TRIAL_FILE):
+        store.atomic_write_bytes(folder / name, files[name])
+
+
+def run_ray(todo: Sequence[Trial], options: RunOptions, summary: Summary, progress: Progress) -> None:
+    import ray
+
+    started_here = False
+    if not ray.is_initialized():
+        root = str(Path(__file__).resolve().parent.parent)
+        runtime_env = {"env_vars": {"PYTHONPATH": os.pathsep.join([root, str(Path.cwd())])}}
+        ray.init(
+            address=options.address,
+            runtime_env=runtime_env,
+            include_dashboard=False,
+            log_to_driver=False,
+            configure_logging=False,
+        )
+        started_here = True
+    try:
+        # no max_calls=1: a worker process runs one trial after another, so torch, SB3 and MuJoCo are
+        # imported once per worker, not once per trial (every trial is seeded anew; its results are the same)
+        remote: Callable[..., Any] = ray.remote(num_cpus=options.threads, max_retries=0)(_ray_trial).remote
+        # one generator per trial (queued in the store): its first message says a worker began it
+        tasks = {remote(make_job(t, options.out / t.relpath, options).to_json()): t for t in todo}
+        began: set[str] = set()
+        waiting = list(tasks)
+        while waiting:
+            ready, waiting = ray.wait(waiting, num_returns=1)
+            task: Any = ready[0]
+            trial = tasks[task]
+            folder = options.out / trial.relpath
+            death = None
+            message: dict[str, Any] = {}
+            try:
+                reply: Any = ray.get(next(task))
+                message = reply
+            except StopIteration:
+                death = "ray task ended without the trial's files"
+            except Exception as exc:  # the task or its worker process died
+                death = f"ray task failed: {type(exc).__name__}: {' '.join(str(exc).split())[:500]}"
+            if "files" not in message and death is None and trial.id not in began:
+                began.add(trial.id)
+                record = store.read_json(folder / store.TRIAL_FILE) or {}  # the queued one: its runner, previous
+                store.atomic_write_json(folder / store.TRIAL_FILE, {**record, "status": "running", **message})
+                progress.started(trial)
+                waiting.append(task)
+                continue
+            if death is None:
+                _commit_files(folder, message.get("files", {}))
+            conclude(trial, folder, summary, progress, death)
+    finally:
+        if started_here:
+            ray.shutdown()
