@@ -1,71 +1,52 @@
-"""Committed reference curves (``results/reference/``): small CSVs cut from ``tatd train --out`` runs, and
-the figure of them shown in results/README.md, so anyone can compare their machine's curves with ours.
+"""The reference experiments (``results/reference/NAME/``, stores the runner and ``tatd report`` read; each
+with its protocol in ``protocols/reference/NAME.toml`` where it can be rerun) and the figure of them shown
+in results/README.md, so anyone can compare their machine's curves with ours.
 
-    python -m report.reference NAME RUN_DIR [RUN_DIR ...]   # writes results/reference/NAME.csv (+ .json)
-    python -m report.reference --figure                      # results/reference/reference.png from all CSVs
-    python -m report.reference --milestones NAME             # steps and minutes to 0.5 and 0.9, per run and stage
+    python -m report.reference --figure            # results/reference/reference.png from every store there
+    python -m report.reference --milestones NAME   # steps and minutes to 0.5 and 0.9, per run and stage
 
-Probes of the runs' policies (their evaluation episodes, the two-cube probe) run policies, so they are
-runner commands that store their output beside the policy: ``tatd probe episodes`` and ``tatd probe cubes``
-(``protocols.probes``).
+The stores were converted once from the CSVs cut by hand from old ``tatd train`` runs (``protocols.convert``);
+a new experiment is a protocol run into a store of its own. Probes of the runs' policies are runner commands
+(``tatd probe``) that store their output beside the policy.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import pandas as pd
 
+from protocols import store
+
 REFERENCE = Path("results/reference")
-COLUMNS = [
-    "run",
-    "step",
-    "minutes",
-    "success",
-    "success_stage",
-    "delta",
-    "stage",
-    "seed",
-    "train_success",
-    "success_5cm",
-    "final_distance",
-    "success_5cm_stage",
-    "final_distance_stage",
-    "dist_cube1",
-    "dist_cube2",
-    "moved_cube2",
-    "dist_cube1_stage",
-    "dist_cube2_stage",
-    "moved_cube2_stage",
-    "train_moved_cube2",
-]
 
 
-def collect(name: str, runs: list[Path], out: Path = REFERENCE) -> Path:
-    """Concatenate the runs' ``evals.csv`` (the reference columns only) into ``out/NAME.csv`` and record
-    each run's command, commit and machine (from its ``run.json``) in ``out/NAME.json``, with the step and
-    commit of each resume and, for a warm-started run, the chain of states it started from."""
-    frames, meta = [], []
-    for run in runs:
-        df = pd.read_csv(run / "evals.csv").assign(run=run.name)
-        frames.append(df[[c for c in COLUMNS if c in df.columns]])
-        info = json.loads((run / "run.json").read_text())
-        entry = {"run": run.name} | {
-            k: info.get(k) for k in ("command", "commit", "machine", "method", "task", "seed", "steps")
-        }
-        if info.get("resumes"):
-            entry["resumes"] = [{k: r.get(k) for k in ("at_step", "commit")} for r in info["resumes"]]
-        if info.get("warm_start"):
-            entry["warm_start"] = info["warm_start"]
-        meta.append(entry)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"{name}.csv"
-    pd.concat(frames).to_csv(path, index=False, float_format="%.4g")
-    (out / f"{name}.json").write_text(json.dumps(meta, indent=2) + "\n")
-    return path
+def runs(root: Path) -> pd.DataFrame:
+    """Every checkpoint of the store ``root``, one row each, as the figure and the milestones read them:
+    ``run`` (``ARM_sSEED``), ``step``, ``minutes`` (wall), the scores and diagnostics of ``evals.csv``."""
+    from report.load import load_store
+
+    _, evals = load_store(root)
+    evals = evals.assign(run=[f"{m}_s{s}" for m, s in zip(evals["method"], evals["seed"], strict=True)])
+    return evals.assign(minutes=evals["wall_time_s"] / 60).drop(columns=["method", "status"])
+
+
+def warm_started(root: Path) -> set[str]:
+    """The runs of the store ``root`` that started from another run's saved state (``init_from``)."""
+    out = set()
+    for state in store.scan(root):
+        record = state.record
+        config = record.get("settings", {}).get("config", {})
+        if record.get("warm_start") or config.get("init_from") or "init_from=" in str(record.get("command", "")):
+            out.add(f"{state.method}_s{state.seed}")
+    return out
+
+
+def experiments(folder: Path = REFERENCE) -> list[Path]:
+    """The stores in ``folder`` (sub-folders holding ``METHOD/seed-S/trial.json``), by name."""
+    return sorted(p for p in folder.iterdir() if p.is_dir() and any(p.glob(f"*/seed-*/{store.TRIAL_FILE}")))
 
 
 def milestones(df: pd.DataFrame, thresholds: tuple[float, ...] = (0.5, 0.9)) -> pd.DataFrame:
@@ -90,7 +71,7 @@ def milestones(df: pd.DataFrame, thresholds: tuple[float, ...] = (0.5, 0.9)) -> 
 
 
 def figure(folder: Path = REFERENCE) -> Path:
-    """One panel per reference CSV: success at the nominal threshold against wall minutes, one line per run;
+    """One panel per reference store: success at the nominal threshold against wall minutes, one line per run;
     on two-cube runs (a ``delta`` column) a dotted twin shows the 5 cm diagnostic where it was recorded, and
     on curriculum runs a dashed twin the success on the current stage, with a grey line at each switch.
     A run warm-started from another's state is marked ``*``: its minutes and steps count from its own start."""
@@ -99,17 +80,17 @@ def figure(folder: Path = REFERENCE) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    csvs = sorted(folder.glob("*.csv"))
-    ncols = min(3, len(csvs))
-    nrows = -(-len(csvs) // ncols)
+    stores = experiments(folder)
+    ncols = min(3, len(stores))
+    nrows = -(-len(stores) // ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.4 * nrows), squeeze=False)
-    for ax in axes.flat[len(csvs) :]:
+    for ax in axes.flat[len(stores) :]:
         ax.set_visible(False)
-    for ax, csv in zip(axes.flat, csvs, strict=False):
-        df = pd.read_csv(csv)
+    for ax, root in zip(axes.flat, stores, strict=False):
+        df = runs(root)
         two_cube = "delta" in df and df["delta"].notna().any()
         twins: set[str] = set()  # the dotted and dashed twins take their run's colour, named once per panel
-        warm = warm_started(csv.with_suffix(".json"))
+        warm = warm_started(root)
         for run, rows in df.groupby("run"):
             label = f"{run} *" if run in warm else str(run)
             (line,) = ax.plot(rows["minutes"], rows["success"], marker=".", label=label)
@@ -124,7 +105,7 @@ def figure(folder: Path = REFERENCE) -> Path:
                     ax.text(first["minutes"], 0.5, f" {first['stage']}", fontsize=7, color="grey")
         ax.axhline(0.9, color="grey", lw=0.8, ls="--")
         xlabel = "wall minutes (2-core machine)" + ("; * from a warm start" if warm & set(df["run"]) else "")
-        ax.set(title=csv.stem, xlabel=xlabel, ylabel="eval success", ylim=(-0.03, 1.03))
+        ax.set(title=root.name, xlabel=xlabel, ylabel="eval success", ylim=(-0.03, 1.03))
         for ls, what in ((":", "dotted: within 5 cm"), ("--", "dashed: on the stage")):
             if ls in twins:
                 ax.plot([], [], ls=ls, color="grey", label=what)
@@ -135,29 +116,16 @@ def figure(folder: Path = REFERENCE) -> Path:
     return path
 
 
-def warm_started(meta: Path) -> set[str]:
-    """The runs of a reference ``.json`` that started from another run's saved state (``init_from``)."""
-    entries = json.loads(meta.read_text()) if meta.exists() else []
-    return {e.get("run", "") for e in entries if e.get("warm_start") or "init_from=" in str(e.get("command", ""))}
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m report.reference")
-    parser.add_argument("name", nargs="?")
-    parser.add_argument("runs", nargs="*", type=Path)
-    parser.add_argument("--figure", action="store_true")
-    parser.add_argument("--milestones", action="store_true", help="print NAME's milestones instead of collecting")
+    parser.add_argument("--figure", action="store_true", help=f"redraw {REFERENCE / 'reference.png'}")
+    parser.add_argument("--milestones", metavar="NAME", help=f"print the milestones of the store {REFERENCE}/NAME")
     args = parser.parse_args(argv)
     if args.milestones:
-        if not args.name:
-            parser.error("--milestones needs NAME (a CSV under results/reference/)")
-        path = REFERENCE / f"{args.name}.csv"
-        if not path.is_file():
-            parser.error(f"no reference curves {path}")
-        print(milestones(pd.read_csv(path)).to_string(index=False))
-        return 0
-    if args.name:
-        print(collect(args.name, args.runs))
+        root = REFERENCE / args.milestones
+        if not root.is_dir():
+            parser.error(f"no reference store {root}")
+        print(milestones(runs(root)).to_string(index=False))
     if args.figure:
         print(figure())
     return 0

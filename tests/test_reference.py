@@ -1,57 +1,59 @@
-"""The committed reference curves are cut from `tatd train --out` runs with their provenance."""
+"""The committed reference experiments are stores of their protocols' trials, which the report and the figure read."""
 
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from report.reference import collect, figure, milestones, warm_started
+from envs.seeds import REFERENCE_EVAL
+from report.reference import experiments, figure, milestones, runs, warm_started
+
+ROOT = Path(__file__).resolve().parent.parent
+PROTOCOLS = sorted((ROOT / "protocols" / "reference").glob("*.toml"))
 
 
-def _run(folder: Path, seed: int) -> Path:
-    folder.mkdir()
-    pd.DataFrame(
-        {
-            "step": [10, 20],
-            "minutes": [0.1, 0.2],
-            "success": [0.0, 0.5],
-            "seed": seed,
-            "stage": "A1",
-            "delta": 0.005,
-            "q_mean": [-1.0, -2.0],
-        }
-    ).to_csv(folder / "evals.csv", index=False)
-    info = {"command": f"tatd train her --seed {seed}", "commit": "abc"}
-    if seed:  # a resumed run, warm-started from another's state
-        info |= {
-            "resumes": [{"command": "...", "commit": "def", "at_step": 20}],
-            "warm_start": [{"state": "s", "step": 9}],
-        }
-    (folder / "run.json").write_text(json.dumps(info))
-    return folder
+@pytest.mark.parametrize("path", PROTOCOLS, ids=lambda p: p.stem)
+def test_a_reference_store_holds_its_protocol_s_trials(path: Path) -> None:
+    """`tatd run protocols/reference/NAME.toml --out results/reference/NAME` reruns exactly what is stored:
+    every trial of the protocol is in the store under its id, finished or resumable."""
+    from protocols import store
+    from protocols.runner import pending
+    from protocols.spec import load_protocol, registry_checker
+    from protocols.trials import expand
+
+    trials = expand(load_protocol(path, registry_checker()))
+    root = ROOT / "results" / "reference" / path.stem
+    for trial in trials:
+        record = json.loads((root / trial.relpath / store.TRIAL_FILE).read_text())
+        assert record["id"] == trial.id and record["status"] in ("done", "interrupted"), trial.relpath
+        assert record["settings"]["eval"]["seed"] == REFERENCE_EVAL  # the old `tatd train`'s episodes
+    _todo, done = pending(trials, root)
+    assert {t.id for t in done} == {s.record["id"] for s in store.scan(root) if s.status == "done"}
 
 
-def test_collect_keeps_the_reference_columns_and_provenance(tmp_path: Path) -> None:
-    runs = [_run(tmp_path / "a", 0), _run(tmp_path / "b", 1)]
-    path = collect("demo", runs, out=tmp_path / "ref")
-    df = pd.read_csv(path)
-    assert list(df.columns) == ["run", "step", "minutes", "success", "delta", "stage", "seed"]
-    assert df["run"].tolist() == ["a", "a", "b", "b"] and df["success"].tolist() == [0.0, 0.5, 0.0, 0.5]
-    meta = json.loads((tmp_path / "ref" / "demo.json").read_text())
-    assert [m["command"] for m in meta] == ["tatd train her --seed 0", "tatd train her --seed 1"]
-    assert [m["run"] for m in meta] == ["a", "b"] and "resumes" not in meta[0] and "warm_start" not in meta[0]
-    assert meta[1]["resumes"] == [{"at_step": 20, "commit": "def"}] and meta[1]["warm_start"] == [
-        {"state": "s", "step": 9}
-    ]
-    assert figure(tmp_path / "ref").read_bytes().startswith(b"\x89PNG")
-    assert warm_started(tmp_path / "ref" / "demo.json") == {"b"}  # marked * in the figure
-    older = tmp_path / "older.json"  # a run from before the lineage was recorded: its command names the state
-    older.write_text(json.dumps([{"run": "c", "command": "tatd train tatd_her --set init_from=runs/x"}, {"run": "d"}]))
-    assert warm_started(older) == {"c"} and warm_started(tmp_path / "none.json") == set()
+def test_every_reference_store_is_read_by_the_report_and_the_figure(tmp_path: Path) -> None:
+    from report.load import load_store
+
+    stores = experiments(ROOT / "results" / "reference")
+    assert {p.stem for p in PROTOCOLS} < {p.name for p in stores}  # the A2 ones warm-started: no protocol
+    for root in stores:
+        trials, evals = load_store(root)
+        assert len(trials) and len(evals) and set(trials["status"]) <= {"done", "interrupted"}
+    push = runs(ROOT / "results" / "reference" / "her_fetchpush")
+    assert set(push["run"]) == {f"push_{a}_s{s}" for a in ("w8_bf16", "idle", "fp32") for s in (0, 1)}
+    assert push.groupby("run")["minutes"].is_monotonic_increasing.all()
+    assert warm_started(ROOT / "results" / "reference" / "tatd_her_A2_reanneal") == {
+        "a2_join_percube_s0", "a2_reanneal_s0", "a2_reanneal_s1", "a2_reanneal_percube_s0", "a2_reanneal_percube_s1"
+    }  # fmt: skip
+    assert warm_started(ROOT / "results" / "reference" / "her_fetchpush") == set()
+    for root in stores[:2]:
+        shutil.copytree(root, tmp_path / root.name)
+    assert figure(tmp_path).read_bytes().startswith(b"\x89PNG")
 
 
 def test_milestones_find_the_first_evaluation_past_each_threshold_per_stage() -> None:
