@@ -195,7 +195,13 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
     estimate = cost.estimate(todo, protocol.steps_per_second)
     print(
         f"protocol {protocol.name} ({protocol.path}): {len(trials)} trials, {len(done)} already done, "
-        f"{len(todo)} to run with {workers} workers x {args.threads} threads ({args.backend}) -> {out}"
+        f"{len(todo)} to run "
+        + (
+            f"with {workers} workers x {args.threads} threads (local)"
+            if args.backend == "local"
+            else f"as Ray tasks of {args.threads} CPU each (the cluster decides how many at once)"
+        )
+        + f" -> {out}"
     )
     slots = min(workers, cores) if args.backend == "local" else len(todo)
     print(estimate.line(slots))

@@ -222,6 +222,14 @@ def parse_protocol(raw: Mapping[str, Any], path: str | Path, check_method: Metho
     if check_method is not None:
         load_methods_modules(modules, path, "methods_module")
     methods = _parse_methods(_table(raw, "methods", path, required=True), path, check_method)
+    if check_method is not None:  # a run: the envs must exist (after the methods, whose modules may add some)
+        from envs import gym_id
+
+        for key, value in (("task", task), ("eval.task", evaluation.task)):
+            try:
+                gym_id(value)
+            except ValueError as exc:
+                raise ProtocolError(path, key, str(exc)) from None
 
     return Protocol(
         name=name,

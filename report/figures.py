@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
@@ -34,6 +34,12 @@ LABELS = {
 STAGE_COLOURS = {"A1": "#fde0c5", "A2": "#c6dbef", "T": "#c7e9c0"}
 
 
+def _subplots(*grid: int, figsize: tuple[float, float], layout: Any = None, **kwargs: Any) -> tuple[Figure, Any]:
+    """``plt.subplots`` without pyplot: a figure nothing keeps a reference to, so none is left open."""
+    fig = Figure(figsize=figsize, layout=layout)
+    return fig, fig.subplots(*grid, **kwargs)
+
+
 def label(method: str) -> str:
     """Display name of a method."""
     return LABELS.get(method, method)
@@ -41,13 +47,13 @@ def label(method: str) -> str:
 
 def colours(methods: Sequence[str]) -> dict[str, tuple[float, ...]]:
     """One stable colour per method (tab10 in figure order)."""
-    cmap = plt.get_cmap("tab10")
+    cmap = matplotlib.colormaps["tab10"]
     return {m: tuple(cmap(i % 10)) for i, m in enumerate(methods)}
 
 
 def bar_chart(methods: Sequence[str], scores: Mapping[str, np.ndarray], aggregates: Mapping[str, Aggregate]) -> Figure:
     """Fig. 1(d): mean final success per method with its 95 % interval and one dot per seed."""
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.8 * len(methods) + 2), 4.0), layout="constrained")
+    fig, ax = _subplots(figsize=(max(6.0, 0.8 * len(methods) + 2), 4.0), layout="constrained")
     palette = colours(methods)
     rng = np.random.default_rng(0)
     for i, method in enumerate(methods):
@@ -80,7 +86,7 @@ def bar_chart(methods: Sequence[str], scores: Mapping[str, np.ndarray], aggregat
 
 def success_curves(methods: Sequence[str], evals: pd.DataFrame, reps: int = REPS) -> Figure:
     """Success at 0.5 cm on T against environment steps: IQM over seeds with its 95 % band."""
-    fig, ax = plt.subplots(figsize=(8.0, 4.5), layout="constrained")
+    fig, ax = _subplots(figsize=(8.0, 4.5), layout="constrained")
     palette = colours(methods)
     for method in methods:
         steps, runs = curves(evals, method)
@@ -100,7 +106,7 @@ def success_curves(methods: Sequence[str], evals: pd.DataFrame, reps: int = REPS
 
 def curriculum_timeline(evals: pd.DataFrame, method: str = "tatd_her") -> Figure:
     """The curriculum of ``method``: stage (shaded) and delta over steps, with success on the stage."""
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8.0, 4.8), sharex=True, layout="constrained")
+    fig, (top, bottom) = _subplots(2, 1, figsize=(8.0, 4.8), sharex=True, layout="constrained")
     rows = evals[evals["method"] == method].sort_values(["seed", "step"])
     if rows.empty:
         top.text(0.5, 0.5, f"no evaluation of {label(method)}", ha="center", transform=top.transAxes)
@@ -128,7 +134,7 @@ def curriculum_timeline(evals: pd.DataFrame, method: str = "tatd_her") -> Figure
 def filmstrip(frames: Sequence[np.ndarray], title: str, steps: Sequence[int] = ()) -> Figure:
     """Frames side by side (like the paper's Fig. 1(b)), titled with their episode step."""
     n = max(1, len(frames))
-    fig, axes = plt.subplots(1, n, figsize=(2.2 * n, 2.6), layout="constrained", squeeze=False)
+    fig, axes = _subplots(1, n, figsize=(2.2 * n, 2.6), layout="constrained", squeeze=False)
     for i, ax in enumerate(axes[0]):
         if i < len(frames):
             ax.imshow(frames[i])

@@ -75,15 +75,13 @@ def figure(folder: Path = REFERENCE) -> Path:
     on two-cube runs (a ``delta`` column) a dotted twin shows the 5 cm diagnostic where it was recorded, and
     on curriculum runs a dashed twin the success on the current stage, with a grey line at each switch.
     A run warm-started from another's state is marked ``*``: its minutes and steps count from its own start."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     stores = experiments(folder)
     ncols = min(3, len(stores))
     nrows = -(-len(stores) // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.4 * nrows), squeeze=False)
+    fig = Figure(figsize=(4.6 * ncols, 3.4 * nrows))  # not pyplot's: nothing is left open
+    axes = fig.subplots(nrows, ncols, squeeze=False)
     for ax in axes.flat[len(stores) :]:
         ax.set_visible(False)
     for ax, root in zip(axes.flat, stores, strict=False):

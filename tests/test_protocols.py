@@ -145,6 +145,11 @@ def test_cli_bad_protocol_exits_2_and_writes_nothing(
     assert "--seeds: duplicate seeds [1]" in capsys.readouterr().err
     assert cli.main(["run", str(tmp_path / "missing.toml")]) == 2
     assert "no such protocol file" in capsys.readouterr().err
+    for key, line in (("task", 'task = "FakeReach-v0"\nseeds'), ("eval.task", 'task = "FakeReach-v0"\n[methods')):
+        text = GOOD.replace(line, line.replace("FakeReach-v0", "FakeRech-v0"), 1)
+        assert text != GOOD
+        assert cli.main(["run", str(write(tmp_path, text)), "--out", str(out)]) == 2  # a misspelt env: no trial
+        assert f": {key}: unknown task or env id 'FakeRech-v0'" in capsys.readouterr().err
     assert not out.exists()
 
 
