@@ -171,6 +171,22 @@ def check_reward(kind: str) -> str:
     return kind
 
 
+DIAGNOSTIC_KEYS = ("dist_cube1", "dist_cube2", "moved_cube2")
+"""The two-cube family's evaluation diagnostics (:func:`episode_diagnostics`)."""
+
+
+def episode_diagnostics(last_infos: list[dict[str, Any]]) -> dict[str, float]:
+    """The two-cube family's diagnostics of a set of episodes, from their last-step infos: the median
+    last-step distance of each cube to its target, and the fraction of episodes that end with cube 2 moved
+    (more than :data:`MOVED`, 1 cm), which tells a policy that ignores cube 2 from one that moves it to the
+    wrong place. Never scores; the runner's evaluation asks the env class for them."""
+    return {
+        "dist_cube1": float(np.median([i["dist_cube1"] for i in last_infos])),
+        "dist_cube2": float(np.median([i["dist_cube2"] for i in last_infos])),
+        "moved_cube2": float(np.mean([i["moved_cube2"] > MOVED for i in last_infos])),
+    }
+
+
 class TwoCubeEnv(MujocoFetchEnv, EzPickle):
     """Fetch arm (mocap control, 20 substeps, 4-D action) with two 5 cm cubes and two targets.
 
@@ -240,6 +256,9 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
 
     # Task and difficulty
     # ----------------------------
+
+    episode_diagnostics = staticmethod(episode_diagnostics)
+    """The family's evaluation diagnostics (module :func:`episode_diagnostics`), found on the env class."""
 
     def set_task(self, name: str) -> None:
         """Switch the task: the reward changes at once, the way targets are drawn from the next reset."""

@@ -31,10 +31,14 @@ LOOSE_DELTA = 0.05
 """A diagnostic threshold (5 cm, the curriculum's start and Fetch's own): ``success_5cm`` shows a policy
 that moves the cube to its target without the nominal precision. Never a score."""
 
-CUBE_KEYS = ("dist_cube1", "dist_cube2", "moved_cube2")
-"""Two-cube diagnostics, NaN on other envs: the median last-step distance of each cube to its target, and
-the fraction of episodes that end with cube 2 moved (more than ``envs.MOVED``, 1 cm): this tells a policy
-that ignores cube 2 from one that moves it to the wrong place."""
+Diagnose = Callable[[list[dict[str, Any]]], dict[str, float]]
+"""A task family's diagnostics: the last-step infos of a set of episodes -> named numbers (never scores).
+An env class offers its family's as ``episode_diagnostics`` (the two-cube family: the cube distances)."""
+
+
+def family_diagnostics(env: gym.Env) -> Diagnose | None:
+    """The ``episode_diagnostics`` of ``env``'s class (its task family), if it has any."""
+    return getattr(type(env.unwrapped), "episode_diagnostics", None)
 
 
 @dataclass
@@ -96,11 +100,18 @@ class Evaluator:
         """How many copies step together."""
         self.envs: list[gym.Env] = []
         """The copies made so far."""
+        self.diagnose: Diagnose | None = None
+        """The task family's diagnostics (:func:`family_diagnostics`), known once a copy exists."""
 
     def _copies(self, n: int) -> list[gym.Env]:
         while len(self.envs) < n:
             self.envs.append(self.factory(self.env_id))
+            self.diagnose = family_diagnostics(self.envs[0])
         return self.envs[:n]
+
+    def summarise(self, records: list[Episode]) -> dict[str, float]:
+        """:func:`summarise` of episodes run here, with the family's diagnostics."""
+        return summarise(records, self.diagnose)
 
     def episodes(
         self,
@@ -130,8 +141,9 @@ class Evaluator:
         self.envs = []
 
 
-def summarise(records: list[Episode]) -> dict[str, float]:
-    """The scores of a set of episodes (see :func:`evaluate`), a pure function of their records."""
+def summarise(records: list[Episode], diagnose: Diagnose | None = None) -> dict[str, float]:
+    """The scores of a set of episodes (see :func:`evaluate`), a pure function of their records, and the
+    diagnostics ``diagnose`` (a task family's) draws from their last-step infos."""
     distances = np.array([e.distance for e in records])
     goals = not np.isnan(distances).any()  # NaN: an env without goals, where no distance exists
     return {
@@ -141,12 +153,15 @@ def summarise(records: list[Episode]) -> dict[str, float]:
         "episodes": float(len(records)),
         "final_distance": float(np.median(distances)),
         "success_5cm": float(np.mean(distances < LOOSE_DELTA)) if goals else float("nan"),
-        **cube_diagnostics([e.last_info for e in records]),
+        **(diagnose([e.last_info for e in records]) if diagnose is not None and records else {}),
     }
 
 
-CHECKPOINT_KEYS = ("success", "mean_return", "final_distance", "success_5cm", *CUBE_KEYS)
-"""What a checkpoint records of an evaluation, on the evaluation task and (``_stage``) on the stage."""
+CHECKPOINT_KEYS = ("success", "mean_return", "final_distance", "success_5cm")
+"""What a checkpoint records of any evaluation, on the evaluation task and (``_stage``) on the stage; the
+task family's diagnostics follow."""
+
+_NOT_RECORDED = ("mean_length", "episodes")
 
 
 class CheckpointEvaluator:
@@ -159,13 +174,15 @@ class CheckpointEvaluator:
         self.main, self.staged = Evaluator(eval_task), Evaluator(eval_task)
 
     def __call__(self, policy: Policy, stage: str | None) -> dict[str, float]:
-        """:data:`CHECKPOINT_KEYS` on the evaluation task, and their ``_stage`` twins for ``stage`` (the same
-        when it is the evaluation task or ``None``)."""
-        main = summarise(self.main.episodes(policy, self.episodes, self.seed, task=None, delta=self.delta))
+        """:data:`CHECKPOINT_KEYS` and the family's diagnostics on the evaluation task, and their ``_stage``
+        twins for ``stage`` (the same when it is the evaluation task or ``None``)."""
+        main = self.main.summarise(self.main.episodes(policy, self.episodes, self.seed, task=None, delta=self.delta))
         on_stage = main
         if stage not in (None, self.eval_task):
-            on_stage = summarise(self.staged.episodes(policy, self.episodes, self.seed, task=stage, delta=self.delta))
-        return {k: main[k] for k in CHECKPOINT_KEYS} | {f"{k}_stage": on_stage[k] for k in CHECKPOINT_KEYS}
+            records = self.staged.episodes(policy, self.episodes, self.seed, task=stage, delta=self.delta)
+            on_stage = self.staged.summarise(records)
+        keys = [k for k in main if k not in _NOT_RECORDED]
+        return {k: main[k] for k in keys} | {f"{k}_stage": on_stage[k] for k in keys}
 
     def close(self) -> None:
         """Close every env copy."""
@@ -198,7 +215,9 @@ def evaluate(
     """
     evaluator = Evaluator(env_id)
     try:
-        return summarise(evaluator.episodes(policy, episodes, seed, task=task, delta=delta, success_key=success_key))
+        return evaluator.summarise(
+            evaluator.episodes(policy, episodes, seed, task=task, delta=delta, success_key=success_key)
+        )
     finally:
         evaluator.close()
 
@@ -217,19 +236,6 @@ def final_distance(info: Mapping[str, Any], obs: Any) -> float:
     if isinstance(obs, Mapping) and "achieved_goal" in obs:
         return float(np.linalg.norm(np.asarray(obs["achieved_goal"]) - np.asarray(obs["desired_goal"])))
     return float("nan")
-
-
-def cube_diagnostics(last_infos: list[dict[str, float]]) -> dict[str, float]:
-    """:data:`CUBE_KEYS` from the last-step infos of the episodes (all NaN where the env reports no cubes)."""
-    import envs
-
-    if not last_infos or any("moved_cube2" not in info for info in last_infos):
-        return dict.fromkeys(CUBE_KEYS, float("nan"))
-    return {
-        "dist_cube1": float(np.median([i["dist_cube1"] for i in last_infos])),
-        "dist_cube2": float(np.median([i["dist_cube2"] for i in last_infos])),
-        "moved_cube2": float(np.mean([i["moved_cube2"] > envs.MOVED for i in last_infos])),
-    }
 
 
 def _stack(observations: list[Any]) -> Any:

@@ -55,8 +55,10 @@ DIAGNOSTIC_COLUMNS = (
     "q_mean",
 )
 """Diagnostics that follow the scores in ``evals.csv``, never scores themselves: the evaluation's
-``protocols.evaluation.CHECKPOINT_KEYS`` beyond success and return (on the eval task, then ``_stage``), and
-the training side's last statistics (empty where a method has none)."""
+``protocols.evaluation.CHECKPOINT_KEYS`` beyond success and return and the suite's task family's (the cube
+distances of ``envs.two_cube.episode_diagnostics``; empty on other envs), on the eval task, then ``_stage``,
+and the training side's last statistics (empty where a method has none). Another family's diagnostics
+follow them, named as it names them."""
 
 EVALS_HEADER = (*EVAL_COLUMNS, *DIAGNOSTIC_COLUMNS)
 """The header of ``evals.csv``."""
@@ -92,12 +94,16 @@ def atomic_write_json(path: Path, data: Mapping[str, Any]) -> None:
 
 
 def evals_csv(rows: Sequence[Mapping[str, Any]]) -> str:
-    """The text of ``evals.csv`` for ``rows`` (missing values are empty cells)."""
+    """The text of ``evals.csv`` for ``rows``: :data:`EVALS_HEADER`, then any other diagnostic a task family
+    reported, in the order first seen (missing values are empty cells)."""
+    header = [*EVALS_HEADER]
+    for row in rows:
+        header += [k for k in row if k not in header]
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=EVALS_HEADER, extrasaction="ignore", lineterminator="\n")
+    writer = csv.DictWriter(buffer, fieldnames=header, lineterminator="\n")
     writer.writeheader()
     for row in rows:
-        writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in EVALS_HEADER})
+        writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in header})
     return buffer.getvalue()
 
 

@@ -268,7 +268,8 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
         t0 = time.time()
         metrics = scorer(policy, stage)
         row: dict[str, Any] = {
-            **{k: v for k, v in {**metrics, **(extras or {})}.items() if k in store.DIAGNOSTIC_COLUMNS},
+            **metrics,  # scores and the task family's diagnostics, then the method's training statistics
+            **{k: v for k, v in (extras or {}).items() if k in store.DIAGNOSTIC_COLUMNS},
             "step": int(step),
             "wall_time_s": round(t0 - started, 3),
             "success": metrics["success"],

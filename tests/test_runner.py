@@ -19,8 +19,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from envs.two_cube import DIAGNOSTIC_KEYS
 from protocols import cli, store
-from protocols.evaluation import CHECKPOINT_KEYS, CUBE_KEYS, CheckpointEvaluator, Evaluator, evaluate, summarise
+from protocols.evaluation import CHECKPOINT_KEYS, CheckpointEvaluator, Evaluator, evaluate, summarise
 from protocols.runner import RunOptions, run
 from protocols.spec import load_protocol, registry_checker
 from protocols.trials import Trial, expand
@@ -73,8 +74,7 @@ def test_evaluate_counts_nominal_success_at_the_last_step() -> None:
             "mean_length": 10.0,
             "episodes": 12.0,
             "final_distance": 0.0,
-            "success_5cm": 1.0,
-            **dict.fromkeys(CUBE_KEYS, float("nan")),  # the fake env has no cubes
+            "success_5cm": 1.0,  # and no cube diagnostics: the fake env's family has none
         },
         abs=1e-6,
         nan_ok=True,
@@ -91,7 +91,7 @@ def test_evaluate_same_seeded_episodes_whatever_the_batch() -> None:
     policy = GainPolicy(0.35)
     one = summarise(Evaluator(ENV_ID, batch=1).episodes(policy, 13, seed=100))
     many = summarise(Evaluator(ENV_ID, batch=5).episodes(policy, 13, seed=100))
-    assert one == pytest.approx(many, rel=0, abs=0, nan_ok=True)  # equal, NaN cube keys included
+    assert one == pytest.approx(many, rel=0, abs=0, nan_ok=True)  # equal
     assert 0.0 < one["success"] < 1.0
     # episode i is reset with seed + i: 13 episodes from 100 contain the 12 from 101
     later = summarise(Evaluator(ENV_ID).episodes(policy, 12, seed=101))
@@ -108,7 +108,7 @@ def test_evaluate_falls_back_to_is_success_on_fetch() -> None:
     result = evaluate(Reach(1.0), "FetchReach-v4", 3, seed=0)
     assert result["success"] == 1.0 and result["mean_length"] == 50.0
     assert result["final_distance"] < 0.05 and result["success_5cm"] == 1.0
-    assert all(np.isnan(result[k]) for k in CUBE_KEYS)
+    assert not set(DIAGNOSTIC_KEYS) & set(result)  # the cube diagnostics are the two-cube family's
     still = evaluate(GainPolicy(0.0), "FetchReach-v4", 3, seed=0)
     assert still["success"] == 0.0 and still["final_distance"] > 0.05
 
@@ -132,9 +132,11 @@ class Scripted(GainPolicy):
 
 def test_final_distance_counts_the_cubes_the_task_needs() -> None:
     for task in ("A1", "A2"):
-        solved = summarise(
-            Evaluator(task, batch=1).episodes(Scripted(task), 1, seed=3)
-        )  # the script acts on one env copy
+        evaluator = Evaluator(task, batch=1)  # the script acts on one env copy
+        solved = evaluator.summarise(evaluator.episodes(Scripted(task), 1, seed=3))  # with the family's diagnostics
+        assert solved == summarise(
+            evaluator.episodes(Scripted(task), 1, seed=3), type(evaluator.envs[0].unwrapped).episode_diagnostics
+        )
         assert solved["success"] == 1.0 and solved["final_distance"] < 0.005 and solved["success_5cm"] == 1.0
         assert solved["dist_cube1"] < 0.005
         # A1's cube-2 target is its start: solving A1 leaves it there; A2 needs it moved to its target
@@ -145,7 +147,8 @@ def test_final_distance_counts_the_cubes_the_task_needs() -> None:
         def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
             return np.zeros((len(obs["observation"]), 4), dtype=np.float32)
 
-    still = summarise(Evaluator("A1").episodes(Still(0.0), 4, seed=3))
+    evaluator = Evaluator("A1")
+    still = evaluator.summarise(evaluator.episodes(Still(0.0), 4, seed=3))
     assert still["final_distance"] >= 0.08 and still["success_5cm"] == 0.0
     assert still["dist_cube1"] >= 0.08 and still["moved_cube2"] == 0.0
 
@@ -167,9 +170,14 @@ def test_checkpoint_scores_the_stage_beside_the_evaluation_task() -> None:
 
 
 def test_evals_csv_keeps_every_checkpoint_diagnostic() -> None:
-    diagnostics = {k for k in CHECKPOINT_KEYS if k not in ("success", "mean_return")}
+    diagnostics = {k for k in (*CHECKPOINT_KEYS, *DIAGNOSTIC_KEYS) if k not in ("success", "mean_return")}
     assert diagnostics | {f"{k}_stage" for k in diagnostics} <= set(store.DIAGNOSTIC_COLUMNS)
     assert not set(store.DIAGNOSTIC_COLUMNS) & set(store.EVAL_COLUMNS)
+    # another family's diagnostics follow the known columns, as it names them
+    text = store.evals_csv([{"step": 1, "success": 0.5, "dist_peg": 0.02}, {"step": 2, "peg_in": 1.0}])
+    header, first, second = text.splitlines()
+    assert header.split(",") == [*store.EVALS_HEADER, "dist_peg", "peg_in"]
+    assert first.endswith(",0.02,") and second.endswith(",,1.0")
 
 
 def test_local_run_stores_everything_and_resume_skips(tmp_path: Path) -> None:
