@@ -24,7 +24,7 @@ PROTOCOL_EVAL = 10_000
 """Default first evaluation seed of a protocol (``eval.seed``)."""
 REFERENCE_EVAL = 1_000_000
 """First evaluation seed of the committed reference runs (``results/reference``), which the old ``tatd
-train`` scored; their probes (``report.reference``) replay those episodes."""
+train`` scored; their probes (``tatd probe``, for a folder without a ``trial.json``) replay those episodes."""
 
 
 def _inside(first: int, count: int, allowed: range) -> bool:

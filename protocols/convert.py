@@ -50,7 +50,7 @@ def _document(name: str, args: Any, arms: Mapping[str, Any], seeds: Sequence[int
     doc["eval"]["seed"] = REFERENCE_EVAL
     return doc | {
         "name": name,
-        "description": f"reference runs {name} (converted from results/reference/{name}.csv)",
+        "description": f"reference runs {name} (converted once from the hand-cut results/reference/{name}.csv)",
         "seeds": sorted(set(seeds)),
         "methods": {label: {"method": a.method, **parse_overrides(a.set)} for label, a in arms.items()},
     }
@@ -86,16 +86,21 @@ def convert(csv_path: Path, out: Path | None = None, protocols: Path = PROTOCOLS
         doc = _document(name, args, {label: args}, [args.seed])
         (trial,) = [t for t in expand(parse_protocol(doc, f"{name}: {run}", registry_checker())) if t.seed == args.seed]
         rows = curves[curves["run"] == run].sort_values("step")
-        folders.append(_write(out, trial, rows, entry, csv_path))
+        folders.append(_write(out, trial, rows, entry, csv_path, list(by_arm)))
     return folders
 
 
-def _write(out: Path, trial: Trial, rows: Any, entry: Mapping[str, Any], csv_path: Path) -> Path:
+def _write(out: Path, trial: Trial, rows: Any, entry: Mapping[str, Any], csv_path: Path, arms: Sequence[str]) -> Path:
     folder = out / trial.relpath
     evals: list[dict[str, Any]] = []
     for row in rows.to_dict("records"):
-        clean: dict[str, Any] = {str(k): (None if isinstance(v, float) and v != v else v) for k, v in row.items()}
-        evals.append({**clean, "wall_time_s": round(float(clean.pop("minutes")) * 60, 3)})
+        clean: dict[str, Any] = {
+            str(k): (None if isinstance(v, float) and v != v else v)
+            for k, v in row.items()
+            if k not in ("run", "seed")  # the trial folder says them
+        }
+        wall = round(float(clean.pop("minutes")) * 60, 3)
+        evals.append({**clean, "wall_time_s": wall})
     last: dict[str, Any] = evals[-1] if evals else {}
     finished = bool(evals) and int(last["step"]) >= trial.total_steps
     record: dict[str, Any] = {
@@ -116,6 +121,7 @@ def _write(out: Path, trial: Trial, rows: Any, entry: Mapping[str, Any], csv_pat
         "checkpoints": len(evals),
         "wall_time_s": last.get("wall_time_s"),
         "converted_from": str(csv_path),
+        "protocol_methods": list(arms),  # the report's order: the experiment's, as its runs were listed
         **{k: entry[k] for k in ("resumes", "warm_start") if k in entry},
     }
     if not finished:

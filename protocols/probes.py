@@ -26,16 +26,13 @@ import numpy as np
 
 from protocols import store
 
-FILMSTRIP_FILE = "filmstrip.npz"
-"""Frames of a trial's policy, in its trial folder: ``frames`` (N x H x W x 3 uint8), ``steps``, ``note``."""
+FILMSTRIP_FILE, EPISODES_FILE, CUBES_FILE = store.FILMSTRIP_FILE, store.EPISODES_FILE, store.CUBES_FILE
 FRAMES = 6
 """Frames kept for the strip."""
 TIMEOUT_S = 180
 """Longest the rendering child may take."""
 FILMED = "tatd_her"
 """The method whose policy the report's filmstrip shows."""
-EPISODES_FILE = "episodes.csv"
-CUBES_FILE = "probe.csv"
 
 
 def film_trial(folder: Path, frames: int = FRAMES) -> str:
@@ -135,6 +132,17 @@ def _policy_file(folder: Path) -> Path:
     return path
 
 
+def _episode_seed(folder: Path, given: int | None) -> int:
+    """The first episode seed a probe of ``folder``'s policy uses: ``given``, else the one its trial was
+    scored with (``trial.json``'s ``eval.seed``), else the old ``tatd train`` runs' (``REFERENCE_EVAL``)."""
+    from envs.seeds import REFERENCE_EVAL
+
+    if given is not None:
+        return given
+    record = store.read_json(folder / store.TRIAL_FILE) or {}
+    return int(record.get("settings", {}).get("eval", {}).get("seed", REFERENCE_EVAL))
+
+
 def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = None) -> Any:
     """One row per evaluation episode of a saved policy on a gymnasium-robotics Fetch task (episodes seeded
     from ``seed``, default the reference runs' ``envs.seeds.REFERENCE_EVAL``): success at the last step, the
@@ -224,11 +232,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = kinds.add_parser("episodes", help="a Fetch policy's evaluation episodes, one row each (episodes.csv)")
     p.add_argument("env")
     p.add_argument("folder", type=Path, help="a trial folder (or an old tatd train run folder)")
-    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the reference runs')")
+    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
     p.set_defaults(func=cmd_episodes)
     p = kinds.add_parser("cubes", help="two-cube policies on A1 goals, A2 goals and placed starts (probe.csv)")
     p.add_argument("folders", type=Path, nargs="+")
-    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the reference runs')")
+    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
     p.set_defaults(func=cmd_cubes)
 
 
@@ -239,7 +247,7 @@ def cmd_film(args: argparse.Namespace) -> int:
 
 
 def cmd_episodes(args: argparse.Namespace) -> int:
-    table = episodes(args.env, _policy_file(args.folder), seed=args.seed)
+    table = episodes(args.env, _policy_file(args.folder), seed=_episode_seed(args.folder, args.seed))
     store.atomic_write_text(args.folder / EPISODES_FILE, table.to_csv(index=False))
     print(table.round(3).to_string(index=False))
     failed = sorted(table.goal_height[~table.success].round(3))
@@ -252,7 +260,7 @@ def cmd_cubes(args: argparse.Namespace) -> int:
     from methods.policy import SB3Policy
 
     for folder in args.folders:
-        table = cubes(SB3Policy.load(_policy_file(folder)), seed=args.seed)
+        table = cubes(SB3Policy.load(_policy_file(folder)), seed=_episode_seed(folder, args.seed))
         store.atomic_write_text(folder / CUBES_FILE, table.to_csv(index=False))
         print(f"{folder.name} ({folder / CUBES_FILE}):\n{table.round(3).to_string(index=False)}")
     return 0

@@ -78,13 +78,14 @@ class Summary:
 
 
 class ConflictError(ValueError):
-    """A trial folder holds a finished trial with other settings (a different id)."""
+    """A trial folder holds a finished trial, or a saved training state, of other settings (a different id)."""
 
 
 def pending(trials: Sequence[Trial], out: Path) -> tuple[list[Trial], list[Trial]]:
-    """Split ``trials`` into (to run, already done); a done trial with another id is a conflict.
+    """Split ``trials`` into (to run, already done); a done trial with another id is a conflict, and so is a
+    stopped one with another id whose training state is saved.
 
-    :raises ConflictError: rather than overwrite a finished result made with other settings.
+    :raises ConflictError: rather than overwrite a finished result, or a resumable state, of other settings.
     """
     todo, done = [], []
     for trial in trials:
@@ -97,6 +98,13 @@ def pending(trials: Sequence[Trial], out: Path) -> tuple[list[Trial], list[Trial
                 )
             done.append(trial)
         else:
+            saved = out / trial.relpath / "work" / "state" / "progress.pkl"  # protocols.worker.WORK's
+            if record.get("id") not in (None, trial.id) and saved.exists():
+                raise ConflictError(
+                    f"{out / trial.relpath}: holds the saved training state of trial {record.get('id')} "
+                    f"(other settings than {trial.id}), which a rerun of its own command resumes; use another "
+                    "--out, or delete that folder's work/ to start this one"
+                )
             todo.append(trial)
     return todo, done
 

@@ -9,6 +9,7 @@ import os
 import shlex
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -182,14 +183,8 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
     ``tatd run`` and ``tatd train`` (a one-trial protocol) both come here."""
     from protocols import cost, runner
 
-    if args.threads <= 0:
-        raise ValueError(f"--threads: must be positive, got {args.threads}")
-    if args.tensorboard:
-        check_tensorboard(args.backend)
+    workers = _checked_workers(trials, args)
     cores = os.cpu_count() or 1
-    workers = args.workers if args.workers is not None else max(1, cores // args.threads)
-    if workers <= 0:
-        raise ValueError(f"--workers: must be positive, got {workers}")
     out: Path = args.out or LOCAL_RESULTS / protocol.name
     todo, done = runner.pending(trials, out)
     estimate = cost.estimate(todo, protocol.steps_per_second)
@@ -246,6 +241,33 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
         print(line)
     print(f"status: tatd status {out}    report: tatd report {out}")
     return 0 if summary.ok else 1
+
+
+def _checked_workers(trials: Sequence[Trial], args: argparse.Namespace) -> int:
+    """The number of workers ``args`` ask for, once the threads, warm starts and TensorBoard check out."""
+    if args.threads <= 0:
+        raise ValueError(f"--threads: must be positive, got {args.threads}")
+    if args.backend == "local" and not args.dry_run:  # a dry run only estimates
+        check_warm_starts(trials)
+    if args.tensorboard:
+        check_tensorboard(args.backend)
+    workers = args.workers if args.workers is not None else max(1, (os.cpu_count() or 1) // args.threads)
+    if workers <= 0:
+        raise ValueError(f"--workers: must be positive, got {workers}")
+    return int(workers)
+
+
+def check_warm_starts(trials: Sequence[Trial]) -> None:
+    """Every ``init_from`` of ``trials`` holds a saved state (here: on Ray it is a path on the nodes)."""
+    for trial in trials:
+        source = trial.config.get("init_from")
+        if source:
+            from methods import state
+
+            try:
+                state.lineage(str(source))
+            except FileNotFoundError as exc:
+                raise ValueError(f"{trial.method}: init_from: {exc}") from None
 
 
 def ray_command(args: argparse.Namespace, out: Path) -> str:

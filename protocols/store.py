@@ -29,6 +29,14 @@ EVALS_FILE = "evals.csv"
 LOG_FILE = "train.log"
 POLICY_STEM = "policy"
 LOCK_FILE = ".lock"
+FILMSTRIP_FILE = "filmstrip.npz"
+"""Frames of a trial's policy (``tatd probe film``): ``frames`` (N x H x W x 3 uint8), ``steps``, ``note``."""
+EPISODES_FILE = "episodes.csv"
+"""A Fetch policy's evaluation episodes, one row each (``tatd probe episodes``)."""
+CUBES_FILE = "probe.csv"
+"""A two-cube policy on A1 goals, A2 goals and placed starts (``tatd probe cubes``)."""
+PROBE_FILES = (FILMSTRIP_FILE, EPISODES_FILE, CUBES_FILE)
+"""What probes store beside a trial's policy; a new attempt of the trial removes them with the policy."""
 
 EVAL_COLUMNS = (
     "step",

@@ -103,7 +103,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         protocol = parse_protocol(train_protocol(args), where, registry_checker(module))
     except ValueError as exc:  # a ProtocolError names the file and key; here they are the flags
         problem = str(exc).removeprefix(f"{where}: ")
-        for key, flag in ((f"methods.{args.method}: ", ""), ("seeds: ", "--seed: "), ("eval.", "--eval-")):
+        flags = ((f"methods.{args.method}: ", ""), ("seeds: ", "--seed: "), ("eval.seed: ", "--eval-episodes: "))
+        for key, flag in (*flags, ("eval.", "--eval-")):
             problem = flag + problem.removeprefix(key) if problem.startswith(key) else problem
         raise ValueError(problem) from None
     (trial,) = expand(protocol, methods_module=module)

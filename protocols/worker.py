@@ -145,7 +145,8 @@ def _previous_attempt(folder: Path, trial_id: str) -> tuple[int, list[dict[str, 
     saved = state.saved_progress(folder / WORK) if previous.get("id") == trial_id else None
     rows = [store.parse_row(r) for r in store.read_evals(folder / store.EVALS_FILE)] if saved else []
     rows = [r for r in rows if saved and int(r["step"]) <= saved["step"]]
-    for path in [folder / store.EVALS_FILE, *folder.glob(f"{store.POLICY_STEM}.*")]:
+    probed = [folder / name for name in store.PROBE_FILES]  # what probes stored of the previous policy
+    for path in [folder / store.EVALS_FILE, *folder.glob(f"{store.POLICY_STEM}.*"), *probed]:
         with contextlib.suppress(FileNotFoundError):
             path.unlink()
     if saved is None:
@@ -165,6 +166,7 @@ def run_trial(job: Job) -> str:
     folder = Path(job.folder)
     folder.mkdir(parents=True, exist_ok=True)
     seed_everything(trial.seed, job.threads)
+    previous_record = store.read_json(folder / store.TRIAL_FILE) or {}
     attempt, rows, saved = _previous_attempt(folder, trial.id)
     started = time.time() - (saved["elapsed_s"] if saved else 0.0)  # a resumed trial's clock goes on
     record: dict[str, Any] = {
@@ -188,8 +190,11 @@ def run_trial(job: Job) -> str:
     if trial.config.get("init_from"):  # a warm start: the states it descends from, with their commands
         from methods import state
 
-        with contextlib.suppress(FileNotFoundError, ValueError, OSError):  # training itself says what is wrong
-            record["warm_start"] = state.lineage(str(trial.config["init_from"]))
+        if saved and previous_record.get("warm_start"):  # a resume: its first start's, whatever is left now
+            record["warm_start"] = previous_record["warm_start"]
+        else:
+            with contextlib.suppress(FileNotFoundError, ValueError, OSError):  # training says what is wrong
+                record["warm_start"] = state.lineage(str(trial.config["init_from"]))
     store.atomic_write_json(folder / store.TRIAL_FILE, record)
     try:
         if trial.module:

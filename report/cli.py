@@ -11,7 +11,9 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     report = sub.add_parser("report", help="build report.html and report.pdf from a results folder")
     report.add_argument("results", type=Path, help="results folder, e.g. results/quick")
     report.add_argument("--reps", type=int, default=2000, help="bootstrap replicates (default 2000)")
-    report.add_argument("--no-filmstrip", action="store_true", help="do not render the TATD-HER filmstrip")
+    report.add_argument(
+        "--no-filmstrip", action="store_true", help="leave out the TATD-HER filmstrip (tatd probe film stores it)"
+    )
     report.add_argument(
         "--reference",
         type=Path,

@@ -8,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-FILMSTRIP_FILE = "filmstrip.npz"
-"""As ``protocols.probes.FILMSTRIP_FILE`` (not imported: that module renders, this one only reads)."""
+from protocols.store import FILMSTRIP_FILE
 
 
 @dataclass(frozen=True)

@@ -86,7 +86,7 @@ def figure(folder: Path = REFERENCE) -> Path:
         ax.set_visible(False)
     for ax, root in zip(axes.flat, stores, strict=False):
         df = runs(root)
-        two_cube = "delta" in df and df["delta"].notna().any()
+        two_cube = df["stage"].isin(("A1", "A2", "T")).any()  # a two-cube run: its stages are the tasks
         twins: set[str] = set()  # the dotted and dashed twins take their run's colour, named once per panel
         warm = warm_started(root)
         for run, rows in df.groupby("run"):

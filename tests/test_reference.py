@@ -93,11 +93,20 @@ def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path
     scored = evaluate(policy, "FetchReach-v4", 3, EVAL_SEED)  # the episodes `tatd train` scores, the same way
     assert scored["success"] == table["success"].mean()
     assert scored["final_distance"] == pytest.approx(table["final_distance"].median())
-    assert main(["probe", "episodes", "FetchReach-v4", str(tmp_path), "--seed", str(EVAL_SEED)]) == 0  # stored
-    assert (
-        pd.read_csv(tmp_path / EPISODES_FILE)["success"].tolist()
-        == episodes("FetchReach-v4", tmp_path / "policy.pt", n=50)["success"].tolist()
+    assert main(["probe", "episodes", "FetchReach-v4", str(tmp_path)]) == 0  # an old run folder: its episodes
+    stored = pd.read_csv(tmp_path / EPISODES_FILE)
+    assert stored["final_distance"].tolist() == pytest.approx(
+        episodes("FetchReach-v4", tmp_path / "policy.pt", n=50)["final_distance"].tolist()
     )
+    trial = tmp_path / "trial"  # a trial folder: the episodes it was scored on, from its eval.seed
+    trial.mkdir()
+    shutil.copy(tmp_path / "policy.pt", trial / "policy.pt")
+    (trial / "trial.json").write_text(json.dumps({"policy_file": "policy.pt", "settings": {"eval": {"seed": 10_000}}}))
+    assert main(["probe", "episodes", "FetchReach-v4", str(trial)]) == 0
+    assert pd.read_csv(trial / EPISODES_FILE)["final_distance"].tolist() == pytest.approx(
+        episodes("FetchReach-v4", trial / "policy.pt", n=50, seed=10_000)["final_distance"].tolist()
+    )
+    assert pd.read_csv(trial / EPISODES_FILE)["final_distance"].tolist() != stored["final_distance"].tolist()
 
 
 class _Still:

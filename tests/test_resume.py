@@ -187,10 +187,10 @@ def test_tatd_train_resumes_its_trial_and_a_warm_start_names_it(
     assert main(warm) == 0
     (source,) = json.loads((tmp_path / "warm" / trial.relpath / store.TRIAL_FILE).read_text())["warm_start"]
     assert source["step"] == 600 and source["command"] == "tatd train her (stopped)"
-    assert main([*warm[:-1], f"init_from={tmp_path / 'none'}", "--out", str(tmp_path / "cold")]) == 1
-    cold = json.loads((tmp_path / "cold" / trial.relpath / store.TRIAL_FILE).read_text())
-    assert cold["status"] == "failed" and "no saved training state in" in cold["error"]
     capsys.readouterr()
+    assert main([*warm[:-1], f"init_from={tmp_path / 'none'}", "--out", str(tmp_path / "cold")]) == 2
+    assert "init_from: no saved training state in" in capsys.readouterr().err  # one line, nothing written
+    assert not (tmp_path / "cold").exists()
 
     before = {f: (folder / f).read_bytes() for f in (store.TRIAL_FILE, store.EVALS_FILE)}
     with store.run_lock(tmp_path):  # a run still writing there: a second run on its --out is refused, touching nothing

@@ -363,6 +363,23 @@ def test_sigkill_of_the_runner_loses_no_finished_trial(tmp_path: Path) -> None:
     assert starts(marker) == ["fake_flat 0", "fake_flat 1", "fake_flat 1"]
 
 
+def test_a_saved_state_of_other_settings_is_not_overwritten(tmp_path: Path) -> None:
+    from protocols.runner import ConflictError, pending
+
+    trials = expand(
+        load_protocol(protocol_file(tmp_path), registry_checker("fake_methods")), methods_module="fake_methods"
+    )
+    folder = tmp_path / "out" / trials[0].relpath
+    (folder / "work" / "state").mkdir(parents=True)
+    store.atomic_write_json(folder / "trial.json", {"id": "other", "status": "interrupted"})
+    assert [t.id for t in pending(trials, tmp_path / "out")[0]] == [t.id for t in trials]  # no state: rerun
+    (folder / "work" / "state" / "progress.pkl").write_bytes(b"")
+    with pytest.raises(ConflictError, match="holds the saved training state of trial other"):
+        pending(trials, tmp_path / "out")
+    store.atomic_write_json(folder / "trial.json", {"id": trials[0].id, "status": "interrupted"})
+    assert len(pending(trials, tmp_path / "out")[0]) == len(trials)  # its own state: resumed
+
+
 def test_a_finished_trial_with_other_settings_is_not_overwritten(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
