@@ -4,6 +4,7 @@ in results/README.md, so anyone can compare their machine's curves with ours.
 
     python -m report.reference --figure            # results/reference/reference.png from every store there
     python -m report.reference --milestones NAME   # steps and minutes to 0.5 and 0.9, per run and stage
+    python -m report.reference --last STORE        # each run's last checkpoint and best stage success (a screen)
 
 The stores were converted once from the CSVs cut by hand from old ``tatd train`` runs (``protocols.convert``);
 a new experiment is a protocol run into a store of its own. Probes of the runs' policies are runner commands
@@ -70,6 +71,23 @@ def milestones(df: pd.DataFrame, thresholds: tuple[float, ...] = (0.5, 0.9)) -> 
     return out
 
 
+LAST_COLUMNS = ("step", "stage", "delta", "success", "success_stage", "success_5cm_stage", "dist_cube1_stage",
+                "dist_cube2_stage", "moved_cube2_stage", "train_success")  # fmt: skip
+"""What :func:`last_checkpoints` shows of each run: its scores and the per-cube why, on the current stage."""
+
+
+def last_checkpoints(df: pd.DataFrame) -> pd.DataFrame:
+    """One row per run: its last checkpoint (:data:`LAST_COLUMNS` where recorded) and its best success on
+    the current stage so far: the table of a screen, read from its store."""
+    rows = []
+    for run, part in df.sort_values("step").groupby("run", sort=True):
+        last = part.iloc[-1]
+        row = {"run": run, **{c: last[c] for c in LAST_COLUMNS if c in part}}
+        row["best_success_stage"] = float(part["success_stage"].max())
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def figure(folder: Path = REFERENCE) -> Path:
     """One panel per reference store: success at the nominal threshold against wall minutes, one line per run;
     on two-cube runs (a ``delta`` column) a dotted twin shows the 5 cm diagnostic where it was recorded, and
@@ -118,7 +136,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m report.reference")
     parser.add_argument("--figure", action="store_true", help=f"redraw {REFERENCE / 'reference.png'}")
     parser.add_argument("--milestones", metavar="NAME", help=f"print the milestones of the store {REFERENCE}/NAME")
+    parser.add_argument("--last", metavar="STORE", type=Path, help="print each run's last checkpoint in STORE")
     args = parser.parse_args(argv)
+    if args.last:
+        if not args.last.is_dir():
+            parser.error(f"no store {args.last}")
+        print(last_checkpoints(runs(args.last)).round(3).to_string(index=False))
     if args.milestones:
         root = REFERENCE / args.milestones
         if not root.is_dir():

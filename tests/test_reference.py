@@ -126,3 +126,23 @@ def test_probe_tells_the_three_conditions_apart() -> None:
     assert table.loc["A2, cube 1 placed", "cube1_placed"] == 1.0  # placed, and left there
     assert table.loc["A1 goals", "cube1_placed"] == table.loc["A2 goals", "cube1_placed"] == 0.0  # 8 cm away
     assert table.loc["A1 goals", "dist_cube2"] < 1e-6 and table.loc["A2 goals", "dist_cube2"] > 0.08
+
+
+def test_last_checkpoints_give_each_run_its_last_row_and_best_stage_success() -> None:
+    from report.reference import last_checkpoints
+
+    df = pd.DataFrame(
+        {
+            "run": ["a", "a", "a", "b"],
+            "step": [30, 10, 20, 10],
+            "stage": ["A2", "A1", "A2", "A1"],
+            "success": [0.0, 0.0, 0.0, 0.1],
+            "success_stage": [0.2, 0.9, 0.4, 0.3],
+            "dist_cube1_stage": [0.03, 0.001, 0.02, 0.05],
+        }
+    )
+    table = last_checkpoints(df).set_index("run")
+    assert table.loc["a", "step"] == 30 and table.loc["a", "stage"] == "A2"  # by step, not by row order
+    assert table.loc["a", "success_stage"] == 0.2 and table.loc["a", "best_success_stage"] == 0.9
+    assert table.loc["a", "dist_cube1_stage"] == 0.03 and "dist_cube2_stage" not in table  # only what was recorded
+    assert table.loc["b", "best_success_stage"] == 0.3
