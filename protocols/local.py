@@ -61,6 +61,22 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """Ignore SIGTERM and SIGINT while the runner waits for its trials to save their state: a second signal
+    (``timeout`` and its parent both signalling, Ctrl-C pressed twice) must not end the runner then, since
+    its trials die with it (PDEATHSIG) before their state is saved."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def run_local(todo: Sequence[Trial], options: RunOptions, summary: Summary, progress: Progress) -> None:
     with _sigterm_as_interrupt():
         _run_pool(todo, options, summary, progress)
@@ -111,13 +127,15 @@ def _run_pool(todo: Sequence[Trial], options: RunOptions, summary: Summary, prog
                 clean = returncode == 0 or record.get("status") in ("failed", "interrupted")
                 conclude(trial, folder, summary, progress, None if clean else _death(returncode))
     finally:
-        # interrupted: SIGTERM every trial we started (a resumable one saves its state), then wait for them
-        for _trial, process, _log in running.values():
-            process.terminate()
-        deadline = time.time() + STOP_WAIT_S
-        for _trial, process, trial_log in running.values():
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                process.wait(timeout=max(0.0, deadline - time.time()))
-            if process.poll() is None:
-                process.kill()
-            trial_log.close()
+        # interrupted: SIGTERM every trial we started (a resumable one saves its state), then wait for them,
+        # deaf to further signals until they have
+        with _signals_held():
+            for _trial, process, _log in running.values():
+                process.terminate()
+            deadline = time.time() + STOP_WAIT_S
+            for _trial, process, trial_log in running.values():
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    process.wait(timeout=max(0.0, deadline - time.time()))
+                if process.poll() is None:
+                    process.kill()
+                trial_log.close()

@@ -344,6 +344,23 @@ def test_sigkill_of_a_trial_then_rerun_finishes_it_without_redoing_others(tmp_pa
     assert json.loads((victim / "trial.json").read_text())["attempt"] == 2
 
 
+def test_a_second_sigterm_does_not_cut_the_trials_saving_their_state(tmp_path: Path) -> None:
+    slow = "[methods.fake_flat]\nsleep_s = 0.5\nsave_s = 3.0"
+    path = protocol_file(
+        tmp_path, **{"[methods.fake_flat]": slow, "[methods.fake_curriculum]\n": "", "seeds = [0, 1]": "seeds = [0]"}
+    )
+    out = tmp_path / "out"
+    runner = cli_process("run", str(path), "--out", str(out), "--workers", "1")
+    trial = out / "fake_flat/seed-0"
+    wait_for(lambda: len(store.read_evals(trial / "evals.csv")) >= 1)
+    runner.send_signal(signal.SIGTERM)
+    time.sleep(0.5)
+    runner.send_signal(signal.SIGTERM)  # while the trial saves (`timeout` and its parent both signalling)
+    runner.communicate(timeout=120)
+    record = json.loads((trial / "trial.json").read_text())
+    assert record["status"] == "interrupted" and record["saved_state"]["step"] >= 100, record  # it got to save
+
+
 def test_sigkill_of_the_runner_loses_no_finished_trial(tmp_path: Path) -> None:
     marker = tmp_path / "marker"
     marker.mkdir()
