@@ -98,8 +98,7 @@ def pending(trials: Sequence[Trial], out: Path) -> tuple[list[Trial], list[Trial
                 )
             done.append(trial)
         else:
-            saved = out / trial.relpath / "work" / "state" / "progress.pkl"  # protocols.worker.WORK's
-            if record.get("id") not in (None, trial.id) and saved.exists():
+            if record.get("id") not in (None, trial.id) and _saved_state(out / trial.relpath):
                 raise ConflictError(
                     f"{out / trial.relpath}: holds the saved training state of trial {record.get('id')} "
                     f"(other settings than {trial.id}), which a rerun of its own command resumes; use another "
@@ -107,6 +106,14 @@ def pending(trials: Sequence[Trial], out: Path) -> tuple[list[Trial], list[Trial
                 )
             todo.append(trial)
     return todo, done
+
+
+def _saved_state(folder: Path) -> bool:
+    """Whether the trial folder holds a saved training state (in the worker's ``work/``)."""
+    from methods import state
+    from protocols.worker import WORK
+
+    return state.saved_progress(folder / WORK) is not None
 
 
 def run(trials: Sequence[Trial], options: RunOptions, progress_stream: IO[str] | None = None) -> Summary:

@@ -97,14 +97,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     from protocols.trials import expand
 
     module = os.environ.get(METHODS_MODULE_ENV, "methods")
-    _check_flags(args, module)
+    _check_flags(args)
     where = f"tatd train {args.method}"
     try:
         protocol = parse_protocol(train_protocol(args), where, registry_checker(module))
     except ValueError as exc:  # a ProtocolError names the file and key; here they are the flags
         problem = str(exc).removeprefix(f"{where}: ")
-        flags = ((f"methods.{args.method}: ", ""), ("seeds: ", "--seed: "), ("eval.seed: ", "--eval-episodes: "))
-        for key, flag in (*flags, ("eval.", "--eval-")):
+        task_flag = "--env: " if args.env else "--task: "
+        flags = [(f"methods.{args.method}: ", ""), ("seeds: ", "--seed: "), ("task: ", task_flag)]
+        flags += [("eval.seed: ", "--eval-episodes: "), ("eval.", "--eval-")]
+        for key, flag in flags:
             problem = flag + problem.removeprefix(key) if problem.startswith(key) else problem
         raise ValueError(problem) from None
     (trial,) = expand(protocol, methods_module=module)
@@ -129,11 +131,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     return code
 
 
-def _check_flags(args: argparse.Namespace, module: str) -> None:
-    """Raise ``ValueError`` (one line) for a bad number or an unknown task or env; adds the
-    ``--methods-module`` methods. What the protocol parser checks (seed, settings) it checks after this."""
-    import envs
-
+def _check_flags(args: argparse.Namespace) -> None:
+    """Raise ``ValueError`` (one line) for a bad number; adds the ``--methods-module`` methods. The protocol
+    parser checks the rest (seed, settings, task and env ids) after this."""
     for flag, value, minimum in (
         ("--steps", args.steps, 1),
         ("--eval-interval", args.eval_interval, 1),
@@ -143,10 +143,3 @@ def _check_flags(args: argparse.Namespace, module: str) -> None:
         if value < minimum:
             raise ValueError(f"{flag} must be >= {minimum}, got {value}")
     load_methods_modules(args.methods_modules)
-    if module == "methods":  # the suite's envs (a test's fake registry brings its own)
-        for flag, name in (("--env" if args.env else "--task", args.env or args.task), ("--eval-task", args.eval_task)):
-            if name is not None:
-                try:
-                    envs.gym_id(name)
-                except ValueError as exc:
-                    raise ValueError(f"{flag}: {exc}") from None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import pickle
 import re
 import shlex
 import signal
@@ -390,7 +391,7 @@ def test_a_saved_state_of_other_settings_is_not_overwritten(tmp_path: Path) -> N
     (folder / "work" / "state").mkdir(parents=True)
     store.atomic_write_json(folder / "trial.json", {"id": "other", "status": "interrupted"})
     assert [t.id for t in pending(trials, tmp_path / "out")[0]] == [t.id for t in trials]  # no state: rerun
-    (folder / "work" / "state" / "progress.pkl").write_bytes(b"")
+    (folder / "work" / "state" / "progress.pkl").write_bytes(pickle.dumps({"num_timesteps": 300, "elapsed_s": 1.0}))
     with pytest.raises(ConflictError, match="holds the saved training state of trial other"):
         pending(trials, tmp_path / "out")
     store.atomic_write_json(folder / "trial.json", {"id": trials[0].id, "status": "interrupted"})
