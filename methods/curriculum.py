@@ -34,7 +34,7 @@ class SuccessRule:
     whenever the training success at the current delta, over at least the last ``window`` finished
     training episodes since the previous step, reaches ``level``; each stage starts again at D_k0."""
 
-    level: float = 0.5
+    level: float = 0.3
     """Training success (at the current delta) that moves delta one rung down."""
     rungs: int = 20
     """Equal steps from D_k0 to D_kn."""

@@ -93,8 +93,10 @@ class HerConfig:
     ``anneal_fraction`` of the stage; or "success", a lever (not the paper's): one of ``delta_rungs`` steps
     down whenever the training success at the current delta over ``delta_window`` episodes reaches
     ``delta_level`` (``methods.curriculum.SuccessRule``)."""
-    delta_level: float = 0.5
-    """Training success that moves delta one step down ("success" rule)."""
+    delta_level: float = 0.3
+    """Training success that moves delta one step down ("success" rule). Training success includes
+    exploration noise: the A2 screen's best arm trained at 0.1-0.2 while its greedy 5 cm success rose to 0.5,
+    so a level of 0.5 would hold delta at 5 cm for good."""
     delta_rungs: int = 20
     """Equal steps from delta_start to delta_end ("success" rule)."""
     delta_window: int = 64
