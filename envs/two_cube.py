@@ -66,11 +66,8 @@ gymnasium-robotics' Fetch tasks draw them, targets independent of the cubes; onl
 two targets are kept :data:`MIN_SEPARATION` apart (no overlap), so a cube can start on or near its own
 target (free starts at a coarse delta) or on the other cube's."""
 
-PLACED_CUBES = ("cube1", "either")
-"""Which cube a placed start places (``placed_cube``)."""
-
 PLACED_START_TASKS = ("A2", "T")
-"""Tasks where ``placed_start`` applies: those with a second cube to place after the first."""
+"""Tasks where a placed start (``envs.levers.PlacedStart``) applies: those with a second cube to place."""
 
 MOVED = 0.01
 """A cube counts as moved (``info["moved_cube*"]``, metres from its start) beyond this: 1 cm."""
@@ -192,15 +189,8 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
 
     :param task: ``"T"``, ``"A1"`` or ``"A2"``; settable later with :meth:`set_task`.
     :param delta: success threshold in metres; settable later with :meth:`set_difficulty`.
-    :param placed_start: probability that an ``A2`` or ``T`` episode starts with cube 1 already resting on
-        its target, so only cube 2 is left to place: a reset to the midway state of a demonstration (after
-        Nair et al. 2018's resets to demo states), for training only. 0 (the default) keeps the standard
-        reset and its random draws exactly.
     :param reward: ``"sparse"`` (the paper's, the default) or ``"per_cube"`` (a working variant, see
         :func:`per_cube_reward`); success and ``info["is_success"]`` are the same under both.
-    :param placed_cube: which cube a placed start places: ``"cube1"`` (the default) or ``"either"``, a
-        lever after Lanier et al.'s resets with some blocks placed: on ``A2`` cube 1 or cube 2 at random
-        (so either can be the one left to place); on ``T`` always cube 1 (an air target holds no cube).
     :param layout: one of :data:`LAYOUTS` (``"separated"``, the default, keeps its random draws exactly).
     :param kwargs: passed to the Fetch base (``render_mode``, ``width``, ``height``...).
     """
@@ -209,24 +199,16 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self,
         task: str = "T",
         delta: float = NOMINAL_DELTA,
-        placed_start: float = 0.0,
         reward: str = "sparse",
         layout: str = "separated",
-        placed_cube: str = "cube1",
         **kwargs: Any,
     ) -> None:
-        if placed_cube not in PLACED_CUBES:
-            raise ValueError(f"unknown placed_cube {placed_cube!r}: expected one of {PLACED_CUBES}")
-        self.placed_cube = placed_cube
         if layout not in LAYOUTS:
             raise ValueError(f"unknown layout {layout!r}: expected one of {LAYOUTS}")
         self.layout = layout
         self.task = check_task(task)
         self.reward_kind = check_reward(reward)
         self.delta = check_delta(delta)
-        if not 0.0 <= placed_start <= 1.0:
-            raise ValueError(f"placed_start must be a probability in [0, 1], got {placed_start!r}")
-        self.placed_start = float(placed_start)
         MujocoFetchEnv.__init__(
             self,
             model_path=str(MODEL_XML),
@@ -247,10 +229,8 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
             self,
             task=task,
             delta=delta,
-            placed_start=placed_start,
             reward=reward,
             layout=layout,
-            placed_cube=placed_cube,
             **kwargs,
         )
 
@@ -324,19 +304,25 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self.data.qpos[:] = self.initial_qpos
         self.data.qvel[:] = self.initial_qvel
         cubes, self.goal = self._sample_layout()
-        if self.placed_start > 0.0 and self.task in PLACED_START_TASKS and self.np_random.random() < self.placed_start:
-            cube = 0
-            if self.placed_cube == "either" and self.task == "A2":
-                cube = int(self.np_random.integers(2))
-            other = cubes[1 - cube]
-            if np.linalg.norm(other - self.goal[3 * cube : 3 * cube + 3]) >= MIN_SEPARATION:  # always, "separated"
-                cubes[cube] = self.goal[3 * cube : 3 * cube + 3]  # the cube starts on its target
         for adr, pos in zip(self._cube_qpos, cubes, strict=True):
             self.data.qpos[adr : adr + 2] = pos[:2]
         mujoco.mj_forward(self.model, self.data)
         self._cube_start = self.data.site_xpos[self._cube_sites].copy()
         if self.task == "A1":  # cube 2's target is where it starts, exactly
             self.goal[3:] = self._cube_start[1]
+        return True
+
+    def place_on_target(self, cube: int) -> bool:
+        """Move cube ``cube`` (0 or 1), at rest after a reset, onto its table target, unless the other cube
+        stands within :data:`MIN_SEPARATION` of it (never in the ``"separated"`` layout). Returns whether it
+        moved; call :meth:`_get_obs` for the new observation. (``envs.levers.PlacedStart``'s reset.)"""
+        target = self.goal[3 * cube : 3 * cube + 3]
+        if np.linalg.norm(self._cube_start[1 - cube, :2] - target[:2]) < MIN_SEPARATION:
+            return False
+        adr = self._cube_qpos[cube]
+        self.data.qpos[adr : adr + 2] = target[:2]
+        mujoco.mj_forward(self.model, self.data)
+        self._cube_start = self.data.site_xpos[self._cube_sites].copy()
         return True
 
     def _sample_layout(self) -> tuple[np.ndarray, np.ndarray]:

@@ -4,7 +4,9 @@ SB3 recomputes only the rewards of relabelled samples, through ``env_method`` on
 stored reward of real ones. Under a curriculum that changes the task or delta, stored rewards go stale,
 so here the reward of **every** sampled transition is recomputed at sample time by ``compute_reward``
 (the env's own vectorised function, which reads the env's current task and delta), optionally plus a
-potential-based shaping term. Relabelling itself (goal selection, 'future' with k) is SB3's.
+potential-based shaping term. Relabelling itself (goal selection, 'future' with k) is SB3's; what a relabelled
+goal is made of, and any change to a sampled batch, are strategies handed in (:class:`GoalRelabel`,
+:class:`BatchTransform`).
 
 Speed and memory (same samples as SB3's sampler for the same NumPy random state):
 
@@ -17,8 +19,9 @@ Speed and memory (same samples as SB3's sampler for the same NumPy random state)
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 import torch as th
@@ -31,22 +34,75 @@ ShapingFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 """``shaping(observation, next_observation, desired_goal) -> F(s, s')`` added to the sparse reward."""
 
 
+class GoalRelabel(Protocol):
+    """A relabelling strategy: the goals of relabelled samples from their ``real`` desired goals and the
+    ``future`` achieved goals SB3's 'future' strategy drew for them (same shape, one row per sample)."""
+
+    def __call__(self, real: np.ndarray, future: np.ndarray) -> np.ndarray: ...
+
+
+class BatchTransform(Protocol):
+    """A strategy applied to a sampled batch in place (fresh gathers), before its rewards are computed."""
+
+    def __call__(self, obs: dict[str, np.ndarray], next_obs: dict[str, np.ndarray]) -> None: ...
+
+
+@dataclass(frozen=True)
+class PerSliceRelabel:
+    """Multi-criteria relabelling (Lanier et al. 2019): the goal is cut into ``slices`` equal slices (one per
+    object) and each slice of a relabelled sample independently keeps its real value with probability
+    ``keep_real``, else takes the future achieved slice (one future index per sample). While ``when()`` is
+    false (e.g. a task whose reward counts one slice), HER's whole-goal relabelling."""
+
+    slices: int
+    keep_real: float = 0.5
+    when: Callable[[], bool] | None = None
+
+    def __post_init__(self) -> None:
+        if self.slices < 1 or not 0.0 <= self.keep_real <= 1.0:
+            raise ValueError(f"need slices >= 1 and keep_real in [0, 1], got {self.slices}, {self.keep_real}")
+
+    def __call__(self, real: np.ndarray, future: np.ndarray) -> np.ndarray:
+        if self.slices == 1 or (self.when is not None and not self.when()):
+            return future
+        n, dim = future.shape
+        if dim % self.slices:
+            raise ValueError(f"goal of size {dim} does not split into {self.slices} slices")
+        keep = np.random.random_sample((n, self.slices)) < self.keep_real
+        keep = np.repeat(keep, dim // self.slices, axis=1)
+        return np.where(keep, real, future).astype(future.dtype, copy=False)
+
+
+@dataclass(frozen=True)
+class SwapSlots:
+    """Object symmetry: each sampled transition, with ``probability`` and while ``when()`` holds, has its
+    observations permuted by ``obs_perm`` and its goals by ``goal_perm`` (e.g. two cubes' slots exchanged)."""
+
+    probability: float
+    obs_perm: np.ndarray
+    goal_perm: np.ndarray
+    when: Callable[[], bool] = lambda: True
+
+    def __call__(self, obs: dict[str, np.ndarray], next_obs: dict[str, np.ndarray]) -> None:
+        if self.probability <= 0.0 or not self.when():
+            return
+        rows = np.flatnonzero(np.random.random_sample(len(obs["observation"])) < self.probability)
+        for batch in (obs, next_obs):
+            batch["observation"][rows] = batch["observation"][rows][:, self.obs_perm]
+            for key in ("achieved_goal", "desired_goal"):
+                batch[key][rows] = batch[key][rows][:, self.goal_perm]
+
+
 class CurriculumHerBuffer(HerReplayBuffer):
     """HER buffer whose sampled rewards always reflect the current task and delta.
 
     :param compute_reward: reward of a batch; set by the algorithm (``None`` falls back to sub-env 0).
     :param shaping: optional potential-based shaping term.
     :param obs_dtype: storage dtype of floating-point observations (float32; ``None``: the space's dtype).
-    :param goal_slices: ``1`` (HER): a relabelled sample's whole goal comes from one future achieved goal.
-        ``n > 1``: multi-criteria relabelling (Lanier et al. 2019): the goal is cut into ``n`` equal slices
-        (one per object) and each slice of a relabelled sample independently keeps the real desired slice
-        with probability ``keep_real``, else takes the future achieved slice (one future index per sample).
-    :param keep_real: that probability (Lanier et al.: 0.5).
-    :param slices_when: with ``goal_slices > 1``, relabel per slice only while this holds (e.g. while the
-        task's reward counts every slice); otherwise, and when ``None``, per slice always.
-    :param swap: ``(probability, obs_permutation, goal_permutation, when)``: each sampled transition, with
-        that probability and while ``when()`` holds, has its observations and goals permuted (the two cubes'
-        slots exchanged), before its reward is computed; ``None``: no swapping.
+    :param relabel: how a relabelled sample's goal is made from its real goal and the future achieved goal
+        SB3 drew for it (a :class:`GoalRelabel`); ``None``: HER's, the future achieved goal whole.
+    :param transforms: :class:`BatchTransform` strategies applied in order to every sampled batch, in place,
+        before its rewards are computed (e.g. :class:`SwapSlots`).
     Other parameters are ``HerReplayBuffer``'s; ``n_sampled_goal=0`` disables relabelling.
     """
 
@@ -56,19 +112,13 @@ class CurriculumHerBuffer(HerReplayBuffer):
         compute_reward: RewardFn | None = None,
         shaping: ShapingFn | None = None,
         obs_dtype: type | None = np.float32,
-        goal_slices: int = 1,
-        keep_real: float = 0.5,
-        slices_when: Callable[[], bool] | None = None,
-        swap: tuple[float, np.ndarray, np.ndarray, Callable[[], bool]] | None = None,
+        relabel: GoalRelabel | None = None,
+        transforms: Sequence[BatchTransform] = (),
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
-        if goal_slices < 1 or not 0.0 <= keep_real <= 1.0:
-            raise ValueError(f"need goal_slices >= 1 and keep_real in [0, 1], got {goal_slices}, {keep_real}")
-        self.goal_slices = goal_slices
-        self.keep_real = keep_real
-        self.slices_when = slices_when
-        self.swap = swap
+        self.relabel = relabel
+        self.transforms = list(transforms)
         self.compute_reward = compute_reward
         self.shaping = shaping
         if obs_dtype is not None:  # np.zeros pages are not touched yet: replacing them costs no memory
@@ -143,10 +193,11 @@ class CurriculumHerBuffer(HerReplayBuffer):
         goals = obs["desired_goal"]
         if n_virtual > 0:
             future = self._sample_goals(batch_idx[:n_virtual], env_idx[:n_virtual])
-            goals[:n_virtual] = self.mix_slices(goals[:n_virtual], future)
+            goals[:n_virtual] = future if self.relabel is None else self.relabel(goals[:n_virtual], future)
             next_obs["desired_goal"] = goals.copy()
-        if self.swap is not None:
-            self._swap(obs, next_obs)
+        for transform in self.transforms:
+            transform(obs, next_obs)
+        goals = obs["desired_goal"]
         rewards = self._reward(next_obs["achieved_goal"], goals)
         if self.shaping is not None:
             rewards = rewards + self.shaping(obs["observation"], next_obs["observation"], goals)
@@ -158,29 +209,6 @@ class CurriculumHerBuffer(HerReplayBuffer):
             dones=self._tensor(dones).reshape(-1, 1),
             rewards=self._tensor(rewards.astype(np.float32, copy=False)).reshape(-1, 1),
         )
-
-    def _swap(self, obs: dict[str, np.ndarray], next_obs: dict[str, np.ndarray]) -> None:
-        """Exchange the cubes' slots of a random share of the batch, in place (the arrays are fresh gathers)."""
-        assert self.swap is not None
-        probability, obs_perm, goal_perm, when = self.swap
-        if probability <= 0.0 or not when():
-            return
-        rows = np.flatnonzero(np.random.random_sample(len(obs["observation"])) < probability)
-        for batch in (obs, next_obs):
-            batch["observation"][rows] = batch["observation"][rows][:, obs_perm]
-            for key in ("achieved_goal", "desired_goal"):
-                batch[key][rows] = batch[key][rows][:, goal_perm]
-
-    def mix_slices(self, real: np.ndarray, future: np.ndarray) -> np.ndarray:
-        """The relabelled goals: ``future`` whole (HER), or per slice ``real`` or ``future`` (multi-criteria)."""
-        if self.goal_slices == 1 or (self.slices_when is not None and not self.slices_when()):
-            return future
-        n, dim = future.shape
-        if dim % self.goal_slices:
-            raise ValueError(f"goal of size {dim} does not split into {self.goal_slices} slices")
-        keep = np.random.random_sample((n, self.goal_slices)) < self.keep_real
-        keep = np.repeat(keep, dim // self.goal_slices, axis=1)
-        return np.where(keep, real, future).astype(future.dtype, copy=False)
 
     def add_episode(self, episode: dict[str, np.ndarray]) -> None:
         """Add one stored episode (``obs, achieved_goal, desired_goal`` of length H+1, ``actions``, ``rewards``

@@ -1,24 +1,17 @@
-"""TATD's curriculum (the paper's Algorithm 1 and eq. 1) and the callbacks that wire training to the runner.
+"""TATD's curriculum (the paper's Algorithm 1 and eq. 1): the stages, and delta's schedule inside each.
 
-Task and delta change on every sub-env at once, through ``env_method`` (SB3's recommended curriculum
-pattern), and only at cycle boundaries, after the cycle's updates: no episode mixes two tasks, the first
-episodes of a stage are drawn under its task, and every update runs under the task and delta its cycle's
-data was collected with.
+``methods.callbacks.CurriculumCallback`` applies it: task and delta change on every sub-env at once, and
+only at cycle boundaries, after the cycle's updates: no episode mixes two tasks, the first episodes of a
+stage are drawn under its task, and every update runs under the task and delta its cycle's data was
+collected with.
 """
 
 from __future__ import annotations
 
-from collections import deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
-
-import envs
-from methods.base import CheckpointFn
-from methods.policy import SB3Policy
 
 
 def delta_schedule(i: int, anneal_iters: int, d0: float, dn: float) -> float:
@@ -117,122 +110,3 @@ class Curriculum:
             self.converged = False
             return True
         return False
-
-
-class TrainingCallback(BaseCallback):
-    """Applies the curriculum at cycle ends and hands the policy to the runner every ``eval_interval``."""
-
-    def __init__(
-        self,
-        eval_interval: int,
-        on_checkpoint: CheckpointFn | None,
-        curriculum: Curriculum | None = None,
-        task: str = "T",
-    ) -> None:
-        super().__init__()
-        self.eval_interval = eval_interval
-        self.on_checkpoint = on_checkpoint
-        self.curriculum = curriculum
-        self.task = task
-        self.next_eval = eval_interval
-        self.last_eval_step = -1
-        self.history: list[dict[str, Any]] = []
-        self.moved_cube2: deque[bool] = deque(maxlen=100)
-        """Whether each of the last 100 finished training episodes moved cube 2 (two-cube envs only)."""
-        self.stop: Any = None
-        """Truthy when training should stop at the next cycle start (a :class:`methods.state.StopRequest`)."""
-        self.stopped = False
-        """Whether training stopped on :attr:`stop`, at a cycle boundary, before the budget ended."""
-        self.on_stage_end: Callable[[str], object] | None = None
-        """Called with a finished stage's task at the start of the next cycle, once the last cycle's updates
-        are done (where a saved state is whole), e.g. to keep a snapshot of the state at the switch."""
-        self._cycle_start = True
-        self.cycle_successes: list[bool] = []
-        """Successes (at the training delta) of the training episodes finished in the current cycle."""
-        self._collected = False
-        """Whether a cycle was collected since the last curriculum step (none yet after a (re)start)."""
-
-    def _apply(self) -> None:
-        if self.curriculum is not None:
-            self.training_env.env_method("set_task", self.curriculum.stage.task)
-            self.training_env.env_method("set_difficulty", self.curriculum.delta)
-
-    def _on_training_start(self) -> None:
-        self._apply()
-
-    @property
-    def stage(self) -> str:
-        """The task being trained: the curriculum's current stage, else the run's task."""
-        return self.curriculum.stage.task if self.curriculum else self.task
-
-    def extras(self) -> dict[str, Any]:
-        model: Any = self.model
-        out: dict[str, Any] = {
-            "stage": self.stage,
-            "delta": self.curriculum.delta if self.curriculum else None,
-        }
-        if len(model.ep_success_buffer):
-            out["train_success"] = float(np.mean(model.ep_success_buffer))
-        if self.moved_cube2:
-            out["train_moved_cube2"] = float(np.mean(self.moved_cube2))
-        out.update(getattr(model, "last_train_stats", {}))
-        return out
-
-    def checkpoint(self) -> None:
-        step = self.num_timesteps
-        extras = self.extras()
-        metrics = self.on_checkpoint(step, SB3Policy(self.model.policy), extras) if self.on_checkpoint else None
-        self.history.append({"step": step, **extras, **(metrics or {})})
-        if self.curriculum is not None:
-            self.curriculum.observe(metrics)
-        self.last_eval_step = step
-
-    def _on_step(self) -> bool:
-        if self._cycle_start and self.stop:
-            # the first step of a cycle: its transitions are not stored yet, so the buffer holds whole
-            # episodes and the last cycle's updates are done; the step is taken back from the count
-            self.model.num_timesteps -= self.training_env.num_envs
-            self.num_timesteps = self.model.num_timesteps
-            self.stopped = True
-            return False
-        self._cycle_start = False
-        dones = self.locals["dones"]
-        if dones.any():  # every step passes here: look at the infos only where an episode ended
-            for i in np.flatnonzero(dones):
-                info = self.locals["infos"][i]
-                if "moved_cube2" in info:
-                    self.moved_cube2.append(info["moved_cube2"] > envs.MOVED)
-                if "is_success" in info:
-                    self.cycle_successes.append(bool(info["is_success"]))
-        if self.num_timesteps >= self.next_eval:
-            self.checkpoint()
-            while self.next_eval <= self.num_timesteps:
-                self.next_eval += self.eval_interval
-        return True
-
-    def _on_rollout_start(self) -> None:
-        # A cycle ends here, after its gradient steps (SB3 trains between a rollout's end and the next
-        # one's start), so every update runs under the task and delta its data was collected with.
-        if self._collected and self.curriculum is not None:
-            task = self.stage
-            switched = self.curriculum.end_cycle(self.num_timesteps, self.cycle_successes)
-            self.cycle_successes = []
-            if switched:
-                if self.on_stage_end is not None:
-                    self.on_stage_end(task)
-                self._apply()
-                # the vec env auto-reset its envs inside the cycle's last step, under the old task: draw
-                # the next episodes again, so the new stage's first episodes are the new task's
-                model: Any = self.model
-                model._last_obs = self.training_env.reset()
-            else:
-                self._apply()
-        self._collected = False
-
-    def _on_rollout_end(self) -> None:
-        self._cycle_start = True
-        self._collected = True
-
-    def _on_training_end(self) -> None:
-        if not self.stopped and self.last_eval_step != self.num_timesteps:
-            self.checkpoint()

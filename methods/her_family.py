@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -18,11 +19,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import envs
 from envs import seeds
+from envs.levers import PLACED_CUBES, PlacedStart
 from methods import checks, state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted
-from methods.buffer import CurriculumHerBuffer, ShapingFn
+from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
+from methods.callbacks import TrainingCallbacks
 from methods.core import HerDDPG
-from methods.curriculum import Curriculum, Stage, SuccessRule, TrainingCallback
+from methods.curriculum import Curriculum, Stage, SuccessRule
 from methods.network import FixedMeanStd, policy_kwargs
 from methods.policy import SB3Policy
 
@@ -132,11 +135,10 @@ class HerConfig:
     placed_start: float = 0.0
     """Probability that a training episode of A2 or T starts with cube 1 already on its target, leaving
     only cube 2 to place (a reset to a demonstration's midway state, after Nair et al.'s resets to demo
-    states). Evaluation always uses the standard reset. 0: the standard reset only."""
+    states; the wrapper ``envs.levers.PlacedStart``). Evaluation always uses the standard reset. 0: off."""
     placed_cube: str = "cube1"
-    """Which cube a placed start places (``envs.TwoCubeEnv``): "cube1", or "either", a lever after Lanier et
-    al.'s resets with blocks placed: on A2 cube 1 or cube 2 at random (on T cube 1: an air target holds no
-    cube)."""
+    """Which cube a placed start places: "cube1", or "either", a lever after Lanier et al.'s resets with
+    blocks placed: on A2 cube 1 or cube 2 at random (on T cube 1: an air target holds no cube)."""
     reward: str = "sparse"
     """Training reward of the two-cube tasks: "sparse", the paper's eq. (5)/(6); or "per_cube", a working
     variant (not the paper's) that pays each required cube's share, so placing cube 1 alone earns -0.5 on
@@ -224,24 +226,24 @@ def _check_levers(config: HerConfig) -> None:
     checks.integers(config, 1, "delta_rungs", "delta_window")
     checks.within(config, "swap_cubes", 0.0, 1.0)
     checks.one_of(config, "goal_norm", ("running", "workspace"))
-    checks.one_of(config, "placed_cube", ("cube1", "either"))
+    checks.one_of(config, "placed_cube", PLACED_CUBES)
 
 
-ENV_LEVERS = ("placed_start", "reward", "layout", "placed_cube")
+ENV_LEVERS = ("reward", "layout")
 """Settings that are the training env's own (``TwoCubeEnv`` arguments)."""
-TWO_CUBE_LEVERS = (*ENV_LEVERS, "goal_norm", "relabel", "swap_cubes")
+TWO_CUBE_LEVERS = (*ENV_LEVERS, "placed_start", "placed_cube", "goal_norm", "relabel", "swap_cubes")
 """Settings that only the two-cube tasks can take."""
 
 
 def lever_buffer_kwargs(cfg: HerConfig, reward_env: Any) -> dict[str, Any]:
-    """The replay buffer's arguments for the relabelling and symmetry levers (none when both are off)."""
+    """The replay buffer's sampler strategies for the relabelling and symmetry levers (none when both are
+    off), each active only on the tasks whose reward counts both cubes (read from the env at sample time)."""
     kwargs: dict[str, Any] = {}
-    symmetric = lambda: reward_env.task in envs.SYMMETRIC_TASKS  # noqa: E731  (the tasks whose reward counts both cubes)
+    symmetric = lambda: reward_env.task in envs.SYMMETRIC_TASKS  # noqa: E731
     if cfg.swap_cubes > 0.0:
-        kwargs["swap"] = (cfg.swap_cubes, envs.CUBE_SWAP_OBS, envs.CUBE_SWAP_GOAL, symmetric)
+        kwargs["transforms"] = [SwapSlots(cfg.swap_cubes, envs.CUBE_SWAP_OBS, envs.CUBE_SWAP_GOAL, symmetric)]
     if cfg.relabel == "per_cube":
-        kwargs["goal_slices"] = 2
-        kwargs["slices_when"] = symmetric
+        kwargs["relabel"] = PerSliceRelabel(2, when=symmetric)
     return kwargs
 
 
@@ -314,6 +316,9 @@ class HerFamilyMethod(Method):
             seed=seed,
             vec_env_cls=DummyVecEnv,
             env_kwargs=env_kwargs,
+            wrapper_class=partial(PlacedStart, probability=cfg.placed_start, cube=cfg.placed_cube)
+            if cfg.placed_start > 0.0
+            else None,
         )
         H = horizon(vec_env)
         gamma = cfg.gamma or 1.0 - 1.0 / H
@@ -421,17 +426,17 @@ class HerFamilyMethod(Method):
             )
         setup = state.clock()  # the run's clock counts its setup too, as the caller's (`tatd train`'s) does
         model, curriculum = self.build(task, budget, seed, work)
-        callback = TrainingCallback(budget.eval_interval, on_checkpoint, curriculum, task=task)
+        callback = TrainingCallbacks(budget.eval_interval, on_checkpoint, curriculum, task=task)
         resumed = work is not None and state.saved_progress(work) is not None
         if not resumed and self.config.init_from:
             state.warm_start(model, self.config.init_from)
         before = state.load(model, callback, work) if resumed and work is not None else 0.0
         elapsed = state.clock(before + setup())
         if work is not None and self.config.stage_snapshots:
-            callback.on_stage_end = lambda stage: state.snapshot(model, callback, work, stage, elapsed())
+            callback.schedule.on_stage_end = lambda stage: state.snapshot(model, callback, work, stage, elapsed())
         remaining = budget.total_steps - model.num_timesteps
         with state.stop_on_signals() if work is not None else contextlib.nullcontext() as stop:
-            callback.stop = stop
+            callback.stop.request = stop
             if remaining > 0:
                 model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=not resumed)
         self.model, self.history = model, callback.history

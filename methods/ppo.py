@@ -9,14 +9,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs
 from methods import checks
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy
-from methods.curriculum import TrainingCallback
+from methods.callbacks import TrainingCallbacks
 from methods.her_family import horizon
 from methods.network import GoalNormalizer, policy_kwargs
 from methods.policy import SB3Policy
@@ -131,7 +131,9 @@ class PPOMethod(Method):
             seed=seed,
             device="cpu",
         )
-        training = TrainingCallback(budget.eval_interval, on_checkpoint, None, task=task)
-        model.learn(budget.total_steps, callback=CallbackList([NormalizerCallback(cfg.norm_eps), training]))
+        training = TrainingCallbacks(
+            budget.eval_interval, on_checkpoint, task=task, before=[NormalizerCallback(cfg.norm_eps)]
+        )
+        model.learn(budget.total_steps, callback=training)
         self.model, self.history = model, training.history
         return SB3Policy(model.policy)

@@ -68,7 +68,8 @@ def saved_progress(workdir: str | Path) -> dict[str, Any] | None:
 
 
 def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Path:
-    """Write the state of ``model`` (a :class:`~methods.core.HerDDPG`) and its ``TrainingCallback``."""
+    """Write the state of ``model`` (a :class:`~methods.core.HerDDPG`) and of its callbacks (a
+    :class:`methods.callbacks.TrainingCallbacks`: each callback's ``STATE``, and the curriculum's)."""
     final, tmp, old = _siblings(workdir)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -95,7 +96,7 @@ def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Pa
         "curriculum": None
         if cur is None
         else {k: getattr(cur, k) for k in ("k", "cycle", "stage_start", "converged", "rung", "recent")},
-        "callback": {k: getattr(callback, k) for k in ("next_eval", "last_eval_step", "history", "moved_cube2")},
+        "callbacks": callback.state(),
         "numpy_rng": np.random.get_state(),
         "torch_rng": th.get_rng_state(),
         "lineage": model.lineage,
@@ -110,6 +111,14 @@ def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Pa
     tmp.rename(final)
     shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def _one_callback(saved: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """A state saved before the callbacks were split (one ``TrainingCallback``) as the split callbacks' parts."""
+    return {
+        "checkpoints": {k: saved[k] for k in ("next_eval", "last_eval_step", "history")},
+        "diagnostics": {"moved_cube2": saved["moved_cube2"]},
+    }
 
 
 SNAPSHOTS = "stages"
@@ -150,8 +159,7 @@ def load(model: Any, callback: Any, workdir: str | Path) -> float:
             setattr(cur, key, value)
         model.env.env_method("set_task", cur.stage.task)
         model.env.env_method("set_difficulty", cur.delta)
-    for key, value in progress["callback"].items():
-        setattr(callback, key, value)
+    callback.load_state(progress["callbacks"] if "callbacks" in progress else _one_callback(progress["callback"]))
     np.random.set_state(progress["numpy_rng"])
     th.set_rng_state(progress["torch_rng"])
     model.env.seed(int(np.random.randint(0, 2**31 - 1)))  # fresh episodes, the same for the same state

@@ -183,6 +183,13 @@ HELD = 0.03
 """Cube 1 counts as held at the end when it is within 3 cm of the grip point with the fingers closed on it."""
 
 
+def _placed_env(probability: float, task: str) -> Any:
+    from envs import make_env
+    from envs.levers import PlacedStart
+
+    return PlacedStart(make_env(task), probability)
+
+
 def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
     """A two-cube policy on the same episodes under :data:`PROBES`, through the evaluation routine, one row
     each: success at 0.5 cm, cube 1 on its target (< 0.5 cm) and held at the last step, cube 2's median final
@@ -199,7 +206,8 @@ def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
 
     rows = []
     for name, task, placed in PROBES:
-        evaluator = Evaluator(task, factory=partial(make_env, placed_start=placed))
+        factory = partial(_placed_env, placed) if placed else make_env
+        evaluator = Evaluator(task, factory=factory)
         try:
             records = evaluator.episodes(policy, n, REFERENCE_EVAL if seed is None else seed)
         finally:

@@ -10,6 +10,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from envs import ENV_IDS, NOMINAL_DELTA, OBS_CUBE1_POS, OBS_CUBE2_POS, OBS_DIM, TASKS, make_env, render_frames
+from envs.levers import PlacedStart
 from envs.two_cube import AIR_HEIGHT, MIN_SEPARATION, TwoCubeEnv, per_cube_reward, sparse_reward, success
 
 
@@ -166,7 +167,7 @@ def test_layout(task: str) -> None:
 @pytest.mark.parametrize("task", TASKS)
 def test_placed_start(task: str) -> None:
     """placed_start=1 puts cube 1 on its target in A2 and T (A1 is untouched); 0 keeps the standard layout."""
-    standard, placed = TwoCubeEnv(task=task), TwoCubeEnv(task=task, placed_start=1.0)
+    standard, placed = TwoCubeEnv(task=task), PlacedStart(TwoCubeEnv(task=task), 1.0)
     for seed in range(10):
         obs, _ = standard.reset(seed=seed)
         obs_p, _ = placed.reset(seed=seed)
@@ -179,9 +180,9 @@ def test_placed_start(task: str) -> None:
             assert np.linalg.norm(cubes[0] - goal[0]) < 1e-6
             _, _, _, _, info = placed.step(np.zeros(4, dtype=np.float32))
             assert info["dist_cube1"] < 0.005 and info["is_success_nominal"] == 0.0  # cube 2 is still to place
-    _assert_same(_rollout(TwoCubeEnv(task=task, placed_start=0.0), 3, 5), _rollout(standard, 3, 5))
+    _assert_same(_rollout(PlacedStart(TwoCubeEnv(task=task), 0.0), 3, 5), _rollout(standard, 3, 5))
     with pytest.raises(ValueError, match="placed_start"):
-        TwoCubeEnv(task=task, placed_start=1.5)
+        PlacedStart(TwoCubeEnv(task=task), 1.5)
 
 
 def test_set_task_and_difficulty_on_every_subprocess() -> None:

@@ -6,13 +6,15 @@ from typing import Any
 
 import numpy as np
 import pytest
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 import envs
 import methods
+from envs.levers import PlacedStart
 from envs.two_cube import MIN_SEPARATION, TwoCubeEnv
 from methods.base import Budget
-from methods.buffer import CurriculumHerBuffer
-from methods.curriculum import TrainingCallback
+from methods.buffer import CurriculumHerBuffer, PerSliceRelabel
+from methods.callbacks import TrainingCallbacks
 from protocols.trials import resolved_config
 
 TINY_HER = {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 1, "batch_per_env": 32, "buffer_size": 2_000}
@@ -31,7 +33,7 @@ def _indexed_buffer(goal_slices: int) -> CurriculumHerBuffer:
         n_sampled_goal=4,  # type: ignore[arg-type]
         goal_selection_strategy="future",
         compute_reward=lambda ag, g: np.zeros(len(ag), dtype=np.float32),
-        goal_slices=goal_slices,
+        relabel=PerSliceRelabel(goal_slices) if goal_slices > 1 else None,
     )
     buf.add_episode(_indexed_episode())
     return buf
@@ -140,6 +142,18 @@ def test_fetch_layout_reaches_the_training_envs_only() -> None:
     assert envs.make_env("A2").unwrapped.layout == "separated"  # what every evaluation builds
 
 
+def test_placed_start_wraps_the_training_envs_only_and_only_when_set() -> None:
+    for placed, wrapped in ((0.0, False), (0.5, True)):
+        method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["A2"], "placed_start": placed})
+        model, _ = method.build("A2", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
+        env = model.get_env().envs[0]
+        assert isinstance(env, PlacedStart) == wrapped
+        if wrapped:
+            assert (env.probability, env.cube) == (0.5, "cube1")
+            model.get_env().env_method("set_task", "T")  # the curriculum's calls reach the env through it
+            assert env.unwrapped.task == "T"
+
+
 def test_levers_unset_leave_trial_ids_alone_and_set_change_them() -> None:
     plain = resolved_config("tatd_her", {})
     assert "relabel" not in plain and "layout" not in plain
@@ -233,14 +247,20 @@ def test_success_rule_reads_the_training_episodes_of_a_run() -> None:
     assert calls == pytest.approx([1.0, 0.75, 0.5, 0.5])
 
 
-class _StatsAtSwitchToT(TrainingCallback):
-    """Records the goal statistics (the normaliser's and the networks') at the start of T's first cycle."""
+class _StatsAtSwitchToT(BaseCallback):
+    """Records the goal statistics (the normaliser's and the networks') at the start of T's first cycle,
+    after the training callbacks ``of`` moved the envs there."""
 
-    seen: list
+    def __init__(self, of: TrainingCallbacks) -> None:
+        super().__init__()
+        self.of = of
+        self.seen: list = []
+
+    def _on_step(self) -> bool:
+        return True
 
     def _on_rollout_start(self) -> None:
-        super()._on_rollout_start()
-        if self.stage == "T" and not self.seen:
+        if self.of.stage == "T" and not self.seen:
             model: Any = self.model
             ext = model.actor.features_extractor
             self.seen.append(
@@ -257,9 +277,9 @@ def test_goal_statistics_after_a_switch_to_t_clip_air_targets_unless_fixed_to_th
     for goal_norm in ("running", "workspace"):
         method = methods.make_method("tatd_her", {**TINY_HER, "goal_norm": goal_norm})
         model, curriculum = method.build("T", budget, seed=0, workdir=None)  # type: ignore[attr-defined]
-        callback = _StatsAtSwitchToT(10**9, None, curriculum)
-        callback.seen = []
-        model.learn(1200, callback=callback)
+        training = TrainingCallbacks(10**9, None, curriculum)
+        callback = _StatsAtSwitchToT(training)
+        model.learn(1200, callback=CallbackList([training, callback]))
         mean, std, used = callback.seen[0]
         np.testing.assert_allclose(used, std, rtol=1e-6)  # what the networks use
         rest = envs.TwoCubeEnv().height_offset
@@ -274,7 +294,7 @@ def test_goal_statistics_after_a_switch_to_t_clip_air_targets_unless_fixed_to_th
 def test_placed_cube_either_places_cube_1_or_cube_2_on_a2_and_cube_1_on_t() -> None:
     placed = {}
     for task in ("A2", "T"):
-        env = TwoCubeEnv(task=task, placed_start=1.0, placed_cube="either")
+        env = PlacedStart(TwoCubeEnv(task=task), 1.0, "either")
         counts = [0, 0]
         for seed in range(60):
             obs, _ = env.reset(seed=seed)
@@ -283,11 +303,13 @@ def test_placed_cube_either_places_cube_1_or_cube_2_on_a2_and_cube_1_on_t() -> N
             counts[int(np.argmin(dist))] += 1
         placed[task] = counts
     assert placed["T"] == [60, 0] and min(placed["A2"]) >= 15
-    standard = TwoCubeEnv(task="A2", placed_start=1.0)
+    standard = PlacedStart(TwoCubeEnv(task="A2"), 1.0)
     obs, _ = standard.reset(seed=0)
     assert np.linalg.norm(obs["achieved_goal"][:3] - obs["desired_goal"][:3]) < 1e-6  # default: cube 1
     with pytest.raises(ValueError, match="unknown placed_cube"):
-        TwoCubeEnv(placed_cube="cube2")
+        PlacedStart(TwoCubeEnv(), 1.0, "cube2")
+    with pytest.raises(ValueError, match="two-cube tasks only"):
+        PlacedStart(envs.make_env("FetchPush-v4"), 1.0)
 
 
 def test_per_cube_relabelling_leaves_a1_to_her_s_relabelling() -> None:

@@ -496,16 +496,16 @@ def test_a_budget_is_rounded_up_to_whole_cycles_and_tatd_train_says_so(
 @pytest.fixture
 def torch_threads_seen(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[int]]:
     """torch's thread count at the start of every ``learn`` of a method (after it built its model)."""
-    from methods.curriculum import TrainingCallback
+    from methods.callbacks import CurriculumCallback
 
     seen: list[int] = []
-    start = TrainingCallback._on_training_start
+    start = CurriculumCallback._on_training_start
 
-    def record(self: TrainingCallback) -> None:
+    def record(self: CurriculumCallback) -> None:
         seen.append(th.get_num_threads())
         start(self)
 
-    monkeypatch.setattr(TrainingCallback, "_on_training_start", record)
+    monkeypatch.setattr(CurriculumCallback, "_on_training_start", record)
     before = th.get_num_threads()
     yield seen
     th.set_num_threads(before)

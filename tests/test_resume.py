@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import shutil
 import signal
 import socket
@@ -18,7 +19,7 @@ import pytest
 import methods
 from methods import state
 from methods.base import Budget, TrainingInterrupted
-from methods.curriculum import TrainingCallback
+from methods.callbacks import TrainingCallbacks
 from protocols import store
 from protocols.evaluation import CheckpointEvaluator
 
@@ -55,7 +56,7 @@ def test_a_stopped_run_saves_everything_and_resumes_where_it_stopped(tmp_path: P
     # the saved state, loaded into a fresh build, is the stopped run's state
     fresh = methods.make_method("tatd_her", TINY)
     model, curriculum = fresh.build("T", BUDGET, 0, work)
-    callback = TrainingCallback(BUDGET.eval_interval, None, curriculum, task="T")
+    callback = TrainingCallbacks(BUDGET.eval_interval, None, curriculum, task="T")
     state.load(model, callback, work)
     old = first.model
     assert all(np.array_equal(v, params(old)[k]) for k, v in params(model).items())
@@ -67,7 +68,21 @@ def test_a_stopped_run_saves_everything_and_resumes_where_it_stopped(tmp_path: P
     np.testing.assert_array_equal(model.normalizer.obs.sum, old.normalizer.obs.sum)
     assert (model.num_timesteps, model._n_updates, model._episode_num) == (600, old._n_updates, old._episode_num)
     assert curriculum is not None and curriculum.stage.task == "A2" and curriculum.stage_start == 600
-    assert model.env.get_attr("task") == ["A2", "A2"] and callback.next_eval == 900
+    assert model.env.get_attr("task") == ["A2", "A2"] and callback.checkpoints.next_eval == 900
+    assert [h["step"] for h in callback.history] == [300, 600] and len(callback.diagnostics.moved_cube2) == 4
+
+    # a state saved before the callbacks were split (one dict of the one callback's attributes) loads alike
+    old_format = tmp_path / "old"
+    shutil.copytree(work, old_format)
+    pkl = state.state_dir(old_format) / "progress.pkl"
+    progress = pickle.loads(pkl.read_bytes())
+    parts = progress.pop("callbacks")
+    progress["callback"] = {**parts["checkpoints"], **parts["diagnostics"]}
+    pkl.write_bytes(pickle.dumps(progress))
+    model_b, curriculum_b = methods.make_method("tatd_her", TINY).build("T", BUDGET, 0, old_format)
+    callback_b = TrainingCallbacks(BUDGET.eval_interval, None, curriculum_b, task="T")
+    state.load(model_b, callback_b, old_format)
+    assert callback_b.state() == callback.state() and callback_b.stage == "A2"
 
     # resuming twice from the same state gives the same run; it goes on with A2, then T, and cleans up
     copy = tmp_path / "copy"

@@ -1,0 +1,267 @@
+"""The callbacks that wire training to the runner, one per concern, composed in one SB3 ``CallbackList``:
+
+- :class:`StopOnRequest`: a signal's stop, taken at a cycle boundary, where a saved state is whole;
+- :class:`CurriculumCallback`: TATD's task and delta (:class:`methods.curriculum.Curriculum`) at cycle ends;
+- :class:`TrainingDiagnostics`: what the training episodes did (success, cube 2 moved, the last update's losses);
+- :class:`Checkpoints`: the policy handed to the runner every ``eval_interval`` steps, and the history.
+
+:func:`training_callbacks` builds the list every method trains with. Each callback names the attributes
+that make up its part of a saved training state (``STATE``; :mod:`methods.state` saves and loads them).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+import envs
+from methods.base import CheckpointFn
+from methods.curriculum import Curriculum
+from methods.policy import SB3Policy
+
+
+class ExtrasSource(Protocol):
+    """A callback that adds entries to every checkpoint's extras (the runner stores them as columns)."""
+
+    def extras(self) -> dict[str, Any]: ...
+
+
+class StopOnRequest(BaseCallback):
+    """Stops training at the first step of a cycle once ``request`` is truthy (a :class:`methods.state.
+    StopRequest`): that step's transitions are not stored yet, so the buffer holds whole episodes and the
+    last cycle's updates are done. The step is taken back from the model's count. First in the list, so that
+    the other callbacks see the count taken back."""
+
+    STATE: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.request: Any = None
+        """Truthy when training should stop at the next cycle start."""
+        self.stopped = False
+        """Whether training stopped on :attr:`request`, before the budget ended."""
+        self._cycle_start = True
+
+    def _on_step(self) -> bool:
+        if self._cycle_start and self.request:
+            self.model.num_timesteps -= self.training_env.num_envs
+            self.num_timesteps = self.model.num_timesteps
+            self.stopped = True
+            return False
+        self._cycle_start = False
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self._cycle_start = True
+
+
+class CurriculumCallback(BaseCallback):
+    """Applies a :class:`~methods.curriculum.Curriculum` on every sub-env (``env_method``, SB3's curriculum
+    pattern) at cycle ends, after the cycle's gradient steps, so every update runs under the task and delta
+    its data was collected with; ``curriculum=None`` trains ``task`` throughout."""
+
+    STATE: ClassVar[tuple[str, ...]] = ()  # the curriculum's own state is saved beside (methods.state)
+
+    def __init__(self, curriculum: Curriculum | None, task: str) -> None:
+        super().__init__()
+        self.curriculum = curriculum
+        self.task = task
+        self.on_stage_end: Callable[[str], object] | None = None
+        """Called with a finished stage's task at the start of the next cycle, once the last cycle's updates
+        are done (where a saved state is whole), e.g. to keep a snapshot of the state at the switch."""
+        self.cycle_successes: list[bool] = []
+        """Successes (at the training delta) of the training episodes finished in the current cycle."""
+        self._collected = False
+        """Whether a cycle was collected since the last curriculum step (none yet after a (re)start)."""
+
+    @property
+    def stage(self) -> str:
+        """The task being trained: the curriculum's current stage, else the run's task."""
+        return self.curriculum.stage.task if self.curriculum else self.task
+
+    def _apply(self) -> None:
+        if self.curriculum is not None:
+            self.training_env.env_method("set_task", self.curriculum.stage.task)
+            self.training_env.env_method("set_difficulty", self.curriculum.delta)
+
+    def _on_training_start(self) -> None:
+        self._apply()
+
+    def _on_step(self) -> bool:
+        if self.curriculum is not None and self.locals["dones"].any():
+            for i in np.flatnonzero(self.locals["dones"]):
+                info = self.locals["infos"][i]
+                if "is_success" in info:
+                    self.cycle_successes.append(bool(info["is_success"]))
+        return True
+
+    def _on_rollout_start(self) -> None:
+        # A cycle ends here, after its gradient steps (SB3 trains between a rollout's end and the next one's start).
+        if self._collected and self.curriculum is not None:
+            task = self.stage
+            switched = self.curriculum.end_cycle(self.num_timesteps, self.cycle_successes)
+            self.cycle_successes = []
+            if switched and self.on_stage_end is not None:
+                self.on_stage_end(task)
+            self._apply()
+            if switched:
+                # the vec env auto-reset its envs inside the cycle's last step, under the old task: draw
+                # the next episodes again, so the new stage's first episodes are the new task's
+                model: Any = self.model
+                model._last_obs = self.training_env.reset()
+        self._collected = False
+
+    def _on_rollout_end(self) -> None:
+        self._collected = True
+
+    def extras(self) -> dict[str, Any]:
+        return {"stage": self.stage, "delta": self.curriculum.delta if self.curriculum else None}
+
+    def observe(self, metrics: Mapping[str, float] | None) -> None:
+        """Hand the runner's evaluation to the curriculum (a stage may end early on it)."""
+        if self.curriculum is not None:
+            self.curriculum.observe(metrics)
+
+
+class TrainingDiagnostics(BaseCallback):
+    """What the training episodes did, for the checkpoint rows: success at the training delta (SB3's
+    ``ep_success_buffer``), the share of the last 100 that moved cube 2 (envs whose infos report it), and
+    the last update's losses (``model.last_train_stats``, where the algorithm keeps them)."""
+
+    STATE: ClassVar[tuple[str, ...]] = ("moved_cube2",)
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.moved_cube2: deque[bool] = deque(maxlen=100)
+        """Whether each of the last 100 finished training episodes moved cube 2 (two-cube envs only)."""
+
+    def _on_step(self) -> bool:
+        dones = self.locals["dones"]
+        if dones.any():  # every step passes here: look at the infos only where an episode ended
+            for i in np.flatnonzero(dones):
+                info = self.locals["infos"][i]
+                if "moved_cube2" in info:
+                    self.moved_cube2.append(info["moved_cube2"] > envs.MOVED)
+        return True
+
+    def extras(self) -> dict[str, Any]:
+        model: Any = self.model
+        out: dict[str, Any] = {}
+        if len(model.ep_success_buffer):
+            out["train_success"] = float(np.mean(model.ep_success_buffer))
+        if self.moved_cube2:
+            out["train_moved_cube2"] = float(np.mean(self.moved_cube2))
+        out.update(getattr(model, "last_train_stats", {}))
+        return out
+
+
+class Checkpoints(BaseCallback):
+    """Hands the policy to the runner (``on_checkpoint``) every ``eval_interval`` steps and once at the end
+    (unless training was stopped), with the ``sources``' extras; the runner's metrics go to ``observers``
+    and, with the extras, into :attr:`history`."""
+
+    STATE: ClassVar[tuple[str, ...]] = ("next_eval", "last_eval_step", "history")
+
+    def __init__(
+        self,
+        eval_interval: int,
+        on_checkpoint: CheckpointFn | None,
+        sources: Sequence[ExtrasSource] = (),
+        observers: Sequence[Callable[[Mapping[str, float] | None], object]] = (),
+        stop: StopOnRequest | None = None,
+    ) -> None:
+        super().__init__()
+        self.eval_interval = eval_interval
+        self.on_checkpoint = on_checkpoint
+        self.sources = list(sources)
+        self.observers = list(observers)
+        self.stop = stop
+        self.next_eval = eval_interval
+        self.last_eval_step = -1
+        self.history: list[dict[str, Any]] = []
+
+    def checkpoint(self) -> None:
+        step = self.num_timesteps
+        extras: dict[str, Any] = {}
+        for source in self.sources:
+            extras.update(source.extras())
+        metrics = self.on_checkpoint(step, SB3Policy(self.model.policy), extras) if self.on_checkpoint else None
+        self.history.append({"step": step, **extras, **(metrics or {})})
+        for observe in self.observers:
+            observe(metrics)
+        self.last_eval_step = step
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self.next_eval:
+            self.checkpoint()
+            while self.next_eval <= self.num_timesteps:
+                self.next_eval += self.eval_interval
+        return True
+
+    def _on_training_end(self) -> None:
+        stopped = self.stop is not None and self.stop.stopped
+        if not stopped and self.last_eval_step != self.num_timesteps:
+            self.checkpoint()
+
+
+class TrainingCallbacks(CallbackList):
+    """The callbacks a method trains with, in their order (stop, curriculum, diagnostics, checkpoints), with
+    the members named; :meth:`state` and :meth:`load_state` are their parts of a saved training state."""
+
+    def __init__(
+        self,
+        eval_interval: int,
+        on_checkpoint: CheckpointFn | None,
+        curriculum: Curriculum | None = None,
+        task: str = "T",
+        before: Sequence[BaseCallback] = (),
+    ) -> None:
+        self.stop = StopOnRequest()
+        self.schedule = CurriculumCallback(curriculum, task)
+        self.diagnostics = TrainingDiagnostics()
+        self.checkpoints = Checkpoints(
+            eval_interval,
+            on_checkpoint,
+            sources=(self.schedule, self.diagnostics),
+            observers=(self.schedule.observe,),
+            stop=self.stop,
+        )
+        super().__init__([self.stop, *before, self.schedule, self.diagnostics, self.checkpoints])
+
+    @property
+    def curriculum(self) -> Curriculum | None:
+        return self.schedule.curriculum
+
+    @property
+    def stage(self) -> str:
+        return self.schedule.stage
+
+    @property
+    def history(self) -> list[dict[str, Any]]:
+        return self.checkpoints.history
+
+    @property
+    def stopped(self) -> bool:
+        return self.stop.stopped
+
+    def members(self) -> dict[str, StopOnRequest | CurriculumCallback | TrainingDiagnostics | Checkpoints]:
+        """The callbacks, by the name their part of a saved state goes under."""
+        return {
+            "stop": self.stop,
+            "schedule": self.schedule,
+            "diagnostics": self.diagnostics,
+            "checkpoints": self.checkpoints,
+        }
+
+    def state(self) -> dict[str, dict[str, Any]]:
+        return {name: {k: getattr(cb, k) for k in cb.STATE} for name, cb in self.members().items() if cb.STATE}
+
+    def load_state(self, saved: Mapping[str, Mapping[str, Any]]) -> None:
+        members = self.members()
+        for name, values in saved.items():
+            for key, value in values.items():
+                setattr(members[name], key, value)
