@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from methods.settings import CurriculumSettings
+
 
 def delta_schedule(i: int, anneal_iters: int, d0: float, dn: float) -> float:
     """Eq. (1): ``D_ki = (D_kn - D_k0) / I_k * i + D_k0`` for ``i <= I_k``, else ``D_kn``."""
@@ -71,6 +73,23 @@ class Curriculum:
         self.cycle = 0
         self.stage_start = 0
         self.converged = False
+
+    @classmethod
+    def from_settings(
+        cls, settings: CurriculumSettings, stage_steps: Mapping[str, int], cycle_steps: int
+    ) -> Curriculum:
+        """The curriculum of ``settings`` over the stages of ``stage_steps`` (task -> its env steps, in order),
+        delta annealed over ``anneal_fraction`` of each stage's cycles of ``cycle_steps``."""
+        rule = None
+        if settings.delta_rule == "success":
+            rule = SuccessRule(settings.delta_level, settings.delta_rungs, settings.delta_window)
+        return cls(
+            [Stage(t, s, int(settings.anneal_fraction * s / cycle_steps)) for t, s in stage_steps.items()],
+            settings.delta_start,
+            settings.delta_end,
+            settings.converge_threshold,
+            rule,
+        )
 
     @property
     def stage(self) -> Stage:

@@ -19,214 +19,43 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import envs
 from envs import seeds
-from envs.levers import PLACED_CUBES, PlacedStart
-from methods import checks, state
+from envs.levers import PlacedStart
+from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
 from methods.callbacks import TrainingCallbacks
 from methods.core import HerDDPG
-from methods.curriculum import Curriculum, Stage, SuccessRule
+from methods.curriculum import Curriculum
 from methods.network import FixedMeanStd, policy_kwargs
 from methods.policy import SB3Policy
+from methods.settings import CoreSettings, CurriculumSettings, DemoSettings, LeverSettings, RunSettings, field_names
+
+CONCERNS = (CoreSettings, CurriculumSettings, DemoSettings, LeverSettings, RunSettings)
+"""The settings classes a :class:`HerConfig` is made of, one per concern (``methods.settings``)."""
 
 
 @dataclass(frozen=True)
-class HerConfig:
-    """Settings of the DDPG+HER core (defaults: HER, baselines ``her/experiment/config.py``)."""
+class HerConfig(RunSettings, LeverSettings, DemoSettings, CurriculumSettings, CoreSettings):
+    """Settings of a method on the DDPG+HER core: every concern's (:data:`CONCERNS`) in one flat record, as a
+    protocol's keys name them. Extend it (a subclass with fields of its own) for a method of your own."""
 
-    n_envs: int = 8
-    """W: vectorised envs = emulated HER workers; each collects ``episodes_per_env`` episodes per cycle.
-    8 by measurement: one worker does not learn FetchPush in 300k steps, 8 do (results/README.md, "The core learns")."""
-    episodes_per_env: int = 2
-    """Episodes per env per training cycle (HER: 2 rollouts per worker)."""
-    gradient_steps: int = 40
-    """Gradient steps per cycle (HER: 40)."""
-    batch_per_env: int = 256
-    """Batch size per emulated worker; the batch is ``batch_per_env * n_envs`` (HER: 256 per worker)."""
-    buffer_size: int = 1_000_000
-    """Replay buffer capacity in transitions (HER: 1e6)."""
-    gamma: float = 0.0
-    """Discount; 0 means HER's ``1 - 1/H`` from the env's horizon H."""
-    tau: float = 0.05
-    """Polyak step of the target networks (HER: polyak 0.95)."""
-    polyak_per_cycle: bool = True
-    """Update the targets once per cycle, after its gradient steps (HER), not after every step (SB3)."""
-    actor_lr: float = 1e-3
-    """Actor learning rate (HER: 1e-3; the paper: 3e-4)."""
-    critic_lr: float = 1e-3
-    """Critic learning rate (HER: 1e-3; the paper: 1e-4)."""
-    action_l2: float = 1.0
-    """L2 penalty on the actor's actions (HER: 1.0)."""
-    clip_target: bool = True
-    """Clip critic targets to [-1/(1-gamma), 0] (HER)."""
-    random_eps: float = 0.3
-    """Probability of a uniformly random exploration action (HER: 0.3)."""
-    noise_eps: float = 0.2
-    """Std of the Gaussian exploration noise on the policy's action (HER: 0.2)."""
-    her_k: int = 4
-    """'future' relabelling ratio k (HER: 4, i.e. 80% of a batch relabelled); 0 disables HER."""
-    norm_eps: float = 0.01
-    """Floor of the normaliser's std (HER: 0.01)."""
-    norm_clip: float = 5.0
-    """Clip of normalised inputs (HER: 5)."""
-    bf16: bool = True
-    """Hidden layers of the update under bf16 autocast (outputs fp32); ~5x faster on AMX CPUs at batch 2048."""
-    shaping_scale: float = 0.0
-    """Scale of the potential-based shaping term (0: sparse reward only)."""
-    demos: int = 0
-    """Demonstration episodes from the scripted demonstrator (0: no demo buffer)."""
-    demo_batch: int = 128
-    """Demo transitions per batch when demos are used (Nair et al.: 128 of 1024)."""
-    bc_lambda1: float = 1e-3
-    """Weight of the Q term of the actor loss with demos (Nair et al.: 1e-3)."""
-    bc_lambda2: float = 1.0 / 128
-    """Weight of the behaviour-cloning loss (Nair et al.: 1/128)."""
-    q_filter: bool = True
-    """Apply the BC loss only where Q(s, a_demo) > Q(s, pi(s)) (Nair et al.)."""
-    stages: tuple[str, ...] = ("T",)
-    """Curriculum stages in order; the last one is the task trained until the budget ends."""
-    delta_start: float = envs.NOMINAL_DELTA
-    """D_k0 of eq. (1): the threshold at the start of each stage (0.005 = no annealing)."""
-    delta_end: float = envs.NOMINAL_DELTA
-    """D_kn of eq. (1): the nominal threshold each stage anneals to (0.5 cm)."""
-    anneal_fraction: float = 0.5
-    """I_k as a fraction of each stage's budget, in cycles (the paper does not give I_k)."""
-    delta_rule: str = "linear"
-    """How delta moves from ``delta_start`` to ``delta_end`` in a stage: "linear", eq. (1) over
-    ``anneal_fraction`` of the stage; or "success", a lever (not the paper's): one of ``delta_rungs`` steps
-    down whenever the training success at the current delta over ``delta_window`` episodes reaches
-    ``delta_level`` (``methods.curriculum.SuccessRule``)."""
-    delta_level: float = 0.3
-    """Training success that moves delta one step down ("success" rule). Training success includes
-    exploration noise: the A2 screen's best arm trained at 0.1-0.2 while its greedy 5 cm success rose to 0.5,
-    so a level of 0.5 would hold delta at 5 cm for good."""
-    delta_rungs: int = 20
-    """Equal steps from delta_start to delta_end ("success" rule)."""
-    delta_window: int = 64
-    """Training episodes since the last step that the success is measured over ("success" rule)."""
-    stage_shares: tuple[float, ...] = ()
-    """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
-    converge_threshold: float = 0.9
-    """A stage ends early once the runner's success on it at the nominal delta reaches this (in (0, 1])."""
     SET_ONLY: ClassVar[tuple[str, ...]] = (
-        "init_from",
-        "placed_start",
-        "reward",
-        "stage_snapshots",
-        "relabel",
-        "layout",
-        "swap_cubes",
+        *field_names(RunSettings),
+        *field_names(LeverSettings),
         "delta_rule",
         "delta_level",
         "delta_rungs",
         "delta_window",
-        "goal_norm",
-        "placed_cube",
     )
-    """Fields added after committed results: part of a trial's settings (and id) only when not default."""
+    """Fields added after committed results (the run and lever settings, and the success rule): part of a
+    trial's settings (and id) only when not default (``protocols.trials.resolved_config``)."""
     RETIRED: ClassVar[Mapping[str, tuple[Any, str]]] = RETIRED_THREADS
     """Fields removed after committed results: name -> (the value all of them had, where the setting went).
     A trial's settings (and id) still carry the value, so committed ids stand; setting one is an error."""
-    init_from: str = ""
-    """A saved training state to start from (a stopped run's ``state/`` folder or the folder holding it):
-    its networks, optimisers, normaliser and replay buffer, e.g. stage A2 from an A1-trained run. Step
-    counts, curriculum, checkpoints and random state start fresh. A relative path is from the working
-    directory of the trial (the runner's). Empty: from scratch."""
-    placed_start: float = 0.0
-    """Probability that a training episode of A2 or T starts with cube 1 already on its target, leaving
-    only cube 2 to place (a reset to a demonstration's midway state, after Nair et al.'s resets to demo
-    states; the wrapper ``envs.levers.PlacedStart``). Evaluation always uses the standard reset. 0: off."""
-    placed_cube: str = "cube1"
-    """Which cube a placed start places: "cube1", or "either", a lever after Lanier et al.'s resets with
-    blocks placed: on A2 cube 1 or cube 2 at random (on T cube 1: an air target holds no cube)."""
-    reward: str = "sparse"
-    """Training reward of the two-cube tasks: "sparse", the paper's eq. (5)/(6); or "per_cube", a working
-    variant (not the paper's) that pays each required cube's share, so placing cube 1 alone earns -0.5 on
-    A2 and T. Evaluation scores success at 0.5 cm either way."""
-    relabel: str = "joint"
-    """A lever (not the paper's): "joint" is HER's 'future' relabelling, the whole goal from one future
-    achieved goal; "per_cube" is multi-criteria HER (Lanier et al. 2019): each cube's goal slice of a
-    relabelled sample independently keeps its real target (probability 1/2) or takes that cube's future
-    position, so "cube 1 on its real target, cube 2 wherever it went" becomes a rewarded goal. On A2 and T
-    only, whose reward counts both cubes; A1 (eq. 5, cube 1 alone) keeps HER's relabelling, so A1 trains as
-    without the lever (the first recipe runs, at commit eadf87e, mixed on A1 too)."""
-    layout: str = "separated"
-    """A lever (not the paper's): how training episodes draw cubes and targets (``envs.LAYOUTS``):
-    "separated" keeps all four apart by 8 cm; "fetch" draws targets independently of the cubes, as
-    gymnasium-robotics' Fetch tasks do, so a cube may start near its own target. Evaluation always uses
-    the standard ("separated") reset."""
-    swap_cubes: float = 0.0
-    """A lever (not the paper's): probability that a sampled transition of A2 or T has its two cubes
-    exchanged, in the observation and in both goals, before its reward is computed (eq. 6 is symmetric in
-    the cubes), so what the flat network learns of one cube's slots it learns of the other's (A1's reward
-    counts cube 1 only, so A1 batches are left alone). 0: off."""
-    goal_norm: str = "running"
-    """Goal statistics of the normaliser: "running", HER's running mean and std of achieved and desired
-    goals; or "workspace", a lever (not the paper's): fixed statistics of the two-cube workspace
-    (``TwoCubeEnv.goal_workspace``), so that T's air targets are not clipped to one height by statistics
-    gathered on A1's and A2's table-top goals (std ~ the 1 cm floor in z)."""
-    stage_snapshots: bool = False
-    """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's
-    end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
-    Needs a workdir (the runner gives every trial one, ``METHOD/seed-S/work``); each copy holds the replay
-    buffer (up to ~1 GB)."""
 
     def __post_init__(self) -> None:
-        _check(self)
-
-
-def _check(config: HerConfig) -> None:
-    """Raise ``ValueError`` (one line naming the setting) for any field out of its range: every field."""
-    checks.integers(config, 1, "n_envs", "episodes_per_env", "gradient_steps", "batch_per_env", "buffer_size")
-    checks.integers(config, 1, "demo_batch")
-    checks.integers(config, 0, "her_k", "demos")
-    checks.within(config, "gamma", 0.0, 1.0, open_high=True)
-    checks.within(config, "tau", 0.0, 1.0, open_low=True)
-    checks.positive(config, "actor_lr", "critic_lr", "norm_eps", "norm_clip")
-    checks.non_negative(config, "action_l2", "noise_eps", "shaping_scale", "bc_lambda1", "bc_lambda2")
-    checks.within(config, "random_eps", 0.0, 1.0)
-    checks.within(config, "placed_start", 0.0, 1.0)
-    checks.within(config, "anneal_fraction", 0.0, 1.0)
-    checks.within(config, "converge_threshold", 0.0, 1.0, open_low=True)
-    checks.flags(config, "polyak_per_cycle", "clip_target", "bf16", "q_filter", "stage_snapshots")
-    _check_curriculum(config)
-    _check_levers(config)
-    checks.one_of(config, "relabel", ("joint", "per_cube"))
-    checks.one_of(config, "layout", envs.LAYOUTS)
-    checks.one_of(config, "reward", tuple(envs.REWARDS))
-    if not isinstance(config.init_from, str) or config.init_from != config.init_from.strip():
-        raise ValueError(f"init_from must be a path without surrounding blanks (empty: none), got {config.init_from!r}")
-
-
-def _check_curriculum(config: HerConfig) -> None:
-    """``stages``, ``stage_shares``, ``delta_start`` and ``delta_end``."""
-    if not isinstance(config.stages, (tuple, list)) or not config.stages:
-        raise ValueError(f"stages must be a non-empty list of tasks {envs.TASKS}, got {config.stages!r}")
-    for task in config.stages:
-        if task not in envs.TASKS:
-            raise ValueError(f"stages: unknown curriculum stage {task!r}; expected one of {envs.TASKS}")
-    if len(set(config.stages)) != len(config.stages):
-        raise ValueError(f"stages must not repeat a task, got {list(config.stages)}")
-    shares = config.stage_shares
-    if not isinstance(shares, (tuple, list)) or not all(
-        not isinstance(s, bool) and isinstance(s, (int, float)) and 0 < s < float("inf") for s in shares
-    ):
-        raise ValueError(f"stage_shares must be a list of positive numbers, got {shares!r}")
-    if shares and len(shares) != len(config.stages):
-        raise ValueError("stage_shares must have one entry per stage")
-    checks.positive(config, "delta_start", "delta_end")
-    if not config.delta_end <= config.delta_start:
-        raise ValueError(f"need delta_end <= delta_start, got {config.delta_end} > {config.delta_start}")
-
-
-def _check_levers(config: HerConfig) -> None:
-    """The research levers' settings (issue #18)."""
-    checks.one_of(config, "delta_rule", ("linear", "success"))
-    checks.within(config, "delta_level", 0.0, 1.0, open_low=True)
-    checks.integers(config, 1, "delta_rungs", "delta_window")
-    checks.within(config, "swap_cubes", 0.0, 1.0)
-    checks.one_of(config, "goal_norm", ("running", "workspace"))
-    checks.one_of(config, "placed_cube", PLACED_CUBES)
+        for concern in CONCERNS:
+            concern.check(self)
 
 
 ENV_LEVERS = ("reward", "layout")
@@ -235,7 +64,7 @@ TWO_CUBE_LEVERS = (*ENV_LEVERS, "placed_start", "placed_cube", "goal_norm", "rel
 """Settings that only the two-cube tasks can take."""
 
 
-def lever_buffer_kwargs(cfg: HerConfig, reward_env: Any) -> dict[str, Any]:
+def lever_buffer_kwargs(cfg: LeverSettings, reward_env: Any) -> dict[str, Any]:
     """The replay buffer's sampler strategies for the relabelling and symmetry levers (none when both are
     off), each active only on the tasks whose reward counts both cubes (read from the env at sample time)."""
     kwargs: dict[str, Any] = {}
@@ -369,15 +198,7 @@ class HerFamilyMethod(Method):
         curriculum = None
         if two_cube:
             steps = self.stage_budgets(stages, budget)
-            curriculum = Curriculum(
-                [Stage(t, s, int(cfg.anneal_fraction * s / cycle_steps)) for t, s in zip(stages, steps, strict=True)],
-                cfg.delta_start,
-                cfg.delta_end,
-                cfg.converge_threshold,
-                SuccessRule(cfg.delta_level, cfg.delta_rungs, cfg.delta_window)
-                if cfg.delta_rule == "success"
-                else None,
-            )
+            curriculum = Curriculum.from_settings(cfg, dict(zip(stages, steps, strict=True)), cycle_steps)
         return model, curriculum
 
     def stage_budgets(self, stages: tuple[str, ...], budget: Budget) -> list[int]:

@@ -234,11 +234,6 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "norm_clip": [-5.0],
         "bf16": [0],
         "shaping_scale": [-1.0],
-        "demos": [-1],
-        "demo_batch": [0],
-        "bc_lambda1": [-1.0],
-        "bc_lambda2": [-1.0],
-        "q_filter": ["no"],
         "stages": [[], ["B"], ["A1", "A1"]],
         "delta_start": [0.0, -0.05, 0.001],  # 0.001: below delta_end (0.005)
         "delta_end": [0.0, -0.005, 0.01],  # 0.01: above delta_start (0.005)
@@ -249,7 +244,11 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "delta_window": [0, -4],
         "stage_shares": [[1.0, 2.0], [0.0], [-1.0]],  # [1.0, 2.0]: two shares for one stage
         "converge_threshold": [0.0, 1.5],
-        "init_from": [" runs/a1/state", 3],
+        "demos": [-1],
+        "demo_batch": [0],
+        "bc_lambda1": [-1.0],
+        "bc_lambda2": [-1.0],
+        "q_filter": ["no"],
         "placed_start": [-0.1, 1.5],
         "placed_cube": ["cube2"],
         "reward": ["dense"],
@@ -257,6 +256,7 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "layout": ["random"],
         "swap_cubes": [-0.1, 1.5],
         "goal_norm": ["batch"],
+        "init_from": [" runs/a1/state", 3],
         "stage_snapshots": ["true"],
     },
     methods.REGISTRY["ppo"].Config: {
@@ -297,6 +297,24 @@ def test_every_setting_out_of_range_is_refused_in_one_line_naming_it(config: typ
     assert message.startswith(f"method {name!r}: ") and field in message and "\n" not in message
     with pytest.raises(ValueError, match=field):  # the config checks itself, past the overrides' type checks
         config(**{field: tuple(value) if isinstance(value, list) else value})
+
+
+def test_the_config_is_its_concerns_settings_each_checking_its_own_fields() -> None:
+    """HerConfig is one settings class per concern, their fields apart (a protocol key names one concern),
+    and each concern refuses its own bad values when made alone."""
+    from methods.her_family import CONCERNS
+    from methods.settings import CurriculumSettings, DemoSettings, LeverSettings, RunSettings, field_names
+
+    names = [name for concern in CONCERNS for name in field_names(concern)]
+    assert len(names) == len(set(names)) and names == [f.name for f in dataclasses.fields(methods.HerConfig)]
+    for concern in CONCERNS:  # every field's bad values are refused by the concern that declares it
+        for field in field_names(concern):
+            value = BAD_SETTINGS[methods.HerConfig][field][0]
+            with pytest.raises(ValueError, match=field):
+                concern(**{field: tuple(value) if isinstance(value, list) else value})
+    assert set(methods.HerConfig.SET_ONLY) >= {*field_names(LeverSettings), *field_names(RunSettings)}
+    assert not set(methods.HerConfig.SET_ONLY) & {*field_names(DemoSettings), "stages", "delta_start"}
+    assert CurriculumSettings().delta_rule == methods.HerConfig().delta_rule == "linear"
 
 
 def test_settings_at_the_ends_of_their_ranges_are_accepted() -> None:

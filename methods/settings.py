@@ -1,0 +1,250 @@
+"""The settings of the DDPG+HER methods, one frozen dataclass per concern, each checking its own fields:
+
+- :class:`CoreSettings`: the DDPG+HER core every method of the family shares;
+- :class:`CurriculumSettings`: TATD's stages and delta schedule;
+- :class:`DemoSettings`: the demonstrations of ``overcoming`` (Nair et al. 2018);
+- :class:`LeverSettings`: issue #18's research levers, off by default;
+- :class:`RunSettings`: warm starts and stage snapshots.
+
+``methods.her_family.HerConfig`` is all of them in one flat record: the keys a protocol or ``--set`` names (a
+field's name says its concern), and what a trial's id is made from. A component takes the concern it uses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import envs
+from envs.levers import PLACED_CUBES
+from methods import checks
+
+
+def field_names(concern: type) -> tuple[str, ...]:
+    """The fields a settings class declares itself (not those of the classes it extends)."""
+    return tuple(f.name for f in dataclasses.fields(concern) if f.name in concern.__annotations__)
+
+
+@dataclass(frozen=True)
+class CoreSettings:
+    """The DDPG+HER core (defaults: HER, baselines ``her/experiment/config.py``), shared by every method of the
+    family; ``shaping_scale`` is the reward term of ``reward_shaping``."""
+
+    n_envs: int = 8
+    """W: vectorised envs = emulated HER workers; each collects ``episodes_per_env`` episodes per cycle.
+    8 by measurement: one worker does not learn FetchPush in 300k steps, 8 do (results/README.md, "The core learns")."""
+    episodes_per_env: int = 2
+    """Episodes per env per training cycle (HER: 2 rollouts per worker)."""
+    gradient_steps: int = 40
+    """Gradient steps per cycle (HER: 40)."""
+    batch_per_env: int = 256
+    """Batch size per emulated worker; the batch is ``batch_per_env * n_envs`` (HER: 256 per worker)."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity in transitions (HER: 1e6)."""
+    gamma: float = 0.0
+    """Discount; 0 means HER's ``1 - 1/H`` from the env's horizon H."""
+    tau: float = 0.05
+    """Polyak step of the target networks (HER: polyak 0.95)."""
+    polyak_per_cycle: bool = True
+    """Update the targets once per cycle, after its gradient steps (HER), not after every step (SB3)."""
+    actor_lr: float = 1e-3
+    """Actor learning rate (HER: 1e-3; the paper: 3e-4)."""
+    critic_lr: float = 1e-3
+    """Critic learning rate (HER: 1e-3; the paper: 1e-4)."""
+    action_l2: float = 1.0
+    """L2 penalty on the actor's actions (HER: 1.0)."""
+    clip_target: bool = True
+    """Clip critic targets to [-1/(1-gamma), 0] (HER)."""
+    random_eps: float = 0.3
+    """Probability of a uniformly random exploration action (HER: 0.3)."""
+    noise_eps: float = 0.2
+    """Std of the Gaussian exploration noise on the policy's action (HER: 0.2)."""
+    her_k: int = 4
+    """'future' relabelling ratio k (HER: 4, i.e. 80% of a batch relabelled); 0 disables HER."""
+    norm_eps: float = 0.01
+    """Floor of the normaliser's std (HER: 0.01)."""
+    norm_clip: float = 5.0
+    """Clip of normalised inputs (HER: 5)."""
+    bf16: bool = True
+    """Hidden layers of the update under bf16 autocast (outputs fp32); ~5x faster on AMX CPUs at batch 2048."""
+    shaping_scale: float = 0.0
+    """Scale of the potential-based shaping term (0: sparse reward only)."""
+
+    def check(self) -> None:
+        """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
+        checks.integers(self, 1, "n_envs", "episodes_per_env", "gradient_steps", "batch_per_env", "buffer_size")
+        checks.integers(self, 0, "her_k")
+        checks.within(self, "gamma", 0.0, 1.0, open_high=True)
+        checks.within(self, "tau", 0.0, 1.0, open_low=True)
+        checks.positive(self, "actor_lr", "critic_lr", "norm_eps", "norm_clip")
+        checks.non_negative(self, "action_l2", "noise_eps", "shaping_scale")
+        checks.within(self, "random_eps", 0.0, 1.0)
+        checks.flags(self, "polyak_per_cycle", "clip_target", "bf16")
+
+    def __post_init__(self) -> None:
+        self.check()
+
+
+@dataclass(frozen=True)
+class CurriculumSettings:
+    """TATD's curriculum: the stages and the schedule of delta inside each (eq. 1, or the success rule)."""
+
+    stages: tuple[str, ...] = ("T",)
+    """Curriculum stages in order; the last one is the task trained until the budget ends."""
+    delta_start: float = envs.NOMINAL_DELTA
+    """D_k0 of eq. (1): the threshold at the start of each stage (0.005 = no annealing)."""
+    delta_end: float = envs.NOMINAL_DELTA
+    """D_kn of eq. (1): the nominal threshold each stage anneals to (0.5 cm)."""
+    anneal_fraction: float = 0.5
+    """I_k as a fraction of each stage's budget, in cycles (the paper does not give I_k)."""
+    delta_rule: str = "linear"
+    """How delta moves from ``delta_start`` to ``delta_end`` in a stage: "linear", eq. (1) over
+    ``anneal_fraction`` of the stage; or "success", a lever (not the paper's): one of ``delta_rungs`` steps
+    down whenever the training success at the current delta over ``delta_window`` episodes reaches
+    ``delta_level`` (``methods.curriculum.SuccessRule``)."""
+    delta_level: float = 0.3
+    """Training success that moves delta one step down ("success" rule). Training success includes
+    exploration noise: the A2 screen's best arm trained at 0.1-0.2 while its greedy 5 cm success rose to 0.5,
+    so a level of 0.5 would hold delta at 5 cm for good."""
+    delta_rungs: int = 20
+    """Equal steps from delta_start to delta_end ("success" rule)."""
+    delta_window: int = 64
+    """Training episodes since the last step that the success is measured over ("success" rule)."""
+    stage_shares: tuple[float, ...] = ()
+    """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
+    converge_threshold: float = 0.9
+    """A stage ends early once the runner's success on it at the nominal delta reaches this (in (0, 1])."""
+
+    def check(self) -> None:
+        """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
+        if not isinstance(self.stages, (tuple, list)) or not self.stages:
+            raise ValueError(f"stages must be a non-empty list of tasks {envs.TASKS}, got {self.stages!r}")
+        for task in self.stages:
+            if task not in envs.TASKS:
+                raise ValueError(f"stages: unknown curriculum stage {task!r}; expected one of {envs.TASKS}")
+        if len(set(self.stages)) != len(self.stages):
+            raise ValueError(f"stages must not repeat a task, got {list(self.stages)}")
+        shares = self.stage_shares
+        if not isinstance(shares, (tuple, list)) or not all(
+            not isinstance(s, bool) and isinstance(s, (int, float)) and 0 < s < float("inf") for s in shares
+        ):
+            raise ValueError(f"stage_shares must be a list of positive numbers, got {shares!r}")
+        if shares and len(shares) != len(self.stages):
+            raise ValueError("stage_shares must have one entry per stage")
+        checks.positive(self, "delta_start", "delta_end")
+        if not self.delta_end <= self.delta_start:
+            raise ValueError(f"need delta_end <= delta_start, got {self.delta_end} > {self.delta_start}")
+        checks.within(self, "anneal_fraction", 0.0, 1.0)
+        checks.within(self, "converge_threshold", 0.0, 1.0, open_low=True)
+        checks.one_of(self, "delta_rule", ("linear", "success"))
+        checks.within(self, "delta_level", 0.0, 1.0, open_low=True)
+        checks.integers(self, 1, "delta_rungs", "delta_window")
+
+    def __post_init__(self) -> None:
+        self.check()
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """Demonstrations (Nair et al. 2018, ``overcoming``): a buffer of scripted episodes and the BC loss."""
+
+    demos: int = 0
+    """Demonstration episodes from the scripted demonstrator (0: no demo buffer)."""
+    demo_batch: int = 128
+    """Demo transitions per batch when demos are used (Nair et al.: 128 of 1024)."""
+    bc_lambda1: float = 1e-3
+    """Weight of the Q term of the actor loss with demos (Nair et al.: 1e-3)."""
+    bc_lambda2: float = 1.0 / 128
+    """Weight of the behaviour-cloning loss (Nair et al.: 1/128)."""
+    q_filter: bool = True
+    """Apply the BC loss only where Q(s, a_demo) > Q(s, pi(s)) (Nair et al.)."""
+
+    def check(self) -> None:
+        """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
+        checks.integers(self, 1, "demo_batch")
+        checks.integers(self, 0, "demos")
+        checks.non_negative(self, "bc_lambda1", "bc_lambda2")
+        checks.flags(self, "q_filter")
+
+    def __post_init__(self) -> None:
+        self.check()
+
+
+@dataclass(frozen=True)
+class LeverSettings:
+    """The research levers of issue #18 (not the paper's; each off by default): what training episodes start
+    from and are rewarded with, how the replay sampler relabels and permutes, the normaliser's goal statistics."""
+
+    placed_start: float = 0.0
+    """Probability that a training episode of A2 or T starts with cube 1 already on its target, leaving
+    only cube 2 to place (a reset to a demonstration's midway state, after Nair et al.'s resets to demo
+    states; the wrapper ``envs.levers.PlacedStart``). Evaluation always uses the standard reset. 0: off."""
+    placed_cube: str = "cube1"
+    """Which cube a placed start places: "cube1", or "either", a lever after Lanier et al.'s resets with
+    blocks placed: on A2 cube 1 or cube 2 at random (on T cube 1: an air target holds no cube)."""
+    reward: str = "sparse"
+    """Training reward of the two-cube tasks: "sparse", the paper's eq. (5)/(6); or "per_cube", a working
+    variant (not the paper's) that pays each required cube's share, so placing cube 1 alone earns -0.5 on
+    A2 and T. Evaluation scores success at 0.5 cm either way."""
+    relabel: str = "joint"
+    """A lever (not the paper's): "joint" is HER's 'future' relabelling, the whole goal from one future
+    achieved goal; "per_cube" is multi-criteria HER (Lanier et al. 2019): each cube's goal slice of a
+    relabelled sample independently keeps its real target (probability 1/2) or takes that cube's future
+    position, so "cube 1 on its real target, cube 2 wherever it went" becomes a rewarded goal. On A2 and T
+    only, whose reward counts both cubes; A1 (eq. 5, cube 1 alone) keeps HER's relabelling, so A1 trains as
+    without the lever (the first recipe runs, at commit eadf87e, mixed on A1 too)."""
+    layout: str = "separated"
+    """A lever (not the paper's): how training episodes draw cubes and targets (``envs.LAYOUTS``):
+    "separated" keeps all four apart by 8 cm; "fetch" draws targets independently of the cubes, as
+    gymnasium-robotics' Fetch tasks do, so a cube may start near its own target. Evaluation always uses
+    the standard ("separated") reset."""
+    swap_cubes: float = 0.0
+    """A lever (not the paper's): probability that a sampled transition of A2 or T has its two cubes
+    exchanged, in the observation and in both goals, before its reward is computed (eq. 6 is symmetric in
+    the cubes), so what the flat network learns of one cube's slots it learns of the other's (A1's reward
+    counts cube 1 only, so A1 batches are left alone). 0: off."""
+    goal_norm: str = "running"
+    """Goal statistics of the normaliser: "running", HER's running mean and std of achieved and desired
+    goals; or "workspace", a lever (not the paper's): fixed statistics of the two-cube workspace
+    (``TwoCubeEnv.goal_workspace``), so that T's air targets are not clipped to one height by statistics
+    gathered on A1's and A2's table-top goals (std ~ the 1 cm floor in z)."""
+
+    def check(self) -> None:
+        """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
+        checks.within(self, "placed_start", 0.0, 1.0)
+        checks.one_of(self, "placed_cube", PLACED_CUBES)
+        checks.one_of(self, "reward", tuple(envs.REWARDS))
+        checks.one_of(self, "relabel", ("joint", "per_cube"))
+        checks.one_of(self, "layout", envs.LAYOUTS)
+        checks.within(self, "swap_cubes", 0.0, 1.0)
+        checks.one_of(self, "goal_norm", ("running", "workspace"))
+
+    def __post_init__(self) -> None:
+        self.check()
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """Where a run starts from and what it keeps: a warm start from a saved state, snapshots at stage ends."""
+
+    init_from: str = ""
+    """A saved training state to start from (a stopped run's ``state/`` folder or the folder holding it):
+    its networks, optimisers, normaliser and replay buffer, e.g. stage A2 from an A1-trained run. Step
+    counts, curriculum, checkpoints and random state start fresh. A relative path is from the working
+    directory of the trial (the runner's). Empty: from scratch."""
+    stage_snapshots: bool = False
+    """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's
+    end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
+    Needs a workdir (the runner gives every trial one, ``METHOD/seed-S/work``); each copy holds the replay
+    buffer (up to ~1 GB)."""
+
+    def check(self) -> None:
+        """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
+        if not isinstance(self.init_from, str) or self.init_from != self.init_from.strip():
+            raise ValueError(
+                f"init_from must be a path without surrounding blanks (empty: none), got {self.init_from!r}"
+            )
+        checks.flags(self, "stage_snapshots")
+
+    def __post_init__(self) -> None:
+        self.check()
