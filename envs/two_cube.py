@@ -154,18 +154,9 @@ def per_cube_reward(achieved_goal: np.ndarray, desired_goal: np.ndarray, task: s
 
 
 REWARDS = {"sparse": sparse_reward, "per_cube": per_cube_reward}
-"""Reward kinds: ``"sparse"`` is the paper's eq. (5)/(6); ``"per_cube"`` is a working variant (not the paper's)
+"""Training rewards of the replay sampler (``methods.her_family``'s ``reward`` setting; the env's own reward
+is always the paper's): ``"sparse"`` is eq. (5)/(6); ``"per_cube"`` is a working variant (not the paper's)
 that pays each required cube's share, so cube 1 alone placed earns -0.5 on ``A2`` and ``T``."""
-
-
-def check_reward(kind: str) -> str:
-    """Return ``kind`` if it names a reward of :data:`REWARDS`.
-
-    :raises ValueError: for any other name.
-    """
-    if kind not in REWARDS:
-        raise ValueError(f"unknown reward {kind!r}: expected one of {tuple(REWARDS)}")
-    return kind
 
 
 DIAGNOSTIC_KEYS = ("dist_cube1", "dist_cube2", "moved_cube2")
@@ -189,8 +180,6 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
 
     :param task: ``"T"``, ``"A1"`` or ``"A2"``; settable later with :meth:`set_task`.
     :param delta: success threshold in metres; settable later with :meth:`set_difficulty`.
-    :param reward: ``"sparse"`` (the paper's, the default) or ``"per_cube"`` (a working variant, see
-        :func:`per_cube_reward`); success and ``info["is_success"]`` are the same under both.
     :param layout: one of :data:`LAYOUTS` (``"separated"``, the default, keeps its random draws exactly).
     :param kwargs: passed to the Fetch base (``render_mode``, ``width``, ``height``...).
     """
@@ -199,7 +188,6 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self,
         task: str = "T",
         delta: float = NOMINAL_DELTA,
-        reward: str = "sparse",
         layout: str = "separated",
         **kwargs: Any,
     ) -> None:
@@ -207,7 +195,6 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
             raise ValueError(f"unknown layout {layout!r}: expected one of {LAYOUTS}")
         self.layout = layout
         self.task = check_task(task)
-        self.reward_kind = check_reward(reward)
         self.delta = check_delta(delta)
         MujocoFetchEnv.__init__(
             self,
@@ -229,7 +216,6 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
             self,
             task=task,
             delta=delta,
-            reward=reward,
             layout=layout,
             **kwargs,
         )
@@ -261,7 +247,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
 
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
         """The env's reward under the current task and ``delta``, vectorised over any leading batch shape."""
-        return REWARDS[self.reward_kind](achieved_goal, desired_goal, self.task, self.delta)
+        return sparse_reward(achieved_goal, desired_goal, self.task, self.delta)
 
     def _is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         return success(achieved_goal, desired_goal, self.task, self.delta).astype(np.float32)

@@ -58,16 +58,20 @@ class HerConfig(RunSettings, LeverSettings, DemoSettings, CurriculumSettings, Co
             concern.check(self)
 
 
-ENV_LEVERS = ("reward", "layout")
+ENV_LEVERS = ("layout",)
 """Settings that are the training env's own (``TwoCubeEnv`` arguments)."""
-TWO_CUBE_LEVERS = (*ENV_LEVERS, "placed_start", "placed_cube", "goal_norm", "relabel", "swap_cubes")
+TWO_CUBE_LEVERS = (*ENV_LEVERS, "reward", "placed_start", "placed_cube", "goal_norm", "relabel", "swap_cubes")
 """Settings that only the two-cube tasks can take."""
 
 
 def lever_buffer_kwargs(cfg: LeverSettings, reward_env: Any) -> dict[str, Any]:
-    """The replay buffer's sampler strategies for the relabelling and symmetry levers (none when both are
-    off), each active only on the tasks whose reward counts both cubes (read from the env at sample time)."""
+    """The replay buffer's sampler strategies for the reward, relabelling and symmetry levers (none when all
+    are off): a training reward other than the env's own, under the env's current task and delta; per-cube
+    relabelling and the swap, each only on the tasks whose reward counts both cubes (read at sample time)."""
     kwargs: dict[str, Any] = {}
+    if cfg.reward != "sparse":
+        reward = envs.REWARDS[cfg.reward]
+        kwargs["compute_reward"] = lambda ag, g: reward(ag, g, reward_env.task, reward_env.delta)
     symmetric = lambda: reward_env.task in envs.SYMMETRIC_TASKS  # noqa: E731
     if cfg.swap_cubes > 0.0:
         kwargs["transforms"] = [SwapSlots(cfg.swap_cubes, envs.CUBE_SWAP_OBS, envs.CUBE_SWAP_GOAL, symmetric)]

@@ -185,7 +185,8 @@ class LeverSettings:
     reward: str = "sparse"
     """Training reward of the two-cube tasks: "sparse", the paper's eq. (5)/(6); or "per_cube", a working
     variant (not the paper's) that pays each required cube's share, so placing cube 1 alone earns -0.5 on
-    A2 and T. Evaluation scores success at 0.5 cm either way."""
+    A2 and T. It is the reward of the replay sampler (``envs.REWARDS``), which recomputes every sampled
+    reward; the env's own reward (logged returns) stays the paper's, and evaluation scores success at 0.5 cm."""
     relabel: str = "joint"
     """A lever (not the paper's): "joint" is HER's 'future' relabelling, the whole goal from one future
     achieved goal; "per_cube" is multi-criteria HER (Lanier et al. 2019): each cube's goal slice of a

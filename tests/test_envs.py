@@ -127,19 +127,10 @@ def test_per_cube_reward_pays_each_required_cube_and_keeps_success(task: str) ->
     assert reward.dtype == np.float32 and reward.tolist() == expected
     np.testing.assert_array_equal(reward == 0.0, success(achieved, desired, task, 0.005))
     assert per_cube_reward(achieved, desired, task, 0.004)[3] == -1.0  # success needs distance < delta
-    env = TwoCubeEnv(task=task, reward="per_cube")
-    obs, _ = env.reset(seed=1)
-    _, reward_step, _, _, info = env.step(np.zeros(4, dtype=np.float32))
-    assert reward_step == per_cube_reward(env._get_obs()["achieved_goal"], obs["desired_goal"], task, env.delta)
-    assert info["is_success"] == float(reward_step == 0.0)
+    env = TwoCubeEnv(task=task)
     np.testing.assert_array_equal(
-        env.compute_reward(achieved, desired, None), per_cube_reward(achieved, desired, task, env.delta)
+        env.compute_reward(achieved, desired, None), sparse_reward(achieved, desired, task, env.delta)
     )
-    np.testing.assert_array_equal(
-        TwoCubeEnv(task=task).compute_reward(achieved, desired, None), sparse_reward(achieved, desired, task, env.delta)
-    )
-    with pytest.raises(ValueError, match="unknown reward 'dense'"):
-        TwoCubeEnv(task=task, reward="dense")
 
 
 @pytest.mark.parametrize("task", TASKS)

@@ -170,13 +170,17 @@ def test_changing_delta_or_task_changes_stored_rewards() -> None:
     assert np.all(buf2.sample(8).rewards.numpy() == 0)
 
 
-def test_per_cube_reward_reaches_the_training_envs_and_the_relabelled_batches() -> None:
+def test_per_cube_reward_is_the_replay_sampler_s_and_the_env_keeps_the_paper_s() -> None:
     method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["A2"], "reward": "per_cube"})
     model, _ = method.build("A2", BUDGET, seed=0, workdir=None)  # type: ignore[attr-defined]
-    assert model.get_env().get_attr("reward_kind") == ["per_cube"]
     goal = np.zeros((1, 6))
     cube1_placed = np.array([[0.002, 0, 0, 0.2, 0, 0]])
     assert model.replay_buffer.compute_reward(cube1_placed, goal).tolist() == [-0.5]
+    model.get_env().env_method("set_task", "A1")  # under the env's current task
+    assert model.replay_buffer.compute_reward(cube1_placed, goal).tolist() == [0.0]
+    assert model.get_env().env_method("compute_reward", cube1_placed, goal, None)[0].tolist() == [0.0]
+    model.get_env().env_method("set_task", "A2")  # the env's own reward stays the paper's eq. (6)
+    assert model.get_env().env_method("compute_reward", cube1_placed, goal, None)[0].tolist() == [-1.0]
     with pytest.raises(ValueError, match="reward applies to the two-cube tasks only"):
         methods.make_method("her", {**TINY_HER, "reward": "per_cube"}).train("FetchPush-v4", BUDGET, 0)
     with pytest.raises(ValueError, match="reward must be one of 'sparse', 'per_cube', got 'dense'"):
