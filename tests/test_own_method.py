@@ -187,7 +187,7 @@ ZERO = '[methods.zero]\nmethod = "her_big_batch"\nbatch_scale = 0\n'
         ),
         ("", "methods_module = 3", "", "own.toml: methods_module: must be a module name or a list of them, got 3"),
         ("", "", "", "own.toml: methods.her_big_batch: unknown method 'her_big_batch'; known: tatd_her"),
-        ("", MODULE_LINE, ZERO, "own.toml: methods.zero: batch_scale must be >= 1, got 0"),
+        ("", MODULE_LINE, ZERO, "own.toml: methods.zero: method 'her_big_batch': batch_scale must be >= 1, got 0"),
     ],
 )
 def test_a_bad_methods_module_is_one_line_and_exit_2(

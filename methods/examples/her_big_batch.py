@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from methods import Budget, HerConfig
+from methods import Budget, HerConfig, checks
 from methods.her_family import HerFamilyMethod
 
 
@@ -21,6 +21,10 @@ class BigBatchConfig(HerConfig):
     batch_scale: int = 4
     """Each gradient step samples ``batch_scale`` times HER's batch (``batch_per_env * n_envs``)."""
 
+    def __post_init__(self) -> None:
+        super().__post_init__()  # HER's settings are checked by HER's code
+        checks.integers(self, 1, "batch_scale")
+
 
 class HerBigBatch(HerFamilyMethod):
     """HER as published with ``batch_scale`` times the batch: the same updates, less noisy gradients."""
@@ -29,11 +33,6 @@ class HerBigBatch(HerFamilyMethod):
     description = "HER with a 4x batch (1024 per env), an example method from outside the registry"
     Config = BigBatchConfig
     config: BigBatchConfig
-
-    def __init__(self, config: BigBatchConfig | None = None) -> None:
-        super().__init__(config)  # HER's settings are checked by HER's code
-        if self.config.batch_scale < 1:
-            raise ValueError(f"batch_scale must be >= 1, got {self.config.batch_scale}")
 
     def build(self, task: str, budget: Budget, seed: int, workdir: Path | None) -> tuple[Any, Any]:
         model, curriculum = super().build(task, budget, seed, workdir)
