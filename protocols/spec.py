@@ -32,6 +32,11 @@ default)::
     relabel = "per_cube"
     [methods.my_method]                       # a method of mypkg.mymethods' METHODS
 
+    [shared]                                  # optional: settings every method takes alike (a fair comparison)
+    relabel = "per_cube"                      #   a method's own table may not set them again, and one
+    [methods.ppo]                             #   that cannot take them says so in its table:
+    shared = false
+
 ``methods_module`` names modules whose ``METHODS`` are added to the registry (``methods.add_methods``) when
 the protocol is validated, so that the file alone says where every one of its methods comes from.
 
@@ -141,7 +146,7 @@ class Protocol:
         raise KeyError(name)
 
 
-_TOP_KEYS = {"name", "description", "task", "seeds", "budget", "eval", "cost", "methods", "methods_module"}
+_TOP_KEYS = {"name", "description", "task", "seeds", "budget", "eval", "cost", "methods", "methods_module", "shared"}
 _BUDGET_KEYS = {"total_steps", "stage_steps"}
 _EVAL_KEYS = {"interval", "episodes", "task", "delta", "seed"}
 _COST_KEYS = {"steps_per_second"}
@@ -221,7 +226,8 @@ def parse_protocol(raw: Mapping[str, Any], path: str | Path, check_method: Metho
     modules = _parse_modules(raw.get("methods_module", []), path)
     if check_method is not None:
         load_methods_modules(modules, path, "methods_module")
-    methods = _parse_methods(_table(raw, "methods", path, required=True), path, check_method)
+    shared = _table(raw, "shared", path, required=False)
+    methods = _parse_methods(_table(raw, "methods", path, required=True), path, check_method, shared)
     if check_method is not None:  # a run: the envs must exist (after the methods, whose modules may add some)
         from envs import gym_id
 
@@ -302,8 +308,13 @@ def _parse_eval(raw: Mapping[str, Any], total: int, path: str | Path) -> EvalSpe
 
 
 def _parse_methods(
-    raw: Mapping[str, Any], path: str | Path, check_method: MethodChecker | None
+    raw: Mapping[str, Any],
+    path: str | Path,
+    check_method: MethodChecker | None,
+    shared: Mapping[str, Any] | None = None,
 ) -> tuple[MethodSpec, ...]:
+    """The ``[methods.NAME]`` tables, each with the ``[shared]`` settings first unless it says ``shared =
+    false``; a table that sets a shared setting again is refused (shared means the same for every method)."""
     if not raw:
         raise ProtocolError(path, "methods", "no method: add at least one [methods.NAME] table")
     methods: list[MethodSpec] = []
@@ -315,6 +326,7 @@ def _parse_methods(
         base = overrides.pop("method", "")
         if not isinstance(base, str) or (("method" in table) and not base):
             raise ProtocolError(path, f"{key}.method", f"must name a registered method, got {base!r}")
+        overrides = _with_shared(overrides, shared or {}, path, key)
         if check_method is not None:
             try:
                 check_method(base or name, overrides)
@@ -322,6 +334,24 @@ def _parse_methods(
                 raise ProtocolError(path, key, _one_line(exc)) from None
         methods.append(MethodSpec(name, MappingProxyType(overrides), base if base != name else ""))
     return tuple(methods)
+
+
+def _with_shared(overrides: dict[str, Any], shared: Mapping[str, Any], path: str | Path, key: str) -> dict[str, Any]:
+    """A method table's overrides after the ``[shared]`` settings, unless the table says ``shared = false``."""
+    takes = overrides.pop("shared", True)
+    if not isinstance(takes, bool):
+        raise ProtocolError(path, f"{key}.shared", f"must be true or false, got {takes!r}")
+    if not shared:
+        if not takes:
+            raise ProtocolError(path, f"{key}.shared", "there is no [shared] table to leave")
+        return overrides
+    if not takes:
+        return overrides
+    again = sorted(set(shared) & set(overrides))
+    if again:
+        problem = "also set in [shared]: a shared setting is the same for every method"
+        raise ProtocolError(path, f"{key}.{again[0]}", problem)
+    return {**shared, **overrides}
 
 
 def check_seeds(seeds: tuple[int, ...], path: str | Path, key: str) -> None:

@@ -53,7 +53,7 @@ def write(tmp_path: Path, text: str) -> Path:
     return path
 
 
-SHIPPED = ["smoke", "quick", "paper", "paper_working"]
+SHIPPED = ["smoke", "quick", "paper", "paper_working", "paper_recipe"]
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -77,6 +77,17 @@ def test_paper_and_working_share_everything_but_the_ddpg_setting() -> None:
             continue
         assert dict(faithful.overrides) == {"actor_lr": 3e-4, "critic_lr": 1e-4}
         assert dict(work.overrides) == {"actor_lr": 1e-3, "critic_lr": 1e-3, "gradient_steps": 120}
+
+
+def test_paper_recipe_gives_the_shared_levers_to_every_method_alike() -> None:
+    """Fig. 1(d) with the recipe: paper_working's tables, seeds and evaluation, with one set of levers on
+    every method but PPO (no replay buffer), and no lever that is curriculum."""
+    working, recipe = load_protocol("paper_working"), load_protocol("paper_recipe")
+    assert (working.seeds, working.eval) == (recipe.seeds, recipe.eval)
+    shared = {"relabel": "per_cube", "swap_cubes": 0.5, "placed_start": 0.5, "placed_cube": "either"}
+    for work, with_levers in zip(working.methods, recipe.methods, strict=True):
+        levers = {} if work.name == "ppo" else shared
+        assert dict(with_levers.overrides) == {**levers, **work.overrides}, work.name
 
 
 def test_quick_is_the_paper_table_at_a_short_budget() -> None:
@@ -116,6 +127,14 @@ BAD = [
     (GOOD.replace("episodes = 4", "episodes = 2.5"), "eval.episodes", "must be int"),
     (GOOD.replace('name = "t"', 'name = "t"\nbudjet = 3'), "budjet", "unknown key"),
     (GOOD.replace("[methods.fake_curriculum]\n[methods.fake_flat]\nfinal_gain = 0.5", ""), "methods", ""),
+    (GOOD + "[shared]\nfinal_gain = 0.7\n", "methods.fake_flat.final_gain", "also set in [shared]"),
+    (GOOD + "[shared]\nfinal_gan = 0.7\n", "methods.fake_curriculum", "final_gan"),
+    (GOOD.replace("final_gain = 0.5", "shared = false"), "methods.fake_flat.shared", "no [shared] table"),
+    (
+        GOOD + "[shared]\nsleep_s = 0.0\n[methods.x]\nmethod = 'fake_flat'\nshared = 1\n",
+        "methods.x.shared",
+        "true or false",
+    ),
 ]
 
 
@@ -128,6 +147,22 @@ def test_bad_protocol_is_one_clear_line(tmp_path: Path, text: str, key: str, pro
     assert message.startswith(f"{path}: {key}: ")
     assert problem in message
     assert "\n" not in message
+
+
+def test_shared_settings_reach_every_method_but_one_that_leaves_them(tmp_path: Path) -> None:
+    """A fair comparison in one table: [shared] settings are every method's overrides, and so part of every
+    trial's id, as if each table had set them; a method that cannot take them says so in its own table."""
+    text = GOOD.replace("[methods.fake_flat]\nfinal_gain = 0.5", "[methods.fake_flat]\n[methods.alone]\n")
+    text += "method = 'fake_flat'\nshared = false\n[shared]\nfinal_gain = 0.5\n"
+    protocol = load_protocol(write(tmp_path, text), CHECK)
+    assert [dict(m.overrides) for m in protocol.methods] == [{"final_gain": 0.5}, {"final_gain": 0.5}, {}]
+    by_table = load_protocol(
+        write(tmp_path, GOOD.replace("[methods.fake_curriculum]", "[methods.fake_curriculum]\nfinal_gain = 0.5")), CHECK
+    )
+    ids = {t.method: t.id for t in expand(protocol, methods_module="fake_methods")}
+    same = {t.method: t.id for t in expand(by_table, methods_module="fake_methods")}
+    assert ids["fake_curriculum"] == same["fake_curriculum"] and ids["fake_flat"] == same["fake_flat"]
+    assert expand(protocol, ["alone"], methods_module="fake_methods")[0].config["final_gain"] == 1.0
 
 
 def test_cli_bad_protocol_exits_2_and_writes_nothing(
