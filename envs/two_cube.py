@@ -8,7 +8,7 @@ The reward is the paper's sparse eq. (5) for ``A1`` and eq. (6) for ``A2`` and `
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium_robotics
 import mujoco
@@ -59,12 +59,37 @@ MIN_SEPARATION = 0.08
 """Least distance (m) between any two of the cubes and targets at reset: no overlap, and no cube starts
 within 5 cm of its target."""
 
-LAYOUTS = ("separated", "fetch")
-"""How cubes and targets are drawn at reset. ``"separated"`` (the default): every cube and target at least
-:data:`MIN_SEPARATION` from every other, so no cube starts near its target. ``"fetch"``: as
-gymnasium-robotics' Fetch tasks draw them, targets independent of the cubes; only the two cubes and the
-two targets are kept :data:`MIN_SEPARATION` apart (no overlap), so a cube can start on or near its own
-target (free starts at a coarse delta) or on the other cube's."""
+
+class Layout:
+    """How a reset draws cubes and targets: the points (cube 1, cube 2, target 1 and, but on ``A1``, target 2)
+    are drawn uniformly and redrawn until every pair that :meth:`apart` names is :data:`MIN_SEPARATION`
+    apart. ``TwoCubeEnv(layout=...)`` takes a name of :data:`LAYOUTS` or an instance (a layout of one's own)."""
+
+    name = "separated"
+
+    def apart(self, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+        """Index pairs (rows, columns) of the drawn points kept apart: here every pair, so no cube starts
+        near its target (the default: its random draws are the suite's since the start)."""
+        return np.triu_indices(n_points, 1)
+
+
+class FetchLayout(Layout):
+    """As gymnasium-robotics' Fetch tasks draw them: targets independent of the cubes; only cube 1 - cube 2
+    and target 1 - target 2 are kept apart (no overlap), so a cube can start on or near its own target (free
+    starts at a coarse delta) or on the other cube's. A lever (not the paper's), for training resets."""
+
+    name = "fetch"
+    _PAIRS: ClassVar[dict[int, tuple[np.ndarray, np.ndarray]]] = {
+        3: (np.array([0]), np.array([1])),  # A1 draws cube 1, cube 2, target 1: only the cubes kept apart
+        4: (np.array([0, 2]), np.array([1, 3])),
+    }
+
+    def apart(self, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+        return self._PAIRS[n_points]
+
+
+LAYOUTS = {layout.name: layout for layout in (Layout(), FetchLayout())}
+"""The shipped layouts by name: ``"separated"`` (the default) and ``"fetch"``."""
 
 PLACED_START_TASKS = ("A2", "T")
 """Tasks where a placed start (``envs.levers.PlacedStart``) applies: those with a second cube to place."""
@@ -80,11 +105,6 @@ _INITIAL_QPOS = {
     "object0:joint": [1.25, 0.53, 0.4, 1.0, 0.0, 0.0, 0.0],
     "object1:joint": [1.25, 0.97, 0.4, 1.0, 0.0, 0.0, 0.0],
 }
-
-
-_FETCH_PAIRS = {3: (np.array([0]), np.array([1])), 4: (np.array([0, 2]), np.array([1, 3]))}
-"""Index pairs (rows, columns) kept apart in the ``"fetch"`` layout, by the number of points drawn: cube 1 -
-cube 2 and target 1 - target 2 (A1 draws cube 1, cube 2, target 1: only the cubes are kept apart)."""
 
 
 def check_task(task: str) -> str:
@@ -180,7 +200,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
 
     :param task: ``"T"``, ``"A1"`` or ``"A2"``; settable later with :meth:`set_task`.
     :param delta: success threshold in metres; settable later with :meth:`set_difficulty`.
-    :param layout: one of :data:`LAYOUTS` (``"separated"``, the default, keeps its random draws exactly).
+    :param layout: a name of :data:`LAYOUTS` (``"separated"``, the default) or a :class:`Layout`.
     :param kwargs: passed to the Fetch base (``render_mode``, ``width``, ``height``...).
     """
 
@@ -188,12 +208,12 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self,
         task: str = "T",
         delta: float = NOMINAL_DELTA,
-        layout: str = "separated",
+        layout: str | Layout = "separated",
         **kwargs: Any,
     ) -> None:
-        if layout not in LAYOUTS:
-            raise ValueError(f"unknown layout {layout!r}: expected one of {LAYOUTS}")
-        self.layout = layout
+        if not isinstance(layout, Layout) and layout not in LAYOUTS:
+            raise ValueError(f"unknown layout {layout!r}: expected one of {tuple(LAYOUTS)} or a Layout")
+        self.layout = layout if isinstance(layout, Layout) else LAYOUTS[layout]
         self.task = check_task(task)
         self.delta = check_delta(delta)
         MujocoFetchEnv.__init__(
@@ -328,7 +348,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
                 target2[:] = cube2
                 points = points[:3]
             gaps = np.linalg.norm(points[:, None] - points[None], axis=-1)
-            pairs = np.triu_indices(len(points), 1) if self.layout == "separated" else _FETCH_PAIRS[len(points)]
+            pairs = self.layout.apart(len(points))
             if np.all(gaps[pairs] >= MIN_SEPARATION):
                 return np.stack([cube1, cube2]), np.concatenate([target1, target2])
 

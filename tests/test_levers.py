@@ -11,7 +11,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 import envs
 import methods
 from envs.levers import PlacedStart
-from envs.two_cube import MIN_SEPARATION, TwoCubeEnv
+from envs.two_cube import MIN_SEPARATION, Layout, TwoCubeEnv
 from methods.base import Budget
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel
 from methods.callbacks import TrainingCallbacks
@@ -138,8 +138,23 @@ def test_fetch_layout_draws_targets_independently_of_the_cubes(task: str) -> Non
 def test_fetch_layout_reaches_the_training_envs_only() -> None:
     method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["A2"], "layout": "fetch"})
     model, _ = method.build("A2", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
-    assert model.get_env().get_attr("layout") == ["fetch"]
-    assert envs.make_env("A2").unwrapped.layout == "separated"  # what every evaluation builds
+    assert [layout.name for layout in model.get_env().get_attr("layout")] == ["fetch"]
+    assert envs.make_env("A2").unwrapped.layout.name == "separated"  # what every evaluation builds
+
+
+def test_a_layout_of_one_s_own_is_a_small_class() -> None:
+    class Anywhere(Layout):
+        name = "anywhere"
+
+        def apart(self, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+            return np.array([], dtype=int), np.array([], dtype=int)  # nothing kept apart: cubes may overlap
+
+    env = TwoCubeEnv(task="A2", layout=Anywhere())
+    gaps = []
+    for seed in range(200):
+        obs, _ = env.reset(seed=seed)
+        gaps.append(np.linalg.norm(obs["achieved_goal"][:3] - obs["achieved_goal"][3:]))
+    assert min(gaps) < MIN_SEPARATION  # never so under the shipped layouts (the tests above)
 
 
 def test_placed_start_wraps_the_training_envs_only_and_only_when_set() -> None:
