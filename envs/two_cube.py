@@ -322,6 +322,8 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         """Move cube ``cube`` (0 or 1), at rest after a reset, onto its table target, unless the other cube
         stands within :data:`MIN_SEPARATION` of it (never in the ``"separated"`` layout). Returns whether it
         moved; call :meth:`_get_obs` for the new observation. (``envs.levers.PlacedStart``'s reset.)"""
+        if cube not in (0, 1) or self.task == "A1" or (self.task == "T" and cube == 1):
+            raise ValueError(f"cube {cube!r} has no table target to rest on in task {self.task}")
         target = self.goal[3 * cube : 3 * cube + 3]
         if np.linalg.norm(self._cube_start[1 - cube, :2] - target[:2]) < MIN_SEPARATION:
             return False

@@ -232,6 +232,10 @@ class TrainingCallbacks(CallbackList):
         )
         super().__init__([self.stop, *before, self.schedule, self.diagnostics, self.checkpoints])
 
+    def _on_step(self) -> bool:
+        # SB3's CallbackList calls every member on every step; a stop ends the step before the others see it
+        return self.stop.on_step() and all([cb.on_step() for cb in self.callbacks[1:]])
+
     @property
     def curriculum(self) -> Curriculum | None:
         return self.schedule.curriculum

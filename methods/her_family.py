@@ -53,9 +53,13 @@ class HerConfig(RunSettings, LeverSettings, DemoSettings, CurriculumSettings, Co
     """Fields removed after committed results: name -> (the value all of them had, where the setting went).
     A trial's settings (and id) still carry the value, so committed ids stand; setting one is an error."""
 
-    def __post_init__(self) -> None:
+    def check(self) -> None:
+        """Every concern's checks (a subclass with fields of its own extends this with ``super().check()``)."""
         for concern in CONCERNS:
             concern.check(self)
+
+    def __post_init__(self) -> None:
+        self.check()
 
 
 ENV_LEVERS = ("layout",)

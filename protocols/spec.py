@@ -226,7 +226,7 @@ def parse_protocol(raw: Mapping[str, Any], path: str | Path, check_method: Metho
     modules = _parse_modules(raw.get("methods_module", []), path)
     if check_method is not None:
         load_methods_modules(modules, path, "methods_module")
-    shared = _table(raw, "shared", path, required=False)
+    shared = _parse_shared(raw, path)
     methods = _parse_methods(_table(raw, "methods", path, required=True), path, check_method, shared)
     if check_method is not None:  # a run: the envs must exist (after the methods, whose modules may add some)
         from envs import gym_id
@@ -336,6 +336,14 @@ def _parse_methods(
     return tuple(methods)
 
 
+def _parse_shared(raw: Mapping[str, Any], path: str | Path) -> dict[str, Any]:
+    shared = _table(raw, "shared", path, required=False)
+    for reserved in ("method", "shared"):
+        if reserved in shared:
+            raise ProtocolError(path, f"shared.{reserved}", "is a method table's own key, not a setting to share")
+    return shared
+
+
 def _with_shared(overrides: dict[str, Any], shared: Mapping[str, Any], path: str | Path, key: str) -> dict[str, Any]:
     """A method table's overrides after the ``[shared]`` settings, unless the table says ``shared = false``."""
     takes = overrides.pop("shared", True)
@@ -343,7 +351,7 @@ def _with_shared(overrides: dict[str, Any], shared: Mapping[str, Any], path: str
         raise ProtocolError(path, f"{key}.shared", f"must be true or false, got {takes!r}")
     if not shared:
         if not takes:
-            raise ProtocolError(path, f"{key}.shared", "there is no [shared] table to leave")
+            raise ProtocolError(path, f"{key}.shared", "there is no [shared] setting to leave")
         return overrides
     if not takes:
         return overrides

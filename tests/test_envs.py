@@ -157,7 +157,7 @@ def test_layout(task: str) -> None:
 
 @pytest.mark.parametrize("task", TASKS)
 def test_placed_start(task: str) -> None:
-    """placed_start=1 puts cube 1 on its target in A2 and T (A1 is untouched); 0 keeps the standard layout."""
+    """PlacedStart(env, 1) puts cube 1 on its target in A2 and T (A1 is untouched); 0 keeps the standard reset."""
     standard, placed = TwoCubeEnv(task=task), PlacedStart(TwoCubeEnv(task=task), 1.0)
     for seed in range(10):
         obs, _ = standard.reset(seed=seed)

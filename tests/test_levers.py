@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -174,6 +175,30 @@ def test_levers_unset_leave_trial_ids_alone_and_set_change_them() -> None:
     assert "relabel" not in plain and "layout" not in plain
     assert resolved_config("tatd_her", {"relabel": "per_cube"})["relabel"] == "per_cube"
     assert resolved_config("tatd_her", {"layout": "fetch"})["layout"] == "fetch"
+
+
+SET_ONLY_DEFAULTS = {
+    "init_from": "",
+    "stage_snapshots": False,
+    "placed_start": 0.0,
+    "placed_cube": "cube1",
+    "reward": "sparse",
+    "relabel": "joint",
+    "layout": "separated",
+    "swap_cubes": 0.0,
+    "goal_norm": "running",
+    "delta_rule": "linear",
+    "delta_level": 0.3,
+    "delta_rungs": 20,
+    "delta_window": 64,
+}
+"""A SET_ONLY field at its default is left out of a trial's settings and id: changing the default would
+silently change what every committed trial that left it unset means. Add new fields here; never edit one."""
+
+
+def test_the_defaults_left_out_of_trial_ids_never_change() -> None:
+    defaults = {f.name: f.default for f in dataclasses.fields(methods.HerConfig)}
+    assert {name: defaults[name] for name in methods.HerConfig.SET_ONLY} == SET_ONLY_DEFAULTS
 
 
 def test_cube_swap_permutation_is_the_observation_of_the_cubes_exchanged() -> None:

@@ -119,6 +119,8 @@ def test_the_example_samples_batch_scale_times_her_s_batch() -> None:
         model.env.close()
     with pytest.raises(ValueError, match="batch_scale must be >= 1, got 0"):
         methods.make_method("her_big_batch", {"batch_scale": 0})
+    with pytest.raises(ValueError, match="n_envs must be >= 1"):  # and HER's own settings, by HER's checks
+        methods.make_method("her_big_batch", {"n_envs": 0})
 
 
 def test_methods_module_option_of_run_and_methods(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

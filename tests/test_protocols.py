@@ -129,7 +129,7 @@ BAD = [
     (GOOD.replace("[methods.fake_curriculum]\n[methods.fake_flat]\nfinal_gain = 0.5", ""), "methods", ""),
     (GOOD + "[shared]\nfinal_gain = 0.7\n", "methods.fake_flat.final_gain", "also set in [shared]"),
     (GOOD + "[shared]\nfinal_gan = 0.7\n", "methods.fake_curriculum", "final_gan"),
-    (GOOD.replace("final_gain = 0.5", "shared = false"), "methods.fake_flat.shared", "no [shared] table"),
+    (GOOD.replace("final_gain = 0.5", "shared = false"), "methods.fake_flat.shared", "no [shared] setting"),
     (
         GOOD + "[shared]\nsleep_s = 0.0\n[methods.x]\nmethod = 'fake_flat'\nshared = 1\n",
         "methods.x.shared",

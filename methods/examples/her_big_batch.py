@@ -21,8 +21,8 @@ class BigBatchConfig(HerConfig):
     batch_scale: int = 4
     """Each gradient step samples ``batch_scale`` times HER's batch (``batch_per_env * n_envs``)."""
 
-    def __post_init__(self) -> None:
-        super().__post_init__()  # HER's settings are checked by HER's code
+    def check(self) -> None:  # run when the config is made, so a bad value stops a protocol before it runs
+        super().check()  # HER's settings are checked by HER's code
         checks.integers(self, 1, "batch_scale")
 
 
