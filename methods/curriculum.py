@@ -35,6 +35,10 @@ class SuccessRule:
     """Equal steps from D_k0 to D_kn."""
     window: int = 64
     """Finished training episodes since the last step that the success is measured over."""
+    signal: str = "training"
+    """What is measured: ``"training"``, the training episodes' success (exploration noise included); or
+    ``"evaluation"``, the runner's greedy success on the stage at the current delta at each checkpoint
+    (``success_delta_stage``), one rung per checkpoint that reaches ``level`` (``window`` unused)."""
 
 
 @dataclass(frozen=True)
@@ -81,8 +85,9 @@ class Curriculum:
         """The curriculum of ``settings`` over the stages of ``stage_steps`` (task -> its env steps, in order),
         delta annealed over ``anneal_fraction`` of each stage's cycles of ``cycle_steps``."""
         rule = None
-        if settings.delta_rule == "success":
-            rule = SuccessRule(settings.delta_level, settings.delta_rungs, settings.delta_window)
+        if settings.delta_rule in ("success", "evaluated"):
+            signal = "training" if settings.delta_rule == "success" else "evaluation"
+            rule = SuccessRule(settings.delta_level, settings.delta_rungs, settings.delta_window, signal)
         return cls(
             [Stage(t, s, int(settings.anneal_fraction * s / cycle_steps)) for t, s in stage_steps.items()],
             settings.delta_start,
@@ -103,17 +108,22 @@ class Curriculum:
         return delta_schedule(self.cycle, self.stage.anneal_cycles, self.d0, self.dn)
 
     def observe(self, metrics: Mapping[str, float] | None) -> None:
-        """Take the runner's evaluation of the current stage."""
+        """Take the runner's evaluation of the current stage: it may end the stage early, and under an
+        ``"evaluation"`` success rule, its success at the current delta moves delta one rung down."""
         thr = self.converge_threshold
         if thr is not None and metrics and metrics.get("success_stage", 0.0) >= thr:
             self.converged = True
+        rule = self.success_rule
+        if rule is not None and rule.signal == "evaluation" and self.rung < rule.rungs and metrics:
+            if metrics.get("success_delta_stage", 0.0) >= rule.level:
+                self.rung += 1
 
     def end_cycle(self, num_timesteps: int, successes: Sequence[bool] = ()) -> bool:
         """Advance one iteration, given the successes of the training episodes it finished; move to the next
         stage when this one is done. Returns True on a switch."""
         self.cycle += 1
         rule = self.success_rule
-        if rule is not None and self.rung < rule.rungs:
+        if rule is not None and rule.signal == "training" and self.rung < rule.rungs:
             self.recent.extend(bool(s) for s in successes)
             if len(self.recent) >= rule.window and np.mean(self.recent[-rule.window :]) >= rule.level:
                 self.rung += 1

@@ -99,9 +99,12 @@ class CurriculumSettings:
     """I_k as a fraction of each stage's budget, in cycles (the paper does not give I_k)."""
     delta_rule: str = "linear"
     """How delta moves from ``delta_start`` to ``delta_end`` in a stage: "linear", eq. (1) over
-    ``anneal_fraction`` of the stage; or "success", a lever (not the paper's): one of ``delta_rungs`` steps
-    down whenever the training success at the current delta over ``delta_window`` episodes reaches
-    ``delta_level`` (``methods.curriculum.SuccessRule``)."""
+    ``anneal_fraction`` of the stage; or one of two levers (not the paper's, ``methods.curriculum.SuccessRule``):
+    "success", one of ``delta_rungs`` steps down whenever the training success at the current delta over
+    the last ``delta_window`` episodes reaches ``delta_level`` (a sliding window checked every cycle, and
+    exploration noise caps training success near 0.3 even for a solved A1, so noise moves it too); or
+    "evaluated", one step down at each checkpoint where the runner's greedy success on the stage at the
+    current delta reaches ``delta_level``."""
     delta_level: float = 0.3
     """Training success that moves delta one step down ("success" rule). Training success includes
     exploration noise: the A2 screen's best arm trained at 0.1-0.2 while its greedy 5 cm success rose to 0.5,
@@ -136,7 +139,7 @@ class CurriculumSettings:
             raise ValueError(f"need delta_end <= delta_start, got {self.delta_end} > {self.delta_start}")
         checks.within(self, "anneal_fraction", 0.0, 1.0)
         checks.within(self, "converge_threshold", 0.0, 1.0, open_low=True)
-        checks.one_of(self, "delta_rule", ("linear", "success"))
+        checks.one_of(self, "delta_rule", ("linear", "success", "evaluated"))
         checks.within(self, "delta_level", 0.0, 1.0, open_low=True)
         checks.integers(self, 1, "delta_rungs", "delta_window")
 

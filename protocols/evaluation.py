@@ -173,16 +173,23 @@ class CheckpointEvaluator:
         self.eval_task, self.episodes, self.seed, self.delta = eval_task, episodes, seed, delta
         self.main, self.staged = Evaluator(eval_task), Evaluator(eval_task)
 
-    def __call__(self, policy: Policy, stage: str | None) -> dict[str, float]:
+    def __call__(self, policy: Policy, stage: str | None, training_delta: float | None = None) -> dict[str, float]:
         """:data:`CHECKPOINT_KEYS` and the family's diagnostics on the evaluation task, and their ``_stage``
-        twins for ``stage`` (the same when it is the evaluation task or ``None``)."""
-        main = self.main.summarise(self.main.episodes(policy, self.episodes, self.seed, task=None, delta=self.delta))
-        on_stage = main
+        twins for ``stage`` (the same when it is the evaluation task or ``None``). With the curriculum's
+        ``training_delta``, also ``success_delta_stage``: the stage's episodes within that delta at their
+        last step (a curriculum may step delta on it; never a score)."""
+        main_records = self.main.episodes(policy, self.episodes, self.seed, task=None, delta=self.delta)
+        main = on_stage = self.main.summarise(main_records)
+        stage_records = main_records
         if stage not in (None, self.eval_task):
-            records = self.staged.episodes(policy, self.episodes, self.seed, task=stage, delta=self.delta)
-            on_stage = self.staged.summarise(records)
+            stage_records = self.staged.episodes(policy, self.episodes, self.seed, task=stage, delta=self.delta)
+            on_stage = self.staged.summarise(stage_records)
         keys = [k for k in main if k not in _NOT_RECORDED]
-        return {k: main[k] for k in keys} | {f"{k}_stage": on_stage[k] for k in keys}
+        out = {k: main[k] for k in keys} | {f"{k}_stage": on_stage[k] for k in keys}
+        distances = np.array([e.distance for e in stage_records])
+        if training_delta is not None and not np.isnan(distances).any():
+            out["success_delta_stage"] = float(np.mean(distances < training_delta))
+        return out
 
     def close(self) -> None:
         """Close every env copy."""

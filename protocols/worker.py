@@ -271,7 +271,7 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
         step: int, policy: Any, stage: str | None, delta: float | None, extras: Mapping[str, Any] | None = None
     ) -> dict[str, Any]:
         t0 = time.time()
-        metrics = scorer(policy, stage)
+        metrics = scorer(policy, stage, delta)
         row: dict[str, Any] = {
             **metrics,  # scores and the task family's diagnostics, then the method's training statistics
             **{k: v for k, v in (extras or {}).items() if k in store.DIAGNOSTIC_COLUMNS},
@@ -302,7 +302,8 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
         stage = extras.get("stage")
         delta = extras.get("delta")
         row = score(step, policy, None if stage is None else str(stage), None if delta is None else delta, extras)
-        return {"success": row["success"], "success_stage": row["success_stage"]}
+        keys = ("success", "success_stage", "success_delta_stage")
+        return {k: row[k] for k in keys if k in row}
 
     try:
         policy = method.train(trial.task, budget, trial.seed, on_checkpoint=on_checkpoint, workdir=folder / WORK)

@@ -275,6 +275,47 @@ def test_success_rule_steps_delta_down_only_when_training_succeeds_and_restarts_
     assert cur.end_cycle(10_000) and cur.stage.task == "A2" and cur.delta == pytest.approx(0.05)
 
 
+def test_evaluated_rule_steps_delta_down_on_the_runner_s_success_at_the_current_delta() -> None:
+    from methods.curriculum import Curriculum, Stage, SuccessRule
+
+    rule = SuccessRule(0.5, 2, 4, signal="evaluation")
+    cur = Curriculum([Stage("A1", 10_000, 0), Stage("A2", 10_000, 0)], 0.05, 0.005, None, rule)
+    cur.end_cycle(100, [True] * 8)  # training episodes do not move it
+    assert cur.delta == pytest.approx(0.05)
+    cur.observe({"success_stage": 0.0, "success_delta_stage": 0.4})  # below the level: stays
+    assert cur.delta == pytest.approx(0.05)
+    cur.observe({"success_stage": 0.0})  # no evaluation at the current delta (a runner without it): stays
+    assert cur.delta == pytest.approx(0.05)
+    cur.observe({"success_stage": 0.0, "success_delta_stage": 0.5})  # one rung per checkpoint
+    assert cur.delta == pytest.approx(0.0275)
+    cur.observe({"success_delta_stage": 1.0})
+    cur.observe({"success_delta_stage": 1.0})
+    assert cur.delta == pytest.approx(0.005)  # at D_kn, and no further
+    assert cur.end_cycle(10_000) and cur.stage.task == "A2" and cur.delta == pytest.approx(0.05)
+
+
+def test_the_runner_scores_the_stage_at_the_curriculum_s_delta_too() -> None:
+    from protocols.evaluation import CheckpointEvaluator
+
+    scorer = CheckpointEvaluator("T", 4, 10_000)
+    try:
+        plain = scorer(_Still(), "A2")
+        loose = scorer(_Still(), "A2", training_delta=1.0)  # every cube is within 1 m of its target
+        tight = scorer(_Still(), "A2", training_delta=0.001)
+    finally:
+        scorer.close()
+    assert "success_delta_stage" not in plain
+    assert loose["success_delta_stage"] == 1.0 and tight["success_delta_stage"] == 0.0
+    assert loose["success_stage"] == tight["success_stage"] == 0.0  # the score stays at the nominal 0.5 cm
+
+
+class _Still:
+    """A policy that never moves the arm."""
+
+    def act(self, obs: Any, deterministic: bool = True) -> np.ndarray:
+        return np.zeros((len(obs["observation"]), 4), dtype=np.float32)
+
+
 def test_success_rule_reads_the_training_episodes_of_a_run() -> None:
     """Through the method: at a delta every episode meets (1 m), delta steps down every window."""
     method = methods.make_method(
@@ -285,6 +326,23 @@ def test_success_rule_reads_the_training_episodes_of_a_run() -> None:
     calls: list = []
     method.train("A1", Budget(600, 150), 0, on_checkpoint=lambda s, p, e: calls.append(e["delta"]))
     assert calls == pytest.approx([1.0, 0.75, 0.5, 0.5])
+
+
+def test_evaluated_rule_reads_the_runner_s_metrics_of_a_run() -> None:
+    """Through the method: delta steps down after each checkpoint the runner scores at the level."""
+    method = methods.make_method(
+        "tatd_her",
+        {**TINY_HER, "stages": ["A1"], "delta_start": 1.0, "delta_end": 0.5, "delta_rule": "evaluated"}
+        | {"delta_rungs": 2, "delta_level": 0.5},
+    )
+    calls: list = []
+
+    def runner(step: int, policy: Any, extras: Any) -> dict[str, float]:
+        calls.append(extras["delta"])
+        return {"success_stage": 0.0, "success_delta_stage": 0.0 if step == 150 else 1.0}
+
+    method.train("A1", Budget(600, 150), 0, on_checkpoint=runner)
+    assert calls == pytest.approx([1.0, 1.0, 0.75, 0.5])
 
 
 class _StatsAtSwitchToT(BaseCallback):
