@@ -101,8 +101,8 @@ class CurriculumSettings:
     """How delta moves from ``delta_start`` to ``delta_end`` in a stage: "linear", eq. (1) over
     ``anneal_fraction`` of the stage; or one of two levers (not the paper's, ``methods.curriculum.SuccessRule``):
     "success", one of ``delta_rungs`` steps down whenever the training success at the current delta over
-    the last ``delta_window`` episodes reaches ``delta_level`` (a sliding window checked every cycle, and
-    exploration noise caps training success near 0.3 even for a solved A1, so noise moves it too); or
+    the last ``delta_window`` episodes reaches ``delta_level`` (a sliding window checked every cycle; with
+    exploration noise a solved A1 trains at 0.28 success at 0.5 cm, so at level 0.3 it can stall short); or
     "evaluated", one step down at each checkpoint where the runner's greedy success on the stage at the
     current delta reaches ``delta_level``."""
     delta_level: float = 0.3
