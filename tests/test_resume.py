@@ -185,11 +185,11 @@ def test_tatd_train_resumes_its_trial_and_a_warm_start_names_it(
     folder = tmp_path / trial.relpath
     score, calls = CheckpointEvaluator.__call__, []
 
-    def sigterm_at_the_second(self, policy, stage):  # type: ignore[no-untyped-def]
+    def sigterm_at_the_second(self, policy, stage, training_delta=None):  # type: ignore[no-untyped-def]
         calls.append(1)
         if len(calls) == 2:
             os.kill(os.getpid(), signal.SIGTERM)  # as `timeout` does at the end of its time box
-        return score(self, policy, stage)
+        return score(self, policy, stage, training_delta)
 
     monkeypatch.setattr(CheckpointEvaluator, "__call__", sigterm_at_the_second)
     stopped = Job(trial=trial, folder=str(folder), provenance={"command": "tatd train her (stopped)"})
@@ -230,11 +230,11 @@ def test_the_runner_resumes_a_stopped_trial_from_its_state(tmp_path: Path, monke
     job = Job(trial=trial, folder=str(tmp_path))
     score, calls = CheckpointEvaluator.__call__, []
 
-    def sigterm_at_the_second(self, policy, stage):  # type: ignore[no-untyped-def]
+    def sigterm_at_the_second(self, policy, stage, training_delta=None):  # type: ignore[no-untyped-def]
         calls.append(1)
         if len(calls) == 2:
             os.kill(os.getpid(), signal.SIGTERM)
-        return score(self, policy, stage)
+        return score(self, policy, stage, training_delta)
 
     monkeypatch.setattr(CheckpointEvaluator, "__call__", sigterm_at_the_second)
     assert run_trial(job) == "interrupted"  # not failed: its state is saved for the next attempt
