@@ -30,6 +30,8 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from methods.network import FixedMeanStd
+
 STATE = "state"
 """Folder of the saved state inside a run's work folder."""
 
@@ -169,17 +171,24 @@ def load(model: Any, callback: Any, workdir: str | Path) -> float:
 def warm_start(model: Any, source: str | Path) -> None:
     """Start a freshly built ``model`` from the networks, optimisers, normaliser and replay buffer of the
     state saved in ``source`` (a ``state/`` folder or the folder holding one); its counters, curriculum,
-    checkpoint schedule and random state stay the new run's. Rewards of the loaded transitions are
+    checkpoint schedule and random state stay the new run's, and so do goal statistics it fixed itself
+    (``goal_norm = "workspace"``: a switch from running ones). Rewards of the loaded transitions are
     recomputed for the new run's task and delta when sampled, as for its own.
 
     :raises FileNotFoundError: when ``source`` holds no saved state.
     :raises ValueError: when the state does not fit the model (other networks, spaces or buffer size).
     """
     path, progress = _source(source)
+    fixed_goal = model.normalizer.goal if isinstance(model.normalizer.goal, FixedMeanStd) else None
     try:
         _load_learner(model, path, progress)
     except (RuntimeError, ValueError, KeyError) as error:
         raise ValueError(f"the state in {path} does not fit this run: {error}") from error
+    if fixed_goal is not None:  # the run's own fixed goal statistics (goal_norm) win over the loaded ones
+        model.normalizer.goal = fixed_goal
+        model.normalizer.apply(model.policy)
+    elif isinstance(model.normalizer.goal, FixedMeanStd):
+        raise ValueError(f"the state in {path} has fixed goal statistics: this run's must be fixed too (goal_norm)")
     for optimizer, lr in ((model.actor.optimizer, model.actor_lr), (model.critic.optimizer, model.critic_lr)):
         for group in optimizer.param_groups:  # the loaded optimiser state brought the source run's rates
             group["lr"] = lr

@@ -20,6 +20,7 @@ import methods
 from methods import state
 from methods.base import Budget, TrainingInterrupted
 from methods.callbacks import TrainingCallbacks
+from methods.network import FixedMeanStd
 from protocols import store
 from protocols.evaluation import CheckpointEvaluator
 
@@ -146,6 +147,36 @@ def test_a_run_starts_from_another_runs_saved_state(tmp_path: Path) -> None:
     small = methods.make_method("tatd_her", {**a2_settings, "buffer_size": 100}).build("A2", Budget(600, 300), 1, None)
     with pytest.raises(ValueError, match="does not fit this run: saved buffer has 300 rows"):
         state.warm_start(small[0], work)
+
+
+def test_a_warm_start_keeps_the_goal_statistics_the_run_fixes_itself(tmp_path: Path) -> None:
+    work = tmp_path / "a1"
+    a1 = methods.make_method("tatd_her", {**TINY, "stages": ("A1",)})
+    with pytest.raises(TrainingInterrupted):
+        a1.train("A1", Budget(1200, 300), 0, on_checkpoint=sigterm_at(1, []), workdir=work)
+    running = a1.model.normalizer.goal
+    assert running.count > 0 and not isinstance(running, FixedMeanStd)
+
+    # running statistics -> workspace ones: the loaded observation statistics, the run's own goal ones
+    fixed = {**TINY, "stages": ("A2", "T"), "goal_norm": "workspace"}
+    model, _ = methods.make_method("tatd_her", fixed).build("T", Budget(600, 300), 1, None)
+    workspace = model.normalizer.goal
+    state.warm_start(model, work)
+    assert model.normalizer.goal is workspace and isinstance(workspace, FixedMeanStd)
+    np.testing.assert_array_equal(model.normalizer.obs.sum, a1.model.normalizer.obs.sum)
+    extractor = model.policy.actor.features_extractor
+    assert np.allclose(extractor.goal_std.numpy(), workspace.std)  # what the networks normalise by
+    assert not np.allclose(workspace.std, running.std)
+
+    # and a run whose statistics go on running cannot start from fixed ones (they never counted anything)
+    fixed_work = tmp_path / "fixed"
+    with pytest.raises(TrainingInterrupted):
+        methods.make_method("tatd_her", {**fixed, "stages": ("A1",)}).train(
+            "A1", Budget(1200, 300), 0, on_checkpoint=sigterm_at(1, []), workdir=fixed_work
+        )
+    model, _ = methods.make_method("tatd_her", {**TINY, "stages": ("A2",)}).build("A2", Budget(600, 300), 1, None)
+    with pytest.raises(ValueError, match="has fixed goal statistics"):
+        state.warm_start(model, fixed_work)
 
 
 def test_stage_snapshots_keep_the_state_at_each_stage_end_to_start_other_runs_from(tmp_path: Path) -> None:
