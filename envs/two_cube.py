@@ -88,8 +88,19 @@ class FetchLayout(Layout):
         return self._PAIRS[n_points]
 
 
-LAYOUTS = {layout.name: layout for layout in (Layout(), FetchLayout())}
-"""The shipped layouts by name: ``"separated"`` (the default) and ``"fetch"``."""
+class FetchTwoTargetLayout(FetchLayout):
+    """Fetch's draws (:class:`FetchLayout`) on the tasks with two targets to reach (A2, T); A1 draws as the
+    default does. The A2 screen's free starts without changing the A1 stage a curriculum begins with (the
+    Fetch layout on A1 was behind the separated one in ``recipe``'s A1 runs). A lever, for training resets."""
+
+    name = "fetch_a2"
+
+    def apart(self, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+        return Layout.apart(self, n_points) if n_points == 3 else super().apart(n_points)
+
+
+LAYOUTS = {layout.name: layout for layout in (Layout(), FetchLayout(), FetchTwoTargetLayout())}
+"""The shipped layouts by name: ``"separated"`` (the default), ``"fetch"`` and ``"fetch_a2"``."""
 
 PLACED_START_TASKS = ("A2", "T")
 """Tasks where a placed start (``envs.levers.PlacedStart``) applies: those with a second cube to place."""

@@ -200,8 +200,8 @@ class LeverSettings:
     layout: str = "separated"
     """A lever (not the paper's): how training episodes draw cubes and targets (``envs.LAYOUTS``):
     "separated" keeps all four apart by 8 cm; "fetch" draws targets independently of the cubes, as
-    gymnasium-robotics' Fetch tasks do, so a cube may start near its own target. Evaluation always uses
-    the standard ("separated") reset."""
+    gymnasium-robotics' Fetch tasks do, so a cube may start near its own target; "fetch_a2" draws so on A2
+    and T and as "separated" on A1. Evaluation always uses the standard ("separated") reset."""
     swap_cubes: float = 0.0
     """A lever (not the paper's): probability that a sampled transition of A2 or T has its two cubes
     exchanged, in the observation and in both goals, before its reward is computed (eq. 6 is symmetric in

@@ -136,6 +136,24 @@ def test_fetch_layout_draws_targets_independently_of_the_cubes(task: str) -> Non
         TwoCubeEnv(task=task, layout="grid")
 
 
+def test_fetch_a2_layout_draws_a1_as_the_default_and_a2_and_t_as_fetch() -> None:
+    for task in envs.TASKS:
+        reference = "separated" if task == "A1" else "fetch"
+        mixed, same = TwoCubeEnv(task=task, layout="fetch_a2"), TwoCubeEnv(task=task, layout=reference)
+        for seed in range(100):
+            obs, _ = mixed.reset(seed=seed)
+            expected, _ = same.reset(seed=seed)
+            np.testing.assert_array_equal(obs["desired_goal"], expected["desired_goal"])
+            np.testing.assert_array_equal(obs["achieved_goal"], expected["achieved_goal"])
+    # and the two references differ on these seeds (on A1 too), so the comparisons above can tell them apart
+    for task in ("A1", "A2"):
+        standard, fetch = TwoCubeEnv(task=task), TwoCubeEnv(task=task, layout="fetch")
+        goals = [
+            (standard.reset(seed=s)[0]["desired_goal"], fetch.reset(seed=s)[0]["desired_goal"]) for s in range(100)
+        ]
+        assert any(not np.array_equal(a, b) for a, b in goals)
+
+
 def test_fetch_layout_reaches_the_training_envs_only() -> None:
     method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["A2"], "layout": "fetch"})
     model, _ = method.build("A2", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
