@@ -76,13 +76,9 @@ def film_store(root: Path, method: str = FILMED) -> str:
     (highest final success, then lowest seed): the one the report shows."""
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: no such results folder")
-    done = [s for s in store.scan(root) if s.method == method and s.status == "done"]
-    if not done:
-        return f"no filmstrip: no finished {method} trial in {root}"
-    done = [s for s in done if s.record.get("policy_file") and s.record.get("policy_class")]
-    if not done:
-        return f"no filmstrip: no finished {method} trial in {root} recorded a policy file"
-    best = min(done, key=lambda s: (-(s.last_success or 0.0), s.seed))
+    best = store.filmed_trial(root, method)
+    if isinstance(best, str):
+        return f"no filmstrip: {best} in {root}"
     return film_trial(best.path)
 
 

@@ -230,6 +230,19 @@ def trial_state(folder: Path) -> TrialState:
     )
 
 
+def filmed_trial(root: Path, method: str) -> TrialState | str:
+    """The trial whose policy the report's filmstrip shows: of ``method``'s finished trials in the store
+    ``root`` that recorded a policy file, the one with the highest last success, then the lowest seed; or
+    a line saying why there is none. ``tatd probe film`` films it and the report reads it, by this one rule."""
+    done = [s for s in scan(root) if s.method == method and s.status == "done"]
+    if not done:
+        return f"no finished {method} trial"
+    with_policy = [s for s in done if s.record.get("policy_file") and s.record.get("policy_class")]
+    if not with_policy:
+        return f"no finished {method} trial recorded a policy file"
+    return min(with_policy, key=lambda s: (-(s.last_success or 0.0), s.seed))
+
+
 def scan(root: Path) -> list[TrialState]:
     """Every trial folder under a results root (``root/METHOD/seed-S``), sorted by method and seed."""
     folders = sorted(p.parent for p in root.glob(f"*/seed-*/{TRIAL_FILE}"))

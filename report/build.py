@@ -215,15 +215,9 @@ def provenance_table(trials: pd.DataFrame) -> pd.DataFrame:
     return table
 
 
-def _filmstrip(trials: pd.DataFrame, root: Path) -> Filmstrip:
-    done = trials[(trials["method"] == REFERENCE) & (trials["status"] == "done")]
-    if done.empty:
-        return Filmstrip([], f"filmstrip skipped: no finished {REFERENCE} trial")
-    with_policy = done[done["policy_file"].notna() & done["policy_class"].notna()]
-    if with_policy.empty:
-        return Filmstrip([], f"filmstrip skipped: no finished {REFERENCE} trial recorded a policy file")
-    best = with_policy.sort_values(["final_success", "seed"], ascending=[False, True]).iloc[0]
-    return stored(root / REFERENCE / f"seed-{int(best['seed'])}", root)
+def _filmstrip(root: Path) -> Filmstrip:
+    best = store.filmed_trial(root, REFERENCE)
+    return Filmstrip([], f"filmstrip skipped: {best}") if isinstance(best, str) else stored(best.path, root)
 
 
 BAR_TITLE = "Fig. 1(d): final success per method"
@@ -271,7 +265,7 @@ def build(root: Path, reps: int = REPS, with_filmstrip: bool = True, reference: 
     report.figures[BAR_TITLE] = figures.bar_chart(methods, scores, aggs)
     report.figures["Success during training"] = figures.success_curves(methods, evals, reps)
     report.figures["TATD-HER curriculum timeline"] = figures.curriculum_timeline(evals, REFERENCE)
-    strip = _filmstrip(trials, root) if with_filmstrip else Filmstrip([], "filmstrip skipped: --no-filmstrip")
+    strip = _filmstrip(root) if with_filmstrip else Filmstrip([], "filmstrip skipped: --no-filmstrip")
     if strip.frames:
         report.figures["Final TATD-HER policy on T (cf. Fig. 1(b))"] = figures.filmstrip(
             strip.frames, strip.note, strip.steps

@@ -7,6 +7,7 @@ import json
 import os
 import re
 import shutil
+import socket
 import subprocess
 import sys
 import unicodedata
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocols import cli
+from protocols import cli, store
 from protocols.worker import package_versions
 from report import build as report_build
 from report import stats
@@ -345,3 +346,34 @@ def test_report_pdf_is_the_page_printed_by_chromium(tmp_path: Path) -> None:
     for text in texts[first["Provenance"] :]:
         after_header = re.search(r"\bcommand(?: method_module method_sha256)? (\S+) (\d) done ", text)
         assert after_header and after_header.group(1) in FINAL, text[:300]
+
+
+def test_the_filmed_trial_is_the_best_finished_one_with_a_policy(tmp_path: Path) -> None:
+    """`tatd probe film` and the report pick the filmstrip's trial by one rule (store.filmed_trial)."""
+    trials = {  # seed: (status, last success, policy recorded)
+        0: ("done", 0.4, True),
+        1: ("done", 0.8, True),
+        2: ("done", 0.8, True),
+        3: ("done", 1.0, False),
+        4: ("running", 1.0, True),
+    }
+    for seed, (status, success, policy) in trials.items():
+        folder = tmp_path / "tatd_her" / f"seed-{seed}"
+        folder.mkdir(parents=True)
+        record = {
+            "method": "tatd_her",
+            "seed": seed,
+            "status": status,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+        }
+        if policy:
+            record |= {"policy_file": "policy.zip", "policy_class": "methods.policy:SB3Policy"}
+        store.atomic_write_json(folder / store.TRIAL_FILE, record)
+        store.atomic_write_text(folder / store.EVALS_FILE, store.evals_csv([{"step": 100, "success": success}]))
+    best = store.filmed_trial(tmp_path, "tatd_her")
+    assert not isinstance(best, str) and best.seed == 1  # the highest success, then the lowest seed
+    assert store.filmed_trial(tmp_path, "her") == "no finished her trial"
+    assert build(tmp_path, reps=REPS).notes == [
+        f"filmstrip skipped: none stored for tatd_her seed-1 (tatd probe film {tmp_path})"
+    ]
