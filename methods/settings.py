@@ -106,11 +106,12 @@ class CurriculumSettings:
     "evaluated", one step down at each checkpoint where the runner's greedy success on the stage at the
     current delta reaches ``delta_level``."""
     delta_level: float = 0.3
-    """Training success that moves delta one step down ("success" rule). Training success includes
-    exploration noise: the A2 screen's best arm trained at 0.1-0.2 while its greedy 5 cm success rose to 0.5,
-    so a level of 0.5 would hold delta at 5 cm for good."""
+    """Success that moves delta one step down: training success ("success" rule) or the runner's greedy
+    success ("evaluated"). Training success includes exploration noise: the A2 screen's best arm trained at
+    0.1-0.2 while its greedy 5 cm success rose to 0.5, so under "success" a level of 0.5 would hold delta at
+    5 cm for good."""
     delta_rungs: int = 20
-    """Equal steps from delta_start to delta_end ("success" rule)."""
+    """Equal steps from delta_start to delta_end ("success" and "evaluated" rules)."""
     delta_window: int = 64
     """Training episodes since the last step that the success is measured over ("success" rule)."""
     stage_shares: tuple[float, ...] = ()
@@ -234,7 +235,8 @@ class RunSettings:
     init_from: str = ""
     """A saved training state to start from (a stopped run's ``state/`` folder or the folder holding it):
     its networks, optimisers, normaliser and replay buffer, e.g. stage A2 from an A1-trained run. Step
-    counts, curriculum, checkpoints and random state start fresh. A relative path is from the working
+    counts, curriculum, checkpoints and random state start fresh, and goal statistics this run fixes itself
+    (``goal_norm = "workspace"``) replace the loaded running ones. A relative path is from the working
     directory of the trial (the runner's). Empty: from scratch."""
     stage_snapshots: bool = False
     """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's

@@ -148,6 +148,12 @@ def load(model: Any, callback: Any, workdir: str | Path) -> float:
             f"the curriculum's stages differ from the saved run's ({progress['stages']} != {cur.stages}): "
             "resume with the same budget"
         )
+    fixed = isinstance(model.normalizer.goal, FixedMeanStd)
+    if fixed != isinstance(progress["normalizer"].goal, FixedMeanStd):
+        raise ValueError(
+            f"the saved state's goal statistics are {'running' if fixed else 'fixed'}, this run's "
+            f"{'fixed' if fixed else 'running'} (goal_norm): resume with the same settings"
+        )
     _load_learner(model, path, progress)
     model.num_timesteps = progress["num_timesteps"]
     model._n_updates = progress["n_updates"]
@@ -176,7 +182,8 @@ def warm_start(model: Any, source: str | Path) -> None:
     recomputed for the new run's task and delta when sampled, as for its own.
 
     :raises FileNotFoundError: when ``source`` holds no saved state.
-    :raises ValueError: when the state does not fit the model (other networks, spaces or buffer size).
+    :raises ValueError: when the state does not fit the model (other networks, spaces or buffer size), or
+        its goal statistics are fixed and the model's running.
     """
     path, progress = _source(source)
     fixed_goal = model.normalizer.goal if isinstance(model.normalizer.goal, FixedMeanStd) else None

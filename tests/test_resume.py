@@ -177,6 +177,9 @@ def test_a_warm_start_keeps_the_goal_statistics_the_run_fixes_itself(tmp_path: P
     model, _ = methods.make_method("tatd_her", {**TINY, "stages": ("A2",)}).build("A2", Budget(600, 300), 1, None)
     with pytest.raises(ValueError, match="has fixed goal statistics"):
         state.warm_start(model, fixed_work)
+    # nor does a run resume with other goal statistics than it saved
+    with pytest.raises(ValueError, match="goal statistics are running, this run's fixed"):
+        methods.make_method("tatd_her", {**fixed, "stages": ("A1",)}).train("A1", Budget(1200, 300), 0, workdir=work)
 
 
 def test_stage_snapshots_keep_the_state_at_each_stage_end_to_start_other_runs_from(tmp_path: Path) -> None:
