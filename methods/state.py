@@ -69,6 +69,16 @@ def saved_progress(workdir: str | Path) -> dict[str, Any] | None:
     return {"step": int(progress["num_timesteps"]), "elapsed_s": float(progress["elapsed_s"])}
 
 
+def saved_normalizer(source: str | Path) -> tuple[int, Any]:
+    """The step and the normaliser (``methods.network.GoalNormalizer``) of the state saved in ``source``
+    (a ``state/`` folder or the folder holding one), for probes of what a run's networks were fed.
+
+    :raises FileNotFoundError: when ``source`` holds no saved state.
+    """
+    _, progress = _source(source)
+    return int(progress["num_timesteps"]), progress["normalizer"]
+
+
 def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Path:
     """Write the state of ``model`` (a :class:`~methods.core.HerDDPG`) and of its callbacks (a
     :class:`methods.callbacks.TrainingCallbacks`: each callback's ``STATE``, and the curriculum's)."""

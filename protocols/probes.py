@@ -5,6 +5,7 @@ so that the report only reads (``tatd probe ...``).
   stored as ``filmstrip.npz`` in its trial folder; the report shows them (cf. Fig. 1(b)).
 - ``tatd probe episodes ENV FOLDER``: one row per evaluation episode of a Fetch policy (``episodes.csv``).
 - ``tatd probe cubes FOLDER...``: a two-cube policy on A1 goals, A2 goals and placed starts (``probe.csv``).
+- ``tatd probe goals STATE... --out CSV``: how T's air targets normalise under saved states' goal statistics.
 
 Rendering runs in its own process (``python -m protocols.probes``) so that the renderer is chosen before
 MuJoCo is imported (``MUJOCO_GL=egl``, ``PYOPENGL_PLATFORM=egl`` unless set) and so that a renderer that
@@ -225,8 +226,48 @@ def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
     return pd.DataFrame(rows)
 
 
+def goal_inputs(sources: list[Path], n: int = 50, seed: int = 10_000, clip: float = 5.0) -> Any:
+    """How the air targets of T's first ``n`` evaluation resets (seeds ``seed + i``) reach the networks
+    under the goal statistics of each saved training state in ``sources``: one row per state with its step,
+    the mean and std of goal 2's height, and the normalised height of the targets (min, median, max, and
+    the share at the ``clip`` of ``norm_clip``). Issue #18's lever 4: a running normaliser that has seen
+    only table goals would squash every air target into the clip. A diagnostic of inputs, never a score."""
+    import pandas as pd
+
+    from envs import make_env
+    from methods import state
+
+    env = make_env("T")
+    base: Any = env.unwrapped
+    try:
+        heights = np.array([env.reset(seed=seed + i)[0]["desired_goal"][5] for i in range(n)])
+        table = float(base.height_offset)
+    finally:
+        env.close()
+    rows = []
+    for source in sources:
+        step, normalizer = state.saved_normalizer(source)
+        mean, std = float(normalizer.goal.mean[5]), float(normalizer.goal.std[5])
+        z = (heights - mean) / std
+        rows.append(
+            {
+                "state": str(source),
+                "step": step,
+                "goal_statistics": type(normalizer.goal).__name__,
+                "goal2_z_mean_above_table": mean - table,
+                "goal2_z_std": std,
+                "air_target_height_median": float(np.median(heights - table)),
+                "normalised_min": float(z.min()),
+                "normalised_median": float(np.median(z)),
+                "normalised_max": float(z.max()),
+                "share_clipped": float(np.mean(z >= clip)),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
 def add_parsers(sub: argparse._SubParsersAction) -> None:
-    """Add ``tatd probe {film,episodes,cubes}``."""
+    """Add ``tatd probe {film,episodes,cubes,goals}``."""
     probe = sub.add_parser("probe", help="run a stored policy and store what it did beside it (the report reads it)")
     kinds = probe.add_subparsers(dest="probe", required=True)
     p = kinds.add_parser("film", help=f"frames of the best finished {FILMED} trial of a store, for its report")
@@ -242,6 +283,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("folders", type=Path, nargs="+")
     p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
     p.set_defaults(func=cmd_cubes)
+    p = kinds.add_parser("goals", help="how T's air targets normalise under saved states' goal statistics")
+    p.add_argument("states", type=Path, nargs="+", help="saved training states (state/ or the folder holding one)")
+    p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per state)")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=10_000, help="first reset seed (default: the protocols' eval.seed)")
+    p.set_defaults(func=cmd_goals)
 
 
 def cmd_film(args: argparse.Namespace) -> int:
@@ -267,6 +314,25 @@ def cmd_cubes(args: argparse.Namespace) -> int:
         table = cubes(SB3Policy.load(_policy_file(folder)), seed=_episode_seed(folder, args.seed))
         store.atomic_write_text(folder / CUBES_FILE, table.to_csv(index=False))
         print(f"{folder.name} ({folder / CUBES_FILE}):\n{table.round(3).to_string(index=False)}")
+    return 0
+
+
+def cmd_goals(args: argparse.Namespace) -> int:
+    missing = [str(s) for s in args.states if not s.is_dir()]
+    problem = f"no such state folder: {', '.join(missing)}" if missing else ""
+    if not problem and args.episodes < 1:
+        problem = "--episodes must be >= 1"
+    if problem:
+        print(f"tatd probe goals: {problem}", file=sys.stderr)
+        return 2
+    try:
+        table = goal_inputs(args.states, args.episodes, args.seed)
+    except FileNotFoundError as error:
+        print(f"tatd probe goals: {error}", file=sys.stderr)
+        return 2
+    store.atomic_write_text(args.out, table.to_csv(index=False))
+    print(table.drop(columns="state").round(3).to_string(index=False))
+    print(f"stored in {args.out}")
     return 0
 
 

@@ -387,7 +387,8 @@ class _StatsAtSwitchToT(BaseCallback):
 def test_goal_statistics_after_a_switch_to_t_clip_air_targets_unless_fixed_to_the_workspace() -> None:
     """The normaliser after A1 -> A2, as T begins: HER's running goal statistics have seen table-top goals
     only, so goal 2's height has the 1 cm floor as its std and every air target clips to one value; the
-    workspace statistics keep air targets 5-30 cm up apart."""
+    workspace statistics keep air targets 5-30 cm up apart. (So in a short run: in long ones cubes knocked
+    off the table widen the std, which `tatd probe goals` measures on saved states.)"""
     budget = Budget(1200, 600, {"A1": 300, "A2": 300, "T": 600})
     clipped = {}
     for goal_norm in ("running", "workspace"):

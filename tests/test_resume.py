@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import pytest
 
 import methods
@@ -21,7 +22,7 @@ from methods import state
 from methods.base import Budget, TrainingInterrupted
 from methods.callbacks import TrainingCallbacks
 from methods.network import FixedMeanStd
-from protocols import store
+from protocols import cli, store
 from protocols.evaluation import CheckpointEvaluator
 
 TINY = {"n_envs": 2, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 16, "buffer_size": 2_000}
@@ -180,6 +181,17 @@ def test_a_warm_start_keeps_the_goal_statistics_the_run_fixes_itself(tmp_path: P
     # nor does a run resume with other goal statistics than it saved
     with pytest.raises(ValueError, match="goal statistics are running, this run's fixed"):
         methods.make_method("tatd_her", {**fixed, "stages": ("A1",)}).train("A1", Budget(1200, 300), 0, workdir=work)
+
+    # `tatd probe goals` says how T's air targets reach the networks under each state's statistics
+    out = tmp_path / "goals.csv"
+    assert cli.main(["probe", "goals", str(work), str(fixed_work / state.STATE), "--out", str(out)]) == 0
+    table = pd.read_csv(out)
+    assert list(table["goal_statistics"]) == ["RunningMeanStd", "FixedMeanStd"] and list(table["step"]) == [300, 300]
+    assert table["goal2_z_std"][0] == pytest.approx(0.01) and table["share_clipped"][0] > 0.9  # the floor: squashed
+    assert table["share_clipped"][1] == 0.0 and table["normalised_max"][1] < 5
+    assert cli.main(["probe", "goals", str(tmp_path / "none"), "--out", str(tmp_path / "x.csv")]) == 2
+    assert cli.main(["probe", "goals", str(tmp_path), "--out", str(tmp_path / "x.csv")]) == 2  # no state in it
+    assert not (tmp_path / "x.csv").exists()
 
 
 def test_stage_snapshots_keep_the_state_at_each_stage_end_to_start_other_runs_from(tmp_path: Path) -> None:
