@@ -102,8 +102,14 @@ class FetchTwoTargetLayout(FetchLayout):
 LAYOUTS = {layout.name: layout for layout in (Layout(), FetchLayout(), FetchTwoTargetLayout())}
 """The shipped layouts by name: ``"separated"`` (the default), ``"fetch"`` and ``"fetch_a2"``."""
 
+GRASP_SUBSTEPS = 100
+"""Simulator substeps a grasped start closes the fingers over (5 control steps; 2.4 cm per finger by then)."""
+OPEN_FINGER = 0.05
+"""Finger joint opening (m) a grasped start closes from."""
 PLACED_START_TASKS = ("A2", "T")
 """Tasks where a placed start (``envs.levers.PlacedStart``) applies: those with a second cube to place."""
+GRASPED_START_TASKS = ("T",)
+"""Tasks where a grasped start (``envs.levers.GraspedStart``) applies: those with a target in the air."""
 
 MOVED = 0.01
 """A cube counts as moved (``info["moved_cube*"]``, metres from its start) beyond this: 1 cm."""
@@ -312,6 +318,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self._actuator_qpos = m.jnt_qposadr[m.actuator_trnid[:, 0]]
         cubes = [names.joint_name2id["object0:joint"], names.joint_name2id["object1:joint"]]
         self._cube_qpos = m.jnt_qposadr[cubes]
+        self._cube_dof = m.jnt_dofadr[cubes]
         self._jac = np.zeros((3, 2, 3, m.nv))
         self._dt = self.n_substeps * m.opt.timestep
 
@@ -343,6 +350,31 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         mujoco.mj_forward(self.model, self.data)
         self._cube_start = self.data.site_xpos[self._cube_sites].copy()
         return True
+
+    def grasp(self, cube: int) -> None:
+        """Put cube ``cube`` (0 or 1), after a reset, between the gripper's fingers at the gripper's start and
+        close them on it, the gripper held in place and the cube pinned while they close
+        (:data:`GRASP_SUBSTEPS`); call :meth:`_get_obs` for the new observation. The fingers' actuators
+        then keep squeezing only while the actions ask for closed fingers: holding on is the policy's to
+        learn. (``envs.levers.GraspedStart``'s reset, after HER's pick-and-place episodes started from a
+        grasped state, Andrychowicz et al. 2017.)"""
+        if cube not in (0, 1):
+            raise ValueError(f"cube must be 0 or 1, got {cube!r}")
+        d, m = self.data, self.model
+        pinned = np.concatenate([d.site_xpos[self._grip_site], [1.0, 0.0, 0.0, 0.0]])
+        adr, dof = self._cube_qpos[cube], self._cube_dof[cube]
+        d.qpos[self._finger_qpos] = OPEN_FINGER
+        d.mocap_pos[0] = d.xpos[self._grip_body]
+        d.mocap_quat[0] = _ROT_CTRL
+        d.ctrl[:] = 0.0
+        for _ in range(GRASP_SUBSTEPS):
+            d.qpos[adr : adr + 7] = pinned
+            d.qvel[dof : dof + 6] = 0.0
+            mujoco.mj_step(m, d)
+        d.qpos[adr : adr + 7] = pinned
+        d.qvel[dof : dof + 6] = 0.0
+        mujoco.mj_forward(m, d)
+        self._cube_start = self.data.site_xpos[self._cube_sites].copy()
 
     def _sample_layout(self) -> tuple[np.ndarray, np.ndarray]:
         """Draw cube start positions ``(2, 3)`` and targets ``(6,)`` from ``np_random``, by rejection.

@@ -6,12 +6,12 @@ buffer), so a fix to the core reaches all of them.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from typing import Any, ClassVar
 
+import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import NormalActionNoise
@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import envs
 from envs import seeds
-from envs.levers import PlacedStart
+from envs.levers import GraspedStart, PlacedStart
 from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
@@ -64,8 +64,33 @@ class HerConfig(RunSettings, LeverSettings, DemoSettings, CurriculumSettings, Co
 
 ENV_LEVERS = ("layout",)
 """Settings that are the training env's own (``TwoCubeEnv`` arguments)."""
-TWO_CUBE_LEVERS = (*ENV_LEVERS, "reward", "placed_start", "placed_cube", "goal_norm", "relabel", "swap_cubes")
+TWO_CUBE_LEVERS = (
+    *ENV_LEVERS,
+    "reward",
+    "placed_start",
+    "placed_cube",
+    "grasped_start",
+    "goal_norm",
+    "relabel",
+    "swap_cubes",
+)
 """Settings that only the two-cube tasks can take."""
+
+
+def start_wrappers(cfg: LeverSettings) -> Callable[[gym.Env], gym.Env] | None:
+    """The training envs' reset levers, innermost first: a placed start, then a grasped start (none when
+    both are off, so the envs are as the paper's)."""
+    if cfg.placed_start <= 0.0 and cfg.grasped_start <= 0.0:
+        return None
+
+    def wrap(env: gym.Env) -> gym.Env:
+        if cfg.placed_start > 0.0:
+            env = PlacedStart(env, probability=cfg.placed_start, cube=cfg.placed_cube)
+        if cfg.grasped_start > 0.0:
+            env = GraspedStart(env, probability=cfg.grasped_start)
+        return env
+
+    return wrap
 
 
 def lever_buffer_kwargs(cfg: LeverSettings, reward_env: Any) -> dict[str, Any]:
@@ -153,9 +178,7 @@ class HerFamilyMethod(Method):
             seed=seed,
             vec_env_cls=DummyVecEnv,
             env_kwargs=env_kwargs,
-            wrapper_class=partial(PlacedStart, probability=cfg.placed_start, cube=cfg.placed_cube)
-            if cfg.placed_start > 0.0
-            else None,
+            wrapper_class=start_wrappers(cfg),
         )
         H = horizon(vec_env)
         gamma = cfg.gamma or 1.0 - 1.0 / H

@@ -183,6 +183,11 @@ class LeverSettings:
     """Probability that a training episode of A2 or T starts with cube 1 already on its target, leaving
     only cube 2 to place (a reset to a demonstration's midway state, after Nair et al.'s resets to demo
     states; the wrapper ``envs.levers.PlacedStart``). Evaluation always uses the standard reset. 0: off."""
+    grasped_start: float = 0.0
+    """A lever (not the paper's): probability that a training episode of T starts with cube 2 held in the
+    closed gripper (after HER's pick-and-place, whose training episodes started half from a grasped state;
+    the wrapper ``envs.levers.GraspedStart``), so lifting to the air target is seen from the first step.
+    Evaluation always uses the standard reset. 0: off."""
     placed_cube: str = "cube1"
     """Which cube a placed start places: "cube1", or "either", a lever after Lanier et al.'s resets with
     blocks placed: on A2 cube 1 or cube 2 at random (on T cube 1: an air target holds no cube)."""
@@ -217,6 +222,7 @@ class LeverSettings:
     def check(self) -> None:
         """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
         checks.within(self, "placed_start", 0.0, 1.0)
+        checks.within(self, "grasped_start", 0.0, 1.0)
         checks.one_of(self, "placed_cube", PLACED_CUBES)
         checks.one_of(self, "reward", tuple(envs.REWARDS))
         checks.one_of(self, "relabel", ("joint", "per_cube"))

@@ -11,8 +11,8 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 import envs
 import methods
-from envs.levers import PlacedStart
-from envs.two_cube import MIN_SEPARATION, Layout, TwoCubeEnv
+from envs.levers import GraspedStart, PlacedStart
+from envs.two_cube import MIN_SEPARATION, OBS_CUBE2_REL_POS, OBS_GRIPPER_STATE, Layout, TwoCubeEnv
 from methods.base import Budget
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel
 from methods.callbacks import TrainingCallbacks
@@ -188,6 +188,48 @@ def test_placed_start_wraps_the_training_envs_only_and_only_when_set() -> None:
             assert env.unwrapped.task == "T"
 
 
+def test_grasped_start_holds_cube_2_in_the_gripper_on_t_only_and_keeps_the_layouts() -> None:
+    grasped, plain = GraspedStart(TwoCubeEnv(task="T"), 1.0), TwoCubeEnv(task="T")
+    for seed in range(5):
+        obs, _ = grasped.reset(seed=seed)
+        ref, _ = plain.reset(seed=seed)
+        np.testing.assert_array_equal(obs["desired_goal"], ref["desired_goal"])  # the same layout draw
+        np.testing.assert_allclose(obs["achieved_goal"][:3], ref["achieved_goal"][:3], atol=1e-4)  # cube 1 stays
+        o = obs["observation"]
+        assert np.linalg.norm(o[OBS_CUBE2_REL_POS]) < 0.01  # cube 2 at the gripper, between the fingers
+        assert 0.02 < o[OBS_GRIPPER_STATE].sum() < 0.06  # closed on a 5 cm cube, not on nothing
+        start = obs["achieved_goal"][5]
+        env = grasped.unwrapped
+        for _ in range(10):  # closed fingers and up: the cube goes up with the gripper
+            obs, *_ = env.step(np.array([0.0, 0.0, 1.0, -1.0]))
+        assert obs["achieved_goal"][5] > start + 0.1
+        assert np.linalg.norm(obs["observation"][OBS_CUBE2_REL_POS]) < 0.01
+        for _ in range(10):  # open fingers: it drops
+            obs, *_ = env.step(np.array([0.0, 0.0, 0.0, 1.0]))
+        assert obs["achieved_goal"][5] < start
+    for task in ("A1", "A2"):  # no air target: the reset is the plain one
+        obs, _ = GraspedStart(TwoCubeEnv(task=task), 1.0).reset(seed=0)
+        ref, _ = TwoCubeEnv(task=task).reset(seed=0)
+        np.testing.assert_array_equal(obs["achieved_goal"], ref["achieved_goal"])
+    with pytest.raises(ValueError, match="grasped_start must be a probability"):
+        GraspedStart(TwoCubeEnv(), 1.5)
+    # the training envs get it, inside-out after a placed start, only when set; evaluation never builds it
+    for settings, kinds in (
+        ({}, ()),
+        ({"grasped_start": 0.5}, (GraspedStart,)),
+        ({"grasped_start": 0.5, "placed_start": 0.5}, (GraspedStart, PlacedStart)),
+    ):
+        method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["T"], **settings})
+        model, _ = method.build("T", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
+        env, found = model.get_env().envs[0], []
+        while isinstance(env, (GraspedStart, PlacedStart)):
+            found.append(type(env))
+            env = env.env
+        assert tuple(found) == kinds
+    with pytest.raises(ValueError, match="grasped_start applies to the two-cube tasks only"):
+        methods.make_method("her", {"grasped_start": 0.5}).train("FetchPush-v4", Budget(300, 150), 0)
+
+
 def test_levers_unset_leave_trial_ids_alone_and_set_change_them() -> None:
     plain = resolved_config("tatd_her", {})
     assert "relabel" not in plain and "layout" not in plain
@@ -200,6 +242,7 @@ SET_ONLY_DEFAULTS = {
     "stage_snapshots": False,
     "placed_start": 0.0,
     "placed_cube": "cube1",
+    "grasped_start": 0.0,
     "reward": "sparse",
     "relabel": "joint",
     "layout": "separated",

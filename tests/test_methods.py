@@ -254,6 +254,7 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "bc_lambda2": [-1.0],
         "q_filter": ["no"],
         "placed_start": [-0.1, 1.5],
+        "grasped_start": [-0.1, 1.5],
         "placed_cube": ["cube2"],
         "reward": ["dense"],
         "relabel": ["all"],
