@@ -196,16 +196,17 @@ def warm_start(model: Any, source: str | Path) -> None:
         its goal statistics are fixed and the model's running.
     """
     path, progress = _source(source)
-    fixed_goal = model.normalizer.goal if isinstance(model.normalizer.goal, FixedMeanStd) else None
+    own_goal = model.normalizer.goal
+    fixed = isinstance(own_goal, FixedMeanStd)
+    if not fixed and isinstance(progress["normalizer"].goal, FixedMeanStd):
+        raise ValueError(f"the state in {path} has fixed goal statistics: this run's must be fixed too (goal_norm)")
     try:
         _load_learner(model, path, progress)
     except (RuntimeError, ValueError, KeyError) as error:
         raise ValueError(f"the state in {path} does not fit this run: {error}") from error
-    if fixed_goal is not None:  # the run's own fixed goal statistics (goal_norm) win over the loaded ones
-        model.normalizer.goal = fixed_goal
+    if fixed:  # the run's own fixed goal statistics (goal_norm) win over the loaded ones
+        model.normalizer.goal = own_goal
         model.normalizer.apply(model.policy)
-    elif isinstance(model.normalizer.goal, FixedMeanStd):
-        raise ValueError(f"the state in {path} has fixed goal statistics: this run's must be fixed too (goal_norm)")
     for optimizer, lr in ((model.actor.optimizer, model.actor_lr), (model.critic.optimizer, model.critic_lr)):
         for group in optimizer.param_groups:  # the loaded optimiser state brought the source run's rates
             group["lr"] = lr

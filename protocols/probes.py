@@ -26,12 +26,15 @@ from typing import Any
 import numpy as np
 
 from protocols import store
+from protocols.spec import EvalSpec
 
 FILMSTRIP_FILE, EPISODES_FILE, CUBES_FILE = store.FILMSTRIP_FILE, store.EPISODES_FILE, store.CUBES_FILE
 FRAMES = 6
 """Frames kept for the strip."""
 TIMEOUT_S = 180
 """Longest the rendering child may take."""
+EVAL_SEED = EvalSpec.seed
+"""The protocols' first evaluation seed, where a probe of saved states draws T's targets from."""
 FILMED = "tatd_her"
 """The method whose policy the report's filmstrip shows."""
 
@@ -226,7 +229,7 @@ def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
     return pd.DataFrame(rows)
 
 
-def goal_inputs(sources: list[Path], n: int = 50, seed: int = 10_000, clip: float = 5.0) -> Any:
+def goal_inputs(sources: list[Path], n: int = 50, seed: int = EVAL_SEED, clip: float = 5.0) -> Any:
     """How the air targets of T's first ``n`` evaluation resets (seeds ``seed + i``) reach the networks
     under the goal statistics of each saved training state in ``sources``: one row per state with its step,
     the mean and std of goal 2's height, and the normalised height of the targets (min, median, max, and
@@ -237,6 +240,7 @@ def goal_inputs(sources: list[Path], n: int = 50, seed: int = 10_000, clip: floa
     from envs import make_env
     from methods import state
 
+    saved = [(source, *state.saved_normalizer(source)) for source in sources]  # no state: raise before the env
     env = make_env("T")
     base: Any = env.unwrapped
     try:
@@ -245,8 +249,7 @@ def goal_inputs(sources: list[Path], n: int = 50, seed: int = 10_000, clip: floa
     finally:
         env.close()
     rows = []
-    for source in sources:
-        step, normalizer = state.saved_normalizer(source)
+    for source, step, normalizer in saved:
         mean, std = float(normalizer.goal.mean[5]), float(normalizer.goal.std[5])
         z = (heights - mean) / std
         rows.append(
@@ -287,7 +290,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("states", type=Path, nargs="+", help="saved training states (state/ or the folder holding one)")
     p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per state)")
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed", type=int, default=10_000, help="first reset seed (default: the protocols' eval.seed)")
+    p.add_argument("--seed", type=int, default=EVAL_SEED, help="first reset seed (default: the protocols' eval.seed)")
     p.set_defaults(func=cmd_goals)
 
 
@@ -318,12 +321,8 @@ def cmd_cubes(args: argparse.Namespace) -> int:
 
 
 def cmd_goals(args: argparse.Namespace) -> int:
-    missing = [str(s) for s in args.states if not s.is_dir()]
-    problem = f"no such state folder: {', '.join(missing)}" if missing else ""
-    if not problem and args.episodes < 1:
-        problem = "--episodes must be >= 1"
-    if problem:
-        print(f"tatd probe goals: {problem}", file=sys.stderr)
+    if args.episodes < 1:
+        print("tatd probe goals: --episodes must be >= 1", file=sys.stderr)
         return 2
     try:
         table = goal_inputs(args.states, args.episodes, args.seed)
