@@ -1,5 +1,7 @@
-"""The runner's Ray backend: one Ray task per trial, run in a scratch folder on its node, its files sent
-back to the store."""
+"""The runner's Ray backend: one Ray task per trial. Where the node sees the store itself (a filesystem every
+node shares: the trial's ``trial.json`` holds the ``queue_id`` the runner queued it with), the trial runs in
+its store folder, as a local one does, so a SIGTERM-ed trial keeps its state there and a rerun resumes it;
+elsewhere it runs in a scratch folder on its node, and its files are sent back to the store at its end."""
 
 from __future__ import annotations
 
@@ -19,25 +21,59 @@ from protocols.runner import RunOptions, Summary, conclude, make_job
 from protocols.trials import Trial
 from protocols.worker import Job, run_trial, thread_env
 
+LOST_STATE = (
+    "; its state was saved in the Ray node's scratch folder, which is gone: a rerun starts it over (on a store "
+    "that every node shares, trials run in place and a rerun resumes them)"
+)
 
-def _ray_trial(job_json: Mapping[str, Any]) -> Iterator[dict[str, Any]]:
+
+def sees_store(folder: Path, queue_id: str) -> bool:
+    """Whether this process sees the store's trial ``folder`` itself: its ``trial.json`` is the one the
+    runner queued the trial with (``queue_id``), not a folder of the same name on another filesystem."""
+    record = store.read_json(folder / store.TRIAL_FILE) or {}
+    return bool(queue_id) and record.get("queue_id") == queue_id
+
+
+def _run_logged(job: Job, append: bool) -> str:
+    for key, value in thread_env(job.threads).items():
+        os.environ[key] = value
+    with (
+        (Path(job.folder) / store.LOG_FILE).open("a" if append else "w") as log,
+        contextlib.redirect_stdout(log),
+        contextlib.redirect_stderr(log),
+    ):
+        return run_trial(job)
+
+
+def _ray_trial(job_json: Mapping[str, Any], queue_id: str) -> Iterator[dict[str, Any]]:
     """Body of a Ray task, a generator: first where and when a worker began the trial (``host``, ``pid``,
-    ``started_at``), then, once it ran in a scratch folder on its node, its files' bytes (``files``).
+    ``started_at``, and ``in_place`` where it runs in the store itself, whose ``trial.json`` it then marks
+    running), then, once the trial ended: in place, ``{"in_place": True}``; in a scratch folder on its node,
+    its files' bytes (``files``).
 
     The worker process goes on to its next trial: what this one held (a replay buffer) is freed first."""
-    yield {"host": socket.gethostname(), "pid": os.getpid(), "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    began = {"host": socket.gethostname(), "pid": os.getpid(), "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    folder = Path(job_json["folder"])
+    if sees_store(folder, queue_id):
+        record = store.read_json(folder / store.TRIAL_FILE) or {}  # the queued one: its runner, previous
+        store.atomic_write_json(folder / store.TRIAL_FILE, {**record, "status": "running", **began})
+        yield {**began, "in_place": True}
+        _run_logged(Job.from_json(job_json), append=True)
+        gc.collect()  # the trial's objects, cycles included, before the next trial in this process allocates its own
+        yield {"in_place": True}
+        return
+    yield began
     with tempfile.TemporaryDirectory(prefix="tatd-trial-") as scratch:
-        job = Job.from_json({**job_json, "folder": scratch})
-        for key, value in thread_env(job.threads).items():
-            os.environ[key] = value
-        log_path = Path(scratch) / store.LOG_FILE
-        with log_path.open("w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-            run_trial(job)
+        if _run_logged(Job.from_json({**job_json, "folder": scratch}), append=False) == "interrupted":
+            record = store.read_json(Path(scratch) / store.TRIAL_FILE) or {}
+            record.pop("saved_state", None)
+            record["error"] = str(record.get("error", "interrupted")) + LOST_STATE
+            store.atomic_write_json(Path(scratch) / store.TRIAL_FILE, record)
         files = {}
         for path in Path(scratch).iterdir():
             if path.is_file() and not path.name.startswith("."):
                 files[path.name] = path.read_bytes()
-    gc.collect()  # the trial's objects, cycles included, before the next trial in this process allocates its own
+    gc.collect()
     yield {"files": files}
 
 
@@ -67,7 +103,11 @@ def run_ray(todo: Sequence[Trial], options: RunOptions, summary: Summary, progre
         # imported once per worker, not once per trial (every trial is seeded anew; its results are the same)
         remote: Callable[..., Any] = ray.remote(num_cpus=options.threads, max_retries=0)(_ray_trial).remote
         # one generator per trial (queued in the store): its first message says a worker began it
-        tasks = {remote(make_job(t, options.out / t.relpath, options).to_json()): t for t in todo}
+        tasks = {}
+        for t in todo:
+            folder = (options.out / t.relpath).resolve()  # the same path on every node that shares the store
+            queued = store.read_json(folder / store.TRIAL_FILE) or {}
+            tasks[remote(make_job(t, folder, options).to_json(), str(queued.get("queue_id", "")))] = t
         began: set[str] = set()
         waiting = list(tasks)
         while waiting:
@@ -86,8 +126,9 @@ def run_ray(todo: Sequence[Trial], options: RunOptions, summary: Summary, progre
                 death = f"ray task failed: {type(exc).__name__}: {' '.join(str(exc).split())[:500]}"
             if "files" not in message and death is None and trial.id not in began:
                 began.add(trial.id)
-                record = store.read_json(folder / store.TRIAL_FILE) or {}  # the queued one: its runner, previous
-                store.atomic_write_json(folder / store.TRIAL_FILE, {**record, "status": "running", **message})
+                if not message.get("in_place"):  # marked running here, for the worker cannot write the store
+                    record = store.read_json(folder / store.TRIAL_FILE) or {}  # the queued one: runner, previous
+                    store.atomic_write_json(folder / store.TRIAL_FILE, {**record, "status": "running", **message})
                 progress.started(trial)
                 waiting.append(task)
                 continue

@@ -19,6 +19,7 @@ import os
 import socket
 import tempfile
 import time
+import uuid
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -197,12 +198,14 @@ def last_attempt(record: Mapping[str, Any]) -> Mapping[str, Any]:
 def mark_queued(folder: Path, record: Mapping[str, Any]) -> None:
     """Write ``record`` (a trial's id, method, seed and settings) to the ``trial.json`` in ``folder`` as
     ``queued`` by this process (its ``runner``), keeping what the last attempt that began left there under
-    ``previous``: the next attempt's number, and whether its saved state is this trial's, come from it."""
+    ``previous``: the next attempt's number, and whether its saved state is this trial's, come from it.
+    ``queue_id`` is new with every call: a Ray worker that reads it back sees this store itself."""
     old = read_json(folder / TRIAL_FILE) or {}
     queued = {
         **record,
         "status": "queued",
         "queued_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "queue_id": uuid.uuid4().hex,
         "runner": {"host": socket.gethostname(), "pid": os.getpid()},
     }
     if last_attempt(old):

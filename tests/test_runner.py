@@ -454,6 +454,97 @@ def test_ray_backend_on_a_local_ray(tmp_path: Path) -> None:
     assert store.trial_state(tmp_path / "dies/fake_flat/seed-0").status == "failed"
 
 
+def test_a_sigtermed_ray_trial_keeps_its_state_in_a_store_its_node_shares(tmp_path: Path) -> None:
+    import threading
+
+    ray = pytest.importorskip("ray")
+    slow = {"final_gain = 0.9": "save_s = 0.1\nsleep_s = 0.5", "[methods.fake_curriculum]\n": ""}
+    trials = expand(
+        load_protocol(protocol_file(tmp_path, **slow), registry_checker("fake_methods")),
+        seeds=[0],
+        methods_module="fake_methods",
+    )
+    out = tmp_path / "out"
+    folder = out / trials[0].relpath
+    killed: list[int] = []
+
+    def sigterm_once_training() -> None:  # after its first checkpoint: the trial's own handler is set
+        deadline = time.time() + 60
+        while time.time() < deadline and not killed:
+            record = store.read_json(folder / "trial.json") or {}
+            if record.get("status") == "running" and store.read_evals(folder / "evals.csv"):
+                os.kill(int(record["pid"]), signal.SIGTERM)
+                killed.append(int(record["pid"]))
+            time.sleep(0.05)
+
+    ray.init(
+        num_cpus=1,
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}},
+    )
+    try:
+        killer = threading.Thread(target=sigterm_once_training)
+        killer.start()
+        summary = run(trials, RunOptions(out=out, backend="ray", methods_module="fake_methods"))
+        killer.join()
+    finally:
+        ray.shutdown()
+    assert killed and killed[0] != os.getpid()
+    assert [t.method for t, _ in summary.interrupted.values()] == ["fake_flat"]
+    record = json.loads((folder / "trial.json").read_text())
+    assert record["status"] == "interrupted" and record["pid"] == killed[0]
+    assert Path(record["saved_state"]["path"]).parent == (folder / "work").resolve()
+
+
+def test_a_ray_task_runs_in_the_store_it_sees_and_in_scratch_where_it_does_not(tmp_path: Path) -> None:
+    """Where a node shares the store, a trial runs in its store folder (its state saved there, so a rerun
+    resumes it); elsewhere in scratch, its files sent back, a stopped one's lost state said in its record."""
+    from protocols.ray_backend import LOST_STATE, _ray_trial, sees_store
+    from protocols.runner import identity, make_job
+
+    path = protocol_file(tmp_path, **{"final_gain = 0.9": "interrupt_at_step = 200"})
+    trials = expand(load_protocol(path, registry_checker("fake_methods")), seeds=[0], methods_module="fake_methods")
+    done, stopped = trials  # fake_curriculum finishes; fake_flat stops as a SIGTERM-ed resumable method does
+    options = RunOptions(out=tmp_path / "out", methods_module="fake_methods")
+    for trial in trials:
+        store.mark_queued(options.out / trial.relpath, identity(trial))
+
+    def task(trial: Trial, queue_id: str) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+        folder = options.out / trial.relpath
+        queued = json.loads((folder / "trial.json").read_text())
+        body = _ray_trial(make_job(trial, folder, options).to_json(), queue_id or queued["queue_id"])
+        first = next(body)
+        at_start = json.loads((folder / "trial.json").read_text())
+        last = next(body)
+        with pytest.raises(StopIteration):
+            next(body)
+        return first, at_start, last
+
+    # in place: the task marks the trial running itself, and the store holds what the trial wrote
+    first, at_start, last = task(done, "")
+    assert first["in_place"] and last == {"in_place": True}
+    assert at_start["status"] == "running" and at_start["pid"] == os.getpid() == first["pid"]
+    folder = options.out / done.relpath
+    assert json.loads((folder / "trial.json").read_text())["status"] == "done"
+    assert len(store.read_evals(folder / "evals.csv")) == 4 and "step 400" in (folder / "train.log").read_text()
+    first, _, _ = task(stopped, "")
+    record = json.loads((options.out / stopped.relpath / "trial.json").read_text())
+    assert record["status"] == "interrupted"
+    assert Path(record["saved_state"]["path"]).parent == (options.out / stopped.relpath / "work").resolve()
+
+    # another filesystem (a queue id this folder does not hold): scratch, and the store is not touched
+    store.mark_queued(options.out / stopped.relpath, identity(stopped))
+    before = (options.out / stopped.relpath / "trial.json").read_text()
+    assert not sees_store(options.out / stopped.relpath, "another")
+    first, at_start, last = task(stopped, "another")
+    assert "in_place" not in first and at_start == json.loads(before)
+    assert (options.out / stopped.relpath / "trial.json").read_text() == before
+    sent = json.loads(last["files"]["trial.json"])
+    assert sent["status"] == "interrupted" and "saved_state" not in sent and sent["error"].endswith(LOST_STATE)
+    assert {"evals.csv", "train.log"} <= set(last["files"])
+
+
 def test_a_queued_trial_keeps_its_last_attempt_and_is_interrupted_without_its_runner(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
