@@ -56,14 +56,15 @@ def method_order(methods: Sequence[str], records: Sequence[Mapping[str, Any]] = 
 
 @functools.cache
 def _shipped_order(name: str) -> list[str]:
-    """The methods of the shipped protocol ``name``, in its order; none if there is no such file."""
+    """The methods of the shipped protocol ``name`` (in ``protocols/`` or a folder of it, such as
+    ``reference/``), in its order; none if there is no such file."""
     from protocols.spec import SHIPPED_DIR, load_protocol
 
-    path = SHIPPED_DIR / f"{name}.toml"
-    if not name or not path.is_file():
+    paths = sorted(SHIPPED_DIR.rglob(f"{name}.toml")) if name else []
+    if not paths:
         return []
     try:
-        return [m.name for m in load_protocol(path).methods]
+        return [m.name for m in load_protocol(paths[0]).methods]
     except ValueError:
         return []
 

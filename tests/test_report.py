@@ -125,6 +125,8 @@ def test_the_report_orders_methods_as_their_protocol_lists_them_and_imports_no_m
     assert method_order(methods, mine) == ["mine", "her", "tatd_her", "zeta"]
     assert method_order(methods, [{"protocol": "paper"}]) == ["tatd_her", "her", "mine", "zeta"]
     assert method_order(methods, [{"protocol": "no_such"}]) == sorted(methods)
+    pushes = ["push_w8_bf16", "push_fp32", "push_idle"]  # a reference protocol, in protocols/reference/
+    assert method_order(sorted(pushes), [{"protocol": "her_fetchpush"}]) == ["push_w8_bf16", "push_idle", "push_fp32"]
     code = (
         "import sys; from pathlib import Path; from report import build, cli, load;"
         "load.load_store(Path('results/quick'));"
