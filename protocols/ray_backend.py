@@ -45,6 +45,24 @@ def _run_logged(job: Job, append: bool) -> str:
         return run_trial(job)
 
 
+def mark_running(folder: Path, began: Mapping[str, Any]) -> None:
+    """Mark the queued trial in ``folder`` running where a worker ``began`` it, keeping its runner and
+    previous attempt."""
+    record = store.read_json(folder / store.TRIAL_FILE) or {}
+    store.atomic_write_json(folder / store.TRIAL_FILE, {**record, "status": "running", **began})
+
+
+def _run_in_scratch(job_json: Mapping[str, Any]) -> dict[str, bytes]:
+    """Run the trial in a scratch folder; its files' bytes (a stopped one's record saying its state is gone)."""
+    with tempfile.TemporaryDirectory(prefix="tatd-trial-") as scratch:
+        if _run_logged(Job.from_json({**job_json, "folder": scratch}), append=False) == "interrupted":
+            record = store.read_json(Path(scratch) / store.TRIAL_FILE) or {}
+            record.pop("saved_state", None)
+            record["error"] = str(record.get("error", "interrupted")) + LOST_STATE
+            store.atomic_write_json(Path(scratch) / store.TRIAL_FILE, record)
+        return {p.name: p.read_bytes() for p in Path(scratch).iterdir() if p.is_file() and not p.name.startswith(".")}
+
+
 def _ray_trial(job_json: Mapping[str, Any], queue_id: str) -> Iterator[dict[str, Any]]:
     """Body of a Ray task, a generator: first where and when a worker began the trial (``host``, ``pid``,
     ``started_at``, and ``in_place`` where it runs in the store itself, whose ``trial.json`` it then marks
@@ -54,27 +72,17 @@ def _ray_trial(job_json: Mapping[str, Any], queue_id: str) -> Iterator[dict[str,
     The worker process goes on to its next trial: what this one held (a replay buffer) is freed first."""
     began = {"host": socket.gethostname(), "pid": os.getpid(), "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     folder = Path(job_json["folder"])
+    ended: dict[str, Any]
     if sees_store(folder, queue_id):
-        record = store.read_json(folder / store.TRIAL_FILE) or {}  # the queued one: its runner, previous
-        store.atomic_write_json(folder / store.TRIAL_FILE, {**record, "status": "running", **began})
+        mark_running(folder, began)
         yield {**began, "in_place": True}
         _run_logged(Job.from_json(job_json), append=True)
-        gc.collect()  # the trial's objects, cycles included, before the next trial in this process allocates its own
-        yield {"in_place": True}
-        return
-    yield began
-    with tempfile.TemporaryDirectory(prefix="tatd-trial-") as scratch:
-        if _run_logged(Job.from_json({**job_json, "folder": scratch}), append=False) == "interrupted":
-            record = store.read_json(Path(scratch) / store.TRIAL_FILE) or {}
-            record.pop("saved_state", None)
-            record["error"] = str(record.get("error", "interrupted")) + LOST_STATE
-            store.atomic_write_json(Path(scratch) / store.TRIAL_FILE, record)
-        files = {}
-        for path in Path(scratch).iterdir():
-            if path.is_file() and not path.name.startswith("."):
-                files[path.name] = path.read_bytes()
-    gc.collect()
-    yield {"files": files}
+        ended = {"in_place": True}
+    else:
+        yield began
+        ended = {"files": _run_in_scratch(job_json)}
+    gc.collect()  # the trial's objects, cycles included, before the next trial in this process allocates its own
+    yield ended
 
 
 def _commit_files(folder: Path, files: Mapping[str, bytes]) -> None:
@@ -127,8 +135,7 @@ def run_ray(todo: Sequence[Trial], options: RunOptions, summary: Summary, progre
             if "files" not in message and death is None and trial.id not in began:
                 began.add(trial.id)
                 if not message.get("in_place"):  # marked running here, for the worker cannot write the store
-                    record = store.read_json(folder / store.TRIAL_FILE) or {}  # the queued one: runner, previous
-                    store.atomic_write_json(folder / store.TRIAL_FILE, {**record, "status": "running", **message})
+                    mark_running(folder, message)
                 progress.started(trial)
                 waiting.append(task)
                 continue

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -14,6 +15,7 @@ import subprocess
 import sys
 import time
 import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +64,22 @@ def cli_process(*args: str) -> subprocess.Popen[str]:
 
 def starts(marker: Path) -> list[str]:
     return (marker / "starts.txt").read_text().splitlines() if (marker / "starts.txt").exists() else []
+
+
+@contextlib.contextmanager
+def local_ray(num_cpus: int) -> Iterator[None]:
+    """A local Ray whose workers import the fake methods, shut down on leaving."""
+    ray = pytest.importorskip("ray")
+    ray.init(
+        num_cpus=num_cpus,
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}},
+    )
+    try:
+        yield
+    finally:
+        ray.shutdown()
 
 
 # --- evaluation -------------------------------------------------------------------------------------
@@ -415,17 +433,10 @@ def test_a_finished_trial_with_other_settings_is_not_overwritten(
 
 
 def test_ray_backend_on_a_local_ray(tmp_path: Path) -> None:
-    ray = pytest.importorskip("ray")
     path = protocol_file(tmp_path, **{"final_gain = 0.9": "fail_at_step = 300"})
     protocol = load_protocol(path, registry_checker("fake_methods"))
     trials = expand(protocol, seeds=[0], methods_module="fake_methods")
-    ray.init(
-        num_cpus=2,
-        include_dashboard=False,
-        log_to_driver=False,
-        runtime_env={"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}},
-    )
-    try:
+    with local_ray(num_cpus=2):
         out = tmp_path / "out"
         summary = run(trials, RunOptions(out=out, backend="ray", methods_module="fake_methods"))
         # a trial whose worker process dies: failed, and so recorded, after it began
@@ -436,8 +447,6 @@ def test_ray_backend_on_a_local_ray(tmp_path: Path) -> None:
             RunOptions(out=tmp_path / "dies", backend="ray", methods_module="fake_methods"),
             lines,
         )
-    finally:
-        ray.shutdown()
     assert [t.method for t in summary.done] == ["fake_curriculum"]
     assert [t.method for t, _ in summary.failed.values()] == ["fake_flat"]
     done = json.loads((out / "fake_curriculum/seed-0/trial.json").read_text())
@@ -457,7 +466,6 @@ def test_ray_backend_on_a_local_ray(tmp_path: Path) -> None:
 def test_a_sigtermed_ray_trial_keeps_its_state_in_a_store_its_node_shares(tmp_path: Path) -> None:
     import threading
 
-    ray = pytest.importorskip("ray")
     slow = {"final_gain = 0.9": "save_s = 0.1\nsleep_s = 0.5", "[methods.fake_curriculum]\n": ""}
     trials = expand(
         load_protocol(protocol_file(tmp_path, **slow), registry_checker("fake_methods")),
@@ -477,19 +485,11 @@ def test_a_sigtermed_ray_trial_keeps_its_state_in_a_store_its_node_shares(tmp_pa
                 killed.append(int(record["pid"]))
             time.sleep(0.05)
 
-    ray.init(
-        num_cpus=1,
-        include_dashboard=False,
-        log_to_driver=False,
-        runtime_env={"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}},
-    )
-    try:
+    with local_ray(num_cpus=1):
         killer = threading.Thread(target=sigterm_once_training)
         killer.start()
         summary = run(trials, RunOptions(out=out, backend="ray", methods_module="fake_methods"))
         killer.join()
-    finally:
-        ray.shutdown()
     assert killed and killed[0] != os.getpid()
     assert [t.method for t, _ in summary.interrupted.values()] == ["fake_flat"]
     record = json.loads((folder / "trial.json").read_text())
@@ -595,17 +595,8 @@ def test_a_trial_is_queued_until_a_worker_begins_it(tmp_path: Path, backend: str
     stream = Snapshots(out, trials)
     options = RunOptions(out=out, workers=1, backend=backend, methods_module="fake_methods")
     if backend == "ray":
-        ray = pytest.importorskip("ray")
-        ray.init(
-            num_cpus=1,  # one trial at a time, as --workers 1 locally
-            include_dashboard=False,
-            log_to_driver=False,
-            runtime_env={"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}},
-        )
-        try:
+        with local_ray(num_cpus=1):  # one trial at a time, as --workers 1 locally
             summary = run(trials, options, stream)
-        finally:
-            ray.shutdown()
     else:
         summary = run(trials, options, stream)
     assert summary.ok and len(summary.done) == 3
