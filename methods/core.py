@@ -4,7 +4,8 @@ Plappert et al. 2018) differs, each switchable for measurement.
 Kept from SB3: the algorithm class, its ``learn`` loop (collect ``train_freq`` steps, then ``train``), the
 policy classes and the HER buffer. Overridden hooks only: ``_sample_action`` (HER's exploration) and
 ``train`` (normaliser update, target clipping, action L2, per-cycle polyak, optional demo BC loss with
-the Q-filter of Nair et al. 2018, separate actor and critic learning rates).
+the Q-filter of Nair et al. 2018, separate actor and critic learning rates). Two levers of issue #18, off by
+default, take TD3's critic target (Fujimoto et al. 2018) into it: clipped double Q and target smoothing.
 """
 
 from __future__ import annotations
@@ -56,6 +57,10 @@ class HerDDPG(DDPG):
     :param bc_lambda2: weight of the behaviour-cloning term (Nair et al.: 1/128).
     :param q_filter: apply the BC loss only where ``Q(s, a_demo) > Q(s, pi(s))``.
     :param bf16: run hidden layers under bf16 autocast (AMX on recent Xeons); outputs stay fp32.
+    :param twin_critics: TD3's clipped double Q: two critics (SB3's ``n_critics = 2``), each regressed on the
+        target made from the smaller of the two target critics' values; the actor follows the first.
+    :param target_noise: std of TD3's target smoothing, Gaussian noise on the target action (in the
+        policy's [-1, 1] action range), clipped to ``+-target_noise_clip``; 0: none (DDPG's target).
 
     The optimisers are SB3's Adam, fused (one kernel per step instead of a loop over the parameters: the
     same algorithm) unless ``policy_kwargs`` name another optimiser or its ``optimizer_kwargs``.
@@ -79,6 +84,9 @@ class HerDDPG(DDPG):
         bc_lambda2: float = 1.0 / 128,
         q_filter: bool = True,
         bf16: bool = False,
+        twin_critics: bool = False,
+        target_noise: float = 0.0,
+        target_noise_clip: float = 0.5,
         **kwargs: Any,
     ) -> None:
         self.actor_lr = actor_lr
@@ -95,10 +103,14 @@ class HerDDPG(DDPG):
         self.q_filter = q_filter
         self.bf16 = bf16
         policy_kwargs = dict(kwargs.get("policy_kwargs") or {})
+        if twin_critics:
+            policy_kwargs["n_critics"] = 2
         if policy_kwargs.get("optimizer_class", th.optim.Adam) is th.optim.Adam:  # fused: one kernel per step
             policy_kwargs["optimizer_kwargs"] = {"fused": True, **policy_kwargs.get("optimizer_kwargs", {})}
         kwargs["policy_kwargs"] = policy_kwargs
         super().__init__(*args, **kwargs)
+        self.target_policy_noise = target_noise  # SB3's TD3 attributes, which its DDPG sets to 0
+        self.target_noise_clip = target_noise_clip
 
     def _setup_model(self) -> None:
         super()._setup_model()
@@ -109,7 +121,7 @@ class HerDDPG(DDPG):
         self.normalizer = GoalNormalizer(self.observation_space, self.norm_eps)  # type: ignore[arg-type]
         self._norm_pos = 0
         self._ext = self.actor.features_extractor  # shared by actor and critic; targets hold the same stats
-        nets = [self.actor.mu, self.actor_target.mu, self.critic.q_networks[0], self.critic_target.q_networks[0]]
+        nets = [self.actor.mu, self.actor_target.mu, *self.critic.q_networks, *self.critic_target.q_networks]
         self._split = {id(net): _split_head(net) for net in nets}
         self.last_train_stats: dict[str, float] = {}
         self.lineage: list[dict[str, Any]] = []  # the saved states a warm start came from (methods.state)
@@ -183,16 +195,38 @@ class HerDDPG(DDPG):
             h = body(x)
         return head(h.float())
 
-    def update(self, batch: Batch) -> dict[str, float]:
-        """One DDPG update on normalised features: critic step, then actor step (HER's losses)."""
-        q_net, q_target = self.critic.q_networks[0], self.critic_target.q_networks[0]
+    def target_action(self, next_obs: th.Tensor) -> th.Tensor:
+        """The target actor's action on ``next_obs``, with TD3's clipped noise when ``target_policy_noise`` is set."""
+        action = self._run(self.actor_target.mu, next_obs)
+        if self.target_policy_noise > 0:
+            noise = th.randn_like(action) * self.target_policy_noise
+            noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip)
+            action = (action + noise).clamp(-1.0, 1.0)
+        return action
+
+    def critic_target_value(self, batch: Batch) -> th.Tensor:
+        """The critic's regression target ``r + (1 - done) * gamma * Q'(s', a')``, ``Q'`` the smallest of the
+        target critics (one: DDPG's), clipped to ``[-1/(1-gamma), 0]`` when ``clip_target`` is on."""
         with th.no_grad():
-            next_q = self._run(q_target, th.cat([batch.next_obs, self._run(self.actor_target.mu, batch.next_obs)], 1))
+            next_in = th.cat([batch.next_obs, self.target_action(batch.next_obs)], 1)
+            values = [self._run(q, next_in) for q in self.critic_target.q_networks]
+            next_q = values[0] if len(values) == 1 else th.min(th.stack(values), 0).values
             target = batch.rewards + (1 - batch.dones) * self.gamma * next_q
             if self.clip_target:
                 target = target.clamp(-1.0 / (1.0 - self.gamma), 0.0)
-        q = self._run(q_net, th.cat([batch.obs, batch.actions], 1))
+        return target
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One DDPG update on normalised features: critic step, then actor step (HER's losses). With twin
+        critics the critic loss is the mean of theirs, so it reads as one critic's."""
+        q_net = self.critic.q_networks[0]
+        target = self.critic_target_value(batch)
+        obs_action = th.cat([batch.obs, batch.actions], 1)
+        q = self._run(q_net, obs_action)
         critic_loss = F.mse_loss(q, target)
+        if len(self.critic.q_networks) > 1:
+            others = [F.mse_loss(self._run(net, obs_action), target) for net in self.critic.q_networks[1:]]
+            critic_loss = (critic_loss + sum(others)) / len(self.critic.q_networks)
         self.critic.optimizer.zero_grad()
         critic_loss.backward()
         self.critic.optimizer.step()

@@ -177,7 +177,8 @@ class DemoSettings:
 @dataclass(frozen=True)
 class LeverSettings:
     """The research levers of issue #18 (not the paper's; each off by default): what training episodes start
-    from and are rewarded with, how the replay sampler relabels and permutes, the normaliser's goal statistics."""
+    from and are rewarded with, how the replay sampler relabels and permutes, the normaliser's goal statistics,
+    the critic's target."""
 
     placed_start: float = 0.0
     """Probability that a training episode of A2 or T starts with cube 1 already on its target, leaving
@@ -218,6 +219,16 @@ class LeverSettings:
     goals; or "workspace", a lever (not the paper's): fixed statistics of the two-cube workspace
     (``TwoCubeEnv.goal_workspace``), so that T's air targets are not clipped to one height by statistics
     gathered on A1's and A2's table-top goals (std ~ the 1 cm floor in z)."""
+    twin_critics: bool = False
+    """A lever (not the paper's): TD3's clipped double Q (Fujimoto et al. 2018): two critics, both regressed on
+    a target made from the smaller of the two target critics' values, against the overestimation a single
+    critic's target feeds back on itself; the actor follows the first critic. A warm start from a one-critic
+    state loads it into the first critic and leaves the second one as initialised (``methods.state``)."""
+    target_noise: float = 0.0
+    """A lever (not the paper's): std of TD3's target smoothing, Gaussian noise on the target action (in the
+    actor's [-1, 1] range; TD3: 0.2), so the target cannot exploit a narrow peak of the critic. 0: off."""
+    target_noise_clip: float = 0.5
+    """Bound of the target smoothing noise, +- (TD3: 0.5); used only with ``target_noise``."""
 
     def check(self) -> None:
         """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
@@ -229,6 +240,9 @@ class LeverSettings:
         checks.one_of(self, "layout", envs.LAYOUTS)
         checks.within(self, "swap_cubes", 0.0, 1.0)
         checks.one_of(self, "goal_norm", ("running", "workspace"))
+        checks.flags(self, "twin_critics")
+        checks.non_negative(self, "target_noise")
+        checks.positive(self, "target_noise_clip")
 
     def __post_init__(self) -> None:
         self.check()

@@ -201,7 +201,7 @@ def warm_start(model: Any, source: str | Path) -> None:
     if not fixed and isinstance(progress["normalizer"].goal, FixedMeanStd):
         raise ValueError(f"the state in {path} has fixed goal statistics: this run's must be fixed too (goal_norm)")
     try:
-        _load_learner(model, path, progress)
+        _load_learner(model, path, progress, widen=True)
     except (RuntimeError, ValueError, KeyError) as error:
         raise ValueError(f"the state in {path} does not fit this run: {error}") from error
     if fixed:  # the run's own fixed goal statistics (goal_norm) win over the loaded ones
@@ -256,13 +256,38 @@ def _lineage(path: Path, progress: dict[str, Any]) -> list[dict[str, Any]]:
     return [*progress.get("lineage", []), entry]
 
 
-def _load_learner(model: Any, path: Path, progress: dict[str, Any]) -> None:
-    """What a resume and a warm start both restore: networks and optimisers, buffer rows, normaliser."""
-    model.set_parameters(th.load(path / "params.pt", weights_only=False), exact_match=True, device="cpu")
+def _load_learner(model: Any, path: Path, progress: dict[str, Any], widen: bool = False) -> None:
+    """What a resume and a warm start both restore: networks and optimisers, buffer rows, normaliser.
+    ``widen`` (a warm start): a model with more critics than the state keeps its added ones as built."""
+    params = th.load(path / "params.pt", weights_only=False)
+    model.set_parameters(_with_added_critics(model, params) if widen else params, exact_match=True, device="cpu")
     _load_buffer(model.replay_buffer, path / "buffer.npz", progress["buffer"])
     model._norm_pos = progress["norm_pos"]
     model.normalizer = progress["normalizer"]
     model.normalizer.apply(model.policy)
+
+
+def _with_added_critics(model: Any, params: dict[str, Any]) -> dict[str, Any]:
+    """``params`` of a one-critic state for a ``model`` with more critics (``twin_critics``): the saved critic
+    becomes the first, each added critic and its target keep the model's fresh initialisation, and the
+    critic optimiser keeps the saved moments of the first critic's parameters (the added ones start without
+    any). ``params`` unchanged when the critics already match, so a misfit is still reported by the load."""
+    own = model.policy.state_dict()
+    saved = params.get("policy", {})
+    added = [k for k in own if k not in saved and k.startswith(("critic.qf", "critic_target.qf"))]
+    if not added or any(k not in own for k in saved):
+        return params
+    fresh = model.critic.optimizer.state_dict()["param_groups"]
+    optimizer = params["critic.optimizer"]
+    if len(fresh) != len(optimizer["param_groups"]):
+        return params
+    # the critic's parameters are qf0's then the added ones'; saved moments are indexed by position
+    groups = [{**g, "params": f["params"]} for g, f in zip(optimizer["param_groups"], fresh, strict=True)]
+    return {
+        **params,
+        "policy": {**saved, **{k: own[k] for k in added}},
+        "critic.optimizer": {**optimizer, "param_groups": groups},
+    }
 
 
 def _load_buffer(buf: Any, path: Path, meta: dict[str, Any]) -> None:

@@ -261,6 +261,9 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "layout": ["random"],
         "swap_cubes": [-0.1, 1.5],
         "goal_norm": ["batch"],
+        "twin_critics": [1],
+        "target_noise": [-0.2],
+        "target_noise_clip": [0.0, -0.5],
         "init_from": [" runs/a1/state", 3],
         "stage_snapshots": ["true"],
     },
@@ -372,13 +375,16 @@ def test_bad_settings_fail_tatd_train_and_a_protocol_before_anything_runs(
 
 
 def _reference_update(model, data, gamma: float) -> dict[str, th.Tensor]:  # type: ignore[no-untyped-def]
-    """HER's update written with SB3's own module forwards (fp32): the math the fast path must keep."""
+    """HER's update written with SB3's own module forwards (fp32): the math the fast path must keep. With
+    two critics, TD3's clipped double Q as SB3's ``TD3.train`` writes it (the loss averaged, not summed)."""
     import torch.nn.functional as F
 
     with th.no_grad():
-        next_q = model.critic_target(data.next_observations, model.actor_target(data.next_observations))[0]
+        next_q = th.cat(model.critic_target(data.next_observations, model.actor_target(data.next_observations)), 1)
+        next_q = next_q.min(dim=1, keepdim=True).values
         target = (data.rewards + (1 - data.dones) * gamma * next_q).clamp(-1 / (1 - gamma), 0)
-    critic_loss = F.mse_loss(model.critic(data.observations, data.actions)[0], target)
+    qs = model.critic(data.observations, data.actions)
+    critic_loss = sum(F.mse_loss(q, target) for q in qs) / len(qs)
     model.critic.optimizer.zero_grad()
     critic_loss.backward()
     model.critic.optimizer.step()
@@ -390,15 +396,16 @@ def _reference_update(model, data, gamma: float) -> dict[str, th.Tensor]:  # typ
     return {"critic": critic_loss.detach(), "actor": actor_loss.detach()}
 
 
-@pytest.mark.parametrize("bf16", [False, True])
-def test_fast_update_matches_the_reference_math(bf16: bool) -> None:
+@pytest.mark.parametrize(("bf16", "twin"), [(False, False), (True, False), (False, True)])
+def test_fast_update_matches_the_reference_math(bf16: bool, twin: bool) -> None:
     import copy
 
     from methods.core import Batch
 
-    method = methods.make_method("her", {**TINY_HER, "bf16": bf16})
+    method = methods.make_method("her", {**TINY_HER, "bf16": bf16, "twin_critics": twin})
     method.train("T", Budget(300, 300), 0)
     model = method.model  # type: ignore[attr-defined]
+    assert len(model.critic.q_networks) == len(model.critic_target.q_networks) == (2 if twin else 1)
     data = model.replay_buffer.sample(256)
     ext = model._ext
     batch = Batch(ext(data.observations), ext(data.next_observations), data.actions, data.rewards, data.dones)
@@ -421,6 +428,43 @@ def test_fast_update_matches_the_reference_math(bf16: bool) -> None:
         assert cosine > 0.95
     else:
         np.testing.assert_allclose(fast_params, ref_params, rtol=1e-5, atol=1e-7)
+
+
+def test_twin_critics_regress_on_the_smaller_target_value_and_smoothing_stays_in_its_clip() -> None:
+    from methods.core import Batch
+
+    def last_layer(net: th.nn.Module) -> th.nn.Linear:
+        return [m for m in net if isinstance(m, th.nn.Linear)][-1]
+
+    for twin, expected in ((False, -1.0), (True, -3.0)):
+        method = methods.make_method("her", {**TINY_HER, "twin_critics": twin})
+        method.train("T", Budget(300, 300), 0)
+        model = method.model  # type: ignore[attr-defined]
+        for net, value in zip(model.critic_target.q_networks, (-1.0, -3.0), strict=False):
+            with th.no_grad():  # constant target critics: Q'(s', a') = -1 and -3
+                last_layer(net).weight.zero_()
+                last_layer(net).bias.fill_(value)
+        data = model.replay_buffer.sample(64)
+        batch = Batch(
+            model._ext(data.observations), model._ext(data.next_observations), data.actions, data.rewards, data.dones
+        )
+        want = (data.rewards + (1 - data.dones) * model.gamma * expected).clamp(-1 / (1 - model.gamma), 0)
+        th.testing.assert_close(model.critic_target_value(batch), want)
+        before = [p.detach().clone() for p in model.critic.parameters()]
+        model.update(batch)  # every critic learns
+        moved = [not th.equal(b, p) for b, p in zip(before, model.critic.parameters(), strict=True)]
+        assert all(moved)
+
+    smooth = methods.make_method("her", {**TINY_HER, "target_noise": 1.0, "target_noise_clip": 0.1})
+    smooth.train("T", Budget(300, 300), 0)
+    model = smooth.model  # type: ignore[attr-defined]
+    next_obs = model._ext(model.replay_buffer.sample(256).next_observations)
+    plain = model._run(model.actor_target.mu, next_obs).detach()
+    noisy = model.target_action(next_obs).detach()
+    step = (noisy - plain).abs()
+    assert float(step.max()) <= 0.1 + 1e-6 and float(step.mean()) > 0.01 and float(noisy.abs().max()) <= 1.0
+    model.target_policy_noise = 0.0
+    th.testing.assert_close(model.target_action(next_obs), plain)
 
 
 def state_vector(state: dict, model) -> np.ndarray:  # type: ignore[no-untyped-def]

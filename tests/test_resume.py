@@ -150,6 +150,39 @@ def test_a_run_starts_from_another_runs_saved_state(tmp_path: Path) -> None:
         state.warm_start(small[0], work)
 
 
+def test_a_twin_critic_run_starts_from_a_one_critic_state_with_its_second_critic_as_built(tmp_path: Path) -> None:
+    work = tmp_path / "a1"
+    a1 = methods.make_method("tatd_her", {**TINY, "stages": ("A1",)})
+    with pytest.raises(TrainingInterrupted):
+        a1.train("A1", Budget(1200, 300), 0, on_checkpoint=sigterm_at(2, []), workdir=work)
+    twin = {**TINY, "stages": ("A2",), "twin_critics": True}
+    model, _ = methods.make_method("tatd_her", twin).build("A2", Budget(600, 300), 1, None)
+    built = params(model)
+    state.warm_start(model, work)
+    loaded, saved = params(model), params(a1.model)
+    for key, value in loaded.items():  # the saved critic is the first; the added one and its target as built
+        if ".qf1." in key:
+            np.testing.assert_array_equal(value, built[key])
+        else:
+            np.testing.assert_array_equal(value, saved[key.replace(".qf1.", ".qf0.")])
+    assert any(".qf1." in key for key in loaded)
+    moments = model.critic.optimizer.state_dict()["state"]
+    first = len(list(model.critic.q_networks[0].parameters()))
+    assert sorted(moments) == list(range(first)) and all(m["step"] > 0 for m in moments.values())
+    model.learn(300)  # and it trains: the added critic's moments start there
+    assert len(model.critic.optimizer.state_dict()["state"]) == 2 * first
+
+    # a resume is exact: a twin run's own state holds both critics; a one-critic run cannot take a twin state
+    twin_work = tmp_path / "twin"
+    with pytest.raises(TrainingInterrupted):
+        methods.make_method("tatd_her", twin).train(
+            "A2", Budget(1200, 300), 0, on_checkpoint=sigterm_at(1, []), workdir=twin_work
+        )
+    single, _ = methods.make_method("tatd_her", {**TINY, "stages": ("A2",)}).build("A2", Budget(600, 300), 1, None)
+    with pytest.raises(ValueError, match="does not fit this run"):
+        state.warm_start(single, twin_work)
+
+
 def test_a_warm_start_keeps_the_goal_statistics_the_run_fixes_itself(tmp_path: Path) -> None:
     work = tmp_path / "a1"
     a1 = methods.make_method("tatd_her", {**TINY, "stages": ("A1",)})
