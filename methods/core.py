@@ -109,7 +109,7 @@ class HerDDPG(DDPG):
             policy_kwargs["optimizer_kwargs"] = {"fused": True, **policy_kwargs.get("optimizer_kwargs", {})}
         kwargs["policy_kwargs"] = policy_kwargs
         super().__init__(*args, **kwargs)
-        self.target_policy_noise = target_noise  # SB3's TD3 attributes, which its DDPG sets to 0
+        self.target_policy_noise = target_noise  # SB3's TD3 attributes, which its DDPG sets itself
         self.target_noise_clip = target_noise_clip
 
     def _setup_model(self) -> None:

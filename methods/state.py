@@ -279,8 +279,10 @@ def _with_added_critics(model: Any, params: dict[str, Any]) -> dict[str, Any]:
         return params
     fresh = model.critic.optimizer.state_dict()["param_groups"]
     optimizer = params["critic.optimizer"]
-    if len(fresh) != len(optimizer["param_groups"]):
-        return params
+    added_params = sum(1 for net in model.critic.q_networks[1:] for _ in net.parameters())
+    saved_sizes = [len(g["params"]) for g in optimizer["param_groups"]]
+    if saved_sizes != [len(f["params"]) - added_params for f in fresh]:
+        raise ValueError(f"the saved critic optimiser holds {saved_sizes} parameters per group, not one critic's")
     # the critic's parameters are qf0's then the added ones'; saved moments are indexed by position
     groups = [{**g, "params": f["params"]} for g, f in zip(optimizer["param_groups"], fresh, strict=True)]
     return {

@@ -376,7 +376,8 @@ def test_bad_settings_fail_tatd_train_and_a_protocol_before_anything_runs(
 
 def _reference_update(model, data, gamma: float) -> dict[str, th.Tensor]:  # type: ignore[no-untyped-def]
     """HER's update written with SB3's own module forwards (fp32): the math the fast path must keep. With
-    two critics, TD3's clipped double Q as SB3's ``TD3.train`` writes it (the loss averaged, not summed)."""
+    two critics, TD3's clipped double Q as SB3's ``TD3.train`` writes it, the loss averaged where SB3 sums
+    (under Adam the same steps but for its eps)."""
     import torch.nn.functional as F
 
     with th.no_grad():
@@ -396,7 +397,7 @@ def _reference_update(model, data, gamma: float) -> dict[str, th.Tensor]:  # typ
     return {"critic": critic_loss.detach(), "actor": actor_loss.detach()}
 
 
-@pytest.mark.parametrize(("bf16", "twin"), [(False, False), (True, False), (False, True)])
+@pytest.mark.parametrize(("bf16", "twin"), [(False, False), (True, False), (False, True), (True, True)])
 def test_fast_update_matches_the_reference_math(bf16: bool, twin: bool) -> None:
     import copy
 
@@ -458,13 +459,28 @@ def test_twin_critics_regress_on_the_smaller_target_value_and_smoothing_stays_in
     smooth = methods.make_method("her", {**TINY_HER, "target_noise": 1.0, "target_noise_clip": 0.1})
     smooth.train("T", Budget(300, 300), 0)
     model = smooth.model  # type: ignore[attr-defined]
-    next_obs = model._ext(model.replay_buffer.sample(256).next_observations)
-    plain = model._run(model.actor_target.mu, next_obs).detach()
-    noisy = model.target_action(next_obs).detach()
-    step = (noisy - plain).abs()
-    assert float(step.max()) <= 0.1 + 1e-6 and float(step.mean()) > 0.01 and float(noisy.abs().max()) <= 1.0
+    data = model.replay_buffer.sample(256)
+    batch = Batch(
+        model._ext(data.observations), model._ext(data.next_observations), data.actions, data.rewards, data.dones
+    )
+    with th.no_grad():  # target actions near the bounds, so the clamp to [-1, 1] is reached
+        last_layer(model.actor_target.mu).bias.copy_(th.tensor([3.0, -3.0, 0.0, 0.0]))
+        plain = model._run(model.actor_target.mu, batch.next_obs)
+        th.manual_seed(7)
+        noisy = model.target_action(batch.next_obs)
+        th.manual_seed(7)
+        want = (plain + (th.randn_like(plain) * 1.0).clamp(-0.1, 0.1)).clamp(-1.0, 1.0)
+    th.testing.assert_close(noisy, want)
+    assert float((noisy - plain).abs().max()) <= 0.1 + 1e-6 and float(noisy.abs().max()) <= 1.0
+    assert float(plain[:, 0].min()) > 0.99 and float(noisy[:, 0].max()) == 1.0  # clamped at the bound
+    th.manual_seed(7)  # the critic's target is made from the smoothed action
+    target = model.critic_target_value(batch)
+    with th.no_grad():
+        next_q = model._run(model.critic_target.q_networks[0], th.cat([batch.next_obs, want], 1))
+        expected = (batch.rewards + (1 - batch.dones) * model.gamma * next_q).clamp(-1 / (1 - model.gamma), 0)
+    th.testing.assert_close(target, expected)
     model.target_policy_noise = 0.0
-    th.testing.assert_close(model.target_action(next_obs), plain)
+    th.testing.assert_close(model.target_action(batch.next_obs), plain)
 
 
 def state_vector(state: dict, model) -> np.ndarray:  # type: ignore[no-untyped-def]

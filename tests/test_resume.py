@@ -164,11 +164,15 @@ def test_a_twin_critic_run_starts_from_a_one_critic_state_with_its_second_critic
         if ".qf1." in key:
             np.testing.assert_array_equal(value, built[key])
         else:
-            np.testing.assert_array_equal(value, saved[key.replace(".qf1.", ".qf0.")])
+            np.testing.assert_array_equal(value, saved[key])
     assert any(".qf1." in key for key in loaded)
     moments = model.critic.optimizer.state_dict()["state"]
     first = len(list(model.critic.q_networks[0].parameters()))
     assert sorted(moments) == list(range(first)) and all(m["step"] > 0 for m in moments.values())
+    saved_moments = a1.model.critic.optimizer.state_dict()["state"]
+    for i in range(first):  # the first critic's Adam moments are the saved critic's
+        for name in ("exp_avg", "exp_avg_sq"):
+            np.testing.assert_array_equal(moments[i][name].numpy(), saved_moments[i][name].numpy())
     model.learn(300)  # and it trains: the added critic's moments start there
     assert len(model.critic.optimizer.state_dict()["state"]) == 2 * first
 
