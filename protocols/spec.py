@@ -173,15 +173,25 @@ def registry_checker(module_name: str = "methods") -> MethodChecker:
     return check
 
 
+def shipped(name: str) -> list[Path]:
+    """The shipped protocol files ``NAME.toml`` in ``protocols/`` or a folder of it (``reference/``), top first."""
+    return sorted(SHIPPED_DIR.rglob(f"{name}.toml"), key=lambda p: (len(p.parts), p)) if name else []
+
+
 def resolve_path(path_or_name: str | Path) -> Path:
-    """A protocol file: an existing path, or the name of a shipped protocol (``quick`` -> quick.toml)."""
+    """A protocol file: an existing path, or the name of a shipped protocol (``quick`` -> quick.toml,
+    ``her_fetchpush`` -> reference/her_fetchpush.toml; a top-level file wins over a folder's)."""
     path = Path(path_or_name)
     if path.exists():
         return path
-    shipped = SHIPPED_DIR / f"{path.name.removesuffix('.toml')}.toml"
-    if path.parent == Path(".") and shipped.exists():
-        return shipped
-    raise FileNotFoundError(f"{path}: no such protocol file (shipped: see protocols/*.toml)")
+    found = shipped(path.name.removesuffix(".toml")) if path.parent == Path(".") else []
+    top = [p for p in found if p.parent == SHIPPED_DIR]
+    if top or len(found) == 1:
+        return (top or found)[0]
+    if found:
+        names = ", ".join(str(p.relative_to(SHIPPED_DIR)) for p in found)
+        raise FileNotFoundError(f"{path}: several shipped protocols have this name ({names}): give the path")
+    raise FileNotFoundError(f"{path}: no such protocol file (shipped: see protocols/*.toml, protocols/*/*.toml)")
 
 
 def load_protocol(path_or_name: str | Path, check_method: MethodChecker | None = None) -> Protocol:

@@ -58,9 +58,9 @@ def method_order(methods: Sequence[str], records: Sequence[Mapping[str, Any]] = 
 def _shipped_order(name: str) -> list[str]:
     """The methods of the shipped protocol ``name`` (in ``protocols/`` or a folder of it, such as
     ``reference/``), in its order; none if there is no such file."""
-    from protocols.spec import SHIPPED_DIR, load_protocol
+    from protocols.spec import load_protocol, shipped
 
-    paths = sorted(SHIPPED_DIR.rglob(f"{name}.toml")) if name else []
+    paths = shipped(name)
     if not paths:
         return []
     try:

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from protocols import cli, store
-from protocols.spec import ProtocolError, load_protocol, registry_checker
+from protocols.spec import ProtocolError, load_protocol, registry_checker, resolve_path
 from protocols.trials import expand
 
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -63,6 +63,28 @@ def test_shipped_protocols_have_every_method_in_paper_order(name: str) -> None:
     assert protocol.eval.task == "T" and protocol.eval.delta == 0.005
     assert sum(protocol.budget.stage_steps.values()) == protocol.budget.total_steps
     assert len(protocol.seeds) == (5 if name.startswith("paper") else 1)
+
+
+def test_a_shipped_protocol_is_found_by_name_in_protocols_or_a_folder_of_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from protocols import spec
+
+    assert resolve_path("quick") == spec.SHIPPED_DIR / "quick.toml"
+    assert resolve_path("her_fetchpush.toml") == spec.SHIPPED_DIR / "reference" / "her_fetchpush.toml"
+    assert load_protocol("her_fetchpush").name == "her_fetchpush"
+    for folder in ("a", "b"):  # a name in two folders is ambiguous; one at the top level wins
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "x.toml").write_text("")
+    monkeypatch.setattr(spec, "SHIPPED_DIR", tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"several shipped protocols have this name \(a/x.toml, b/x.toml\)"):
+        resolve_path("x")
+    (tmp_path / "x.toml").write_text("")
+    assert resolve_path("x") == tmp_path / "x.toml"
+    with pytest.raises(FileNotFoundError, match="no such protocol file"):
+        resolve_path("y")
+    with pytest.raises(FileNotFoundError, match="no such protocol file"):
+        resolve_path("a/y")
 
 
 def test_paper_and_working_share_everything_but_the_ddpg_setting() -> None:
