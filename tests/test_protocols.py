@@ -106,7 +106,10 @@ def test_paper_recipe_gives_the_shared_levers_to_every_method_alike() -> None:
     every method but PPO (no replay buffer), and no lever that is curriculum."""
     working, recipe = load_protocol("paper_working"), load_protocol("paper_recipe")
     assert (working.seeds, working.eval) == (recipe.seeds, recipe.eval)
-    shared = {"relabel": "per_cube", "swap_cubes": 0.5, "placed_start": 0.5, "placed_cube": "either", "layout": "fetch"}
+    shared = {
+        **{"relabel": "per_cube", "swap_cubes": 0.5, "placed_start": 0.5, "placed_cube": "either", "layout": "fetch"},
+        **{"twin_critics": True, "target_noise": 0.2},
+    }
     for work, with_levers in zip(working.methods, recipe.methods, strict=True):
         levers = {} if work.name == "ppo" else shared
         assert dict(with_levers.overrides) == {**levers, **work.overrides}, work.name
