@@ -84,12 +84,17 @@ def bar_chart(methods: Sequence[str], scores: Mapping[str, np.ndarray], aggregat
     return fig
 
 
-def success_curves(methods: Sequence[str], evals: pd.DataFrame, reps: int = REPS) -> Figure:
-    """Success at 0.5 cm on T against environment steps: IQM over seeds with its 95 % band."""
+DIAGNOSTIC_5CM = "success_5cm"
+"""The evaluation's 5 cm diagnostic of two-cube tasks: both cubes within 5 cm of their targets (never a score)."""
+
+
+def success_curves(methods: Sequence[str], evals: pd.DataFrame, reps: int = REPS, column: str = "success") -> Figure:
+    """Success at 0.5 cm on T (or, with ``column = DIAGNOSTIC_5CM``, the 5 cm diagnostic) against
+    environment steps: IQM over seeds with its 95 % band."""
     fig, ax = _subplots(figsize=(8.0, 4.5), layout="constrained")
     palette = colours(methods)
     for method in methods:
-        steps, runs = curves(evals, method)
+        steps, runs = curves(evals, method, column)
         if not steps.size:
             continue
         iqm, low, high = curve_estimates(runs, reps)
@@ -98,7 +103,10 @@ def success_curves(methods: Sequence[str], evals: pd.DataFrame, reps: int = REPS
     ax.set_xlabel("environment steps")
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(-2, 102)
-    ax.set_title("Success on T at 0.5 cm during training (IQM over seeds, 95% CI band)")
+    if column == "success":
+        ax.set_title("Success on T at 0.5 cm during training (IQM over seeds, 95% CI band)")
+    else:
+        ax.set_title("Both cubes within 5 cm (a diagnostic, not a score): IQM, 95% CI band")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2, title="method (seeds)", title_fontsize=7)
     return fig

@@ -128,11 +128,11 @@ def final_scores(trials: pd.DataFrame, evals: pd.DataFrame, finished_only: bool 
     return scores
 
 
-def curves(evals: pd.DataFrame, method: str) -> tuple[np.ndarray, np.ndarray]:
-    """``(steps, success)`` of one method: ``(checkpoints,)`` and ``(runs, checkpoints)``, NaN where a run
-    has no evaluation at that step."""
+def curves(evals: pd.DataFrame, method: str, column: str = "success") -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, values)`` of one method's ``column`` (the score, or a diagnostic): ``(checkpoints,)`` and
+    ``(runs, checkpoints)``, NaN where a run has no evaluation at that step."""
     rows = evals[evals["method"] == method]
     if rows.empty:
         return np.zeros(0), np.zeros((0, 0))
-    table = rows.pivot_table(index="seed", columns="step", values="success", aggfunc="last")
+    table = rows.pivot_table(index="seed", columns="step", values=column, aggfunc="last")
     return table.columns.to_numpy(dtype=float), table.to_numpy(dtype=float)

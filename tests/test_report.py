@@ -181,6 +181,25 @@ def test_report_without_policy_or_renderer_says_why(tmp_path: Path) -> None:
     assert not any(b.startswith(("SHORT BUDGET", "UNFINISHED", "DIRTY TREE")) for b in report.banners)
 
 
+def test_a_two_cube_store_gets_the_5cm_diagnostic_curves_and_a_store_without_none(tmp_path: Path) -> None:
+    from report.build import DIAGNOSTIC_TITLE
+
+    plain = build(make_store(tmp_path / "plain", seeds=(0, 1)), reps=REPS)
+    assert DIAGNOSTIC_TITLE not in plain.figures
+    report = build(make_store(tmp_path / "two_cube", seeds=(0, 1), diagnostic=True), reps=REPS)
+    assert list(report.figures).index(DIAGNOSTIC_TITLE) == list(report.figures).index("Success during training") + 1
+    axes = report.figures[DIAGNOSTIC_TITLE].axes[0]
+    assert "not a score" in axes.get_title()
+    tatd = next(line for line in axes.get_lines() if line.get_label().startswith(LABELS["tatd_her"]))
+    score = next(
+        line
+        for line in report.figures["Success during training"].axes[0].get_lines()
+        if line.get_label() == tatd.get_label()
+    )
+    np.testing.assert_allclose(tatd.get_ydata(), np.minimum(100, 2 * score.get_ydata()), atol=1e-6)  # its column
+    assert images(to_html(report)).count(DIAGNOSTIC_TITLE) == 1
+
+
 def test_report_lists_a_failed_trial_with_its_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     root = make_store(tmp_path / "res", failed=("her", 1))
     report = build(root, reps=REPS, with_filmstrip=False)
