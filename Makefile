@@ -7,6 +7,7 @@ METHOD   ?=
 WORKERS  ?= 2
 PROTOCOL ?= paper
 YES      ?=
+TORCH_INDEX ?=
 LOCAL    := results/local
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
@@ -15,11 +16,12 @@ export PYOPENGL_PLATFORM ?= egl
 
 setup: $(STAMP)
 
-# torch first, pinned: the CPU build 2.13.0 (an unpinned torch would pull a multi-GB CUDA build).
+# torch first, pinned: the CPU build 2.13.0 (an unpinned torch would pull a multi-GB CUDA build). Where the
+# package index serves its CUDA build (PyPI does), TORCH_INDEX=https://download.pytorch.org/whl/cpu takes the CPU one.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/pip install -q -e '.[dev,ray,tensorboard]'
 	touch $(STAMP)
 
