@@ -221,7 +221,7 @@ def _filmstrip(root: Path) -> Filmstrip:
 
 
 BAR_TITLE = "Fig. 1(d): final success per method"
-DIAGNOSTIC_TITLE = "Both cubes within 5 cm during training (a diagnostic)"
+DIAGNOSTIC_TITLE = "Goals met within 5 cm during training (a diagnostic)"
 
 
 def set_beside(report: Report, trials: pd.DataFrame, reference: Path, reps: int = REPS) -> None:
@@ -265,7 +265,7 @@ def build(root: Path, reps: int = REPS, with_filmstrip: bool = True, reference: 
         set_beside(report, trials, reference, reps)
     report.figures[BAR_TITLE] = figures.bar_chart(methods, scores, aggs)
     report.figures["Success during training"] = figures.success_curves(methods, evals, reps)
-    if figures.DIAGNOSTIC_5CM in evals and evals[figures.DIAGNOSTIC_5CM].notna().any():  # two-cube tasks
+    if figures.DIAGNOSTIC_5CM in evals and evals[figures.DIAGNOSTIC_5CM].notna().any():  # goal tasks
         report.figures[DIAGNOSTIC_TITLE] = figures.success_curves(methods, evals, reps, figures.DIAGNOSTIC_5CM)
     report.figures["TATD-HER curriculum timeline"] = figures.curriculum_timeline(evals, REFERENCE)
     strip = _filmstrip(root) if with_filmstrip else Filmstrip([], "filmstrip skipped: --no-filmstrip")

@@ -85,7 +85,8 @@ def bar_chart(methods: Sequence[str], scores: Mapping[str, np.ndarray], aggregat
 
 
 DIAGNOSTIC_5CM = "success_5cm"
-"""The evaluation's 5 cm diagnostic of two-cube tasks: both cubes within 5 cm of their targets (never a score)."""
+"""The evaluation's 5 cm diagnostic of goal tasks: the final goal distance under 5 cm, every cube within 5 cm of
+its target on the two-cube tasks (never a score)."""
 
 
 def success_curves(methods: Sequence[str], evals: pd.DataFrame, reps: int = REPS, column: str = "success") -> Figure:
@@ -106,7 +107,7 @@ def success_curves(methods: Sequence[str], evals: pd.DataFrame, reps: int = REPS
     if column == "success":
         ax.set_title("Success on T at 0.5 cm during training (IQM over seeds, 95% CI band)")
     else:
-        ax.set_title("Both cubes within 5 cm (a diagnostic, not a score): IQM, 95% CI band")
+        ax.set_title("Goals met within 5 cm (a diagnostic, not a score): IQM, 95% CI band")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2, title="method (seeds)", title_fontsize=7)
     return fig

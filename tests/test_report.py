@@ -181,7 +181,7 @@ def test_report_without_policy_or_renderer_says_why(tmp_path: Path) -> None:
     assert not any(b.startswith(("SHORT BUDGET", "UNFINISHED", "DIRTY TREE")) for b in report.banners)
 
 
-def test_a_two_cube_store_gets_the_5cm_diagnostic_curves_and_a_store_without_none(tmp_path: Path) -> None:
+def test_a_goal_task_store_gets_the_5cm_diagnostic_curves_and_a_store_without_none(tmp_path: Path) -> None:
     from report.build import DIAGNOSTIC_TITLE
 
     plain = build(make_store(tmp_path / "plain", seeds=(0, 1)), reps=REPS)
