@@ -2,6 +2,7 @@
 
 - :class:`StopOnRequest`: a signal's stop, taken at a cycle boundary, where a saved state is whole;
 - :class:`CurriculumCallback`: TATD's task and delta (:class:`methods.curriculum.Curriculum`) at cycle ends;
+- :class:`ExplorationFollowsDelta`: a lever, exploration noise scaled with delta (``explore_delta``);
 - :class:`TrainingDiagnostics`: what the training episodes did (success, cube 2 moved, the last update's losses);
 - :class:`Checkpoints`: the policy handed to the runner every ``eval_interval`` steps, and the history.
 
@@ -17,6 +18,7 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.noise import NormalActionNoise
 
 import envs
 from methods.base import CheckpointFn
@@ -127,6 +129,33 @@ class CurriculumCallback(BaseCallback):
             self.curriculum.observe(metrics)
 
 
+class ExplorationFollowsDelta(BaseCallback):
+    """A lever (``explore_delta``, not the paper's): at each cycle start, after the curriculum's step, the
+    Gaussian noise's std and the random-action probability are ``noise_eps`` and ``random_eps`` times
+    delta / D_k0, the current threshold's share of the stage's first one. Its extras are the values in use."""
+
+    STATE: ClassVar[tuple[str, ...]] = ()  # a function of the curriculum's delta, which is saved
+
+    def __init__(self, curriculum: Curriculum, noise_eps: float, random_eps: float) -> None:
+        super().__init__()
+        self.curriculum = curriculum
+        self.noise_eps = noise_eps
+        self.random_eps = random_eps
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        scale = self.curriculum.delta / self.curriculum.d0
+        model: Any = self.model
+        model.action_noise = NormalActionNoise(np.zeros(4), self.noise_eps * scale * np.ones(4))
+        model.random_eps = self.random_eps * scale
+
+    def extras(self) -> dict[str, Any]:
+        model: Any = self.model
+        return {"noise_eps": float(model.action_noise._sigma[0]), "random_eps": float(model.random_eps)}
+
+
 class TrainingDiagnostics(BaseCallback):
     """What the training episodes did, for the checkpoint rows: success at the training delta (SB3's
     ``ep_success_buffer``), the share of the last 100 that moved cube 2 (envs whose infos report it), and
@@ -209,8 +238,9 @@ class Checkpoints(BaseCallback):
 
 
 class TrainingCallbacks(CallbackList):
-    """The callbacks a method trains with, in their order (stop, curriculum, diagnostics, checkpoints), with
-    the members named; :meth:`state` and :meth:`load_state` are their parts of a saved training state."""
+    """The callbacks a method trains with, in their order (stop, curriculum, exploration, diagnostics,
+    checkpoints), with the members named; :meth:`state` and :meth:`load_state` are their parts of a saved
+    training state. ``exploration`` (the ``explore_delta`` lever) follows the curriculum's step."""
 
     def __init__(
         self,
@@ -219,18 +249,20 @@ class TrainingCallbacks(CallbackList):
         curriculum: Curriculum | None = None,
         task: str = "T",
         before: Sequence[BaseCallback] = (),
+        exploration: ExplorationFollowsDelta | None = None,
     ) -> None:
         self.stop = StopOnRequest()
         self.schedule = CurriculumCallback(curriculum, task)
         self.diagnostics = TrainingDiagnostics()
+        after = [exploration] if exploration is not None else []
         self.checkpoints = Checkpoints(
             eval_interval,
             on_checkpoint,
-            sources=(self.schedule, self.diagnostics),
+            sources=(self.schedule, *after, self.diagnostics),
             observers=(self.schedule.observe,),
             stop=self.stop,
         )
-        super().__init__([self.stop, *before, self.schedule, self.diagnostics, self.checkpoints])
+        super().__init__([self.stop, *before, self.schedule, *after, self.diagnostics, self.checkpoints])
 
     def _on_step(self) -> bool:
         # SB3's CallbackList calls every member on every step; a stop ends the step before the others see it

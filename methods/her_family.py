@@ -23,7 +23,7 @@ from envs.levers import GraspedStart, PlacedStart
 from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
-from methods.callbacks import TrainingCallbacks
+from methods.callbacks import ExplorationFollowsDelta, TrainingCallbacks
 from methods.core import HerDDPG
 from methods.curriculum import Curriculum
 from methods.network import FixedMeanStd, policy_kwargs
@@ -235,6 +235,14 @@ class HerFamilyMethod(Method):
             curriculum = Curriculum.from_settings(cfg, dict(zip(stages, steps, strict=True)), cycle_steps)
         return model, curriculum
 
+    def exploration(self, curriculum: Curriculum | None) -> ExplorationFollowsDelta | None:
+        """The ``explore_delta`` lever's callback, or None when it is off."""
+        if not self.config.explore_delta:
+            return None
+        if curriculum is None:
+            raise ValueError("explore_delta scales exploration with a curriculum's delta: a two-cube task only")
+        return ExplorationFollowsDelta(curriculum, self.config.noise_eps, self.config.random_eps)
+
     def stage_budgets(self, stages: tuple[str, ...], budget: Budget) -> list[int]:
         if budget.stage_steps:
             missing = [s for s in stages if s not in budget.stage_steps]
@@ -281,7 +289,9 @@ class HerFamilyMethod(Method):
             )
         setup = state.clock()  # the run's clock counts its setup too, as the caller's (`tatd train`'s) does
         model, curriculum = self.build(task, budget, seed, work)
-        callback = TrainingCallbacks(budget.eval_interval, on_checkpoint, curriculum, task=task)
+        callback = TrainingCallbacks(
+            budget.eval_interval, on_checkpoint, curriculum, task=task, exploration=self.exploration(curriculum)
+        )
         resumed = work is not None and state.saved_progress(work) is not None
         if not resumed and self.config.init_from:
             state.warm_start(model, self.config.init_from)

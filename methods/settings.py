@@ -229,6 +229,14 @@ class LeverSettings:
     actor's [-1, 1] range; TD3: 0.2), so the target cannot exploit a narrow peak of the critic. 0: off."""
     target_noise_clip: float = 0.5
     """Bound of the target smoothing noise, +- (TD3: 0.5); used only with ``target_noise``."""
+    explore_delta: bool = False
+    """A lever (not the paper's): exploration at the scale of the threshold. At each cycle start the Gaussian
+    noise's std (``noise_eps``) and the random-action probability (``random_eps``) are the configured ones
+    times delta / delta_start, so a stage explores as HER does at 5 cm and ten times less at 0.5 cm
+    (``methods.callbacks.ExplorationFollowsDelta``). On T the gripper's action is a step of the finger
+    position, so HER's random actions open the fingers about every 7th step and drop a cube held in the air,
+    and its noise moves the gripper ~1 cm per step: no training episode meets an air target at 1 cm.
+    Needs a curriculum (a two-cube task)."""
 
     def check(self) -> None:
         """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
@@ -240,7 +248,7 @@ class LeverSettings:
         checks.one_of(self, "layout", envs.LAYOUTS)
         checks.within(self, "swap_cubes", 0.0, 1.0)
         checks.one_of(self, "goal_norm", ("running", "workspace"))
-        checks.flags(self, "twin_critics")
+        checks.flags(self, "twin_critics", "explore_delta")
         checks.non_negative(self, "target_noise")
         checks.positive(self, "target_noise_clip")
 

@@ -251,6 +251,7 @@ SET_ONLY_DEFAULTS = {
     "twin_critics": False,
     "target_noise": 0.0,
     "target_noise_clip": 0.5,
+    "explore_delta": False,
     "delta_rule": "linear",
     "delta_level": 0.3,
     "delta_rungs": 20,
@@ -486,3 +487,24 @@ def test_per_cube_relabelling_leaves_a1_to_her_s_relabelling() -> None:
         np.random.seed(3)
         goals[relabel] = buf.sample(500).observations["desired_goal"].numpy()
     np.testing.assert_array_equal(goals["joint"], goals["per_cube"])
+
+
+def test_explore_delta_scales_noise_and_random_actions_with_delta_and_only_when_set() -> None:
+    """Through the method, under the success rule stepping delta 1 -> 0.75 -> 0.5 m: HER's exploration times
+    delta / D_k0 at every cycle, as the checkpoints' extras report; off, the extras carry no such column."""
+    settings = {**TINY_HER, "stages": ["A1"], "delta_start": 1.0, "delta_end": 0.5, "delta_rule": "success"}
+    settings |= {"delta_rungs": 2, "delta_window": 1, "delta_level": 1.0, "noise_eps": 0.2, "random_eps": 0.3}
+    rows: list = []
+    method = methods.make_method("tatd_her", {**settings, "explore_delta": True})
+    method.train("A1", Budget(600, 150), 0, on_checkpoint=lambda s, p, e: rows.append(e))
+    assert [r["delta"] for r in rows] == pytest.approx([1.0, 0.75, 0.5, 0.5])
+    assert [r["noise_eps"] for r in rows] == pytest.approx([0.2, 0.15, 0.1, 0.1])
+    assert [r["random_eps"] for r in rows] == pytest.approx([0.3, 0.225, 0.15, 0.15])
+    model: Any = method.model  # type: ignore[attr-defined]
+    assert model.random_eps == pytest.approx(0.15) and model.action_noise._sigma == pytest.approx([0.1] * 4)
+    plain: list = []
+    off = methods.make_method("tatd_her", settings)
+    off.train("A1", Budget(300, 150), 0, on_checkpoint=lambda s, p, e: plain.append(e))
+    assert "noise_eps" not in plain[-1] and "random_eps" not in plain[-1]
+    with pytest.raises(ValueError, match="explore_delta scales exploration with a curriculum"):
+        methods.make_method("her", {**TINY_HER, "explore_delta": True}).train("FetchPush-v4", Budget(300, 150), 0)
