@@ -6,6 +6,7 @@ so that the report only reads (``tatd probe ...``).
 - ``tatd probe episodes ENV FOLDER``: one row per evaluation episode of a Fetch policy (``episodes.csv``).
 - ``tatd probe cubes FOLDER...``: a two-cube policy on A1 goals, A2 goals and placed starts (``probe.csv``).
 - ``tatd probe goals STATE... --out CSV``: how T's air targets normalise under saved states' goal statistics.
+- ``tatd probe hold --out CSV``: how long a cube held in the air survives the core's exploration noise.
 
 Rendering runs in its own process (``python -m protocols.probes``) so that the renderer is chosen before
 MuJoCo is imported (``MUJOCO_GL=egl``, ``PYOPENGL_PLATFORM=egl`` unless set) and so that a renderer that
@@ -269,8 +270,70 @@ def goal_inputs(sources: list[Path], n: int = 50, seed: int = EVAL_SEED, clip: f
     return pd.DataFrame(rows)
 
 
+HOLD_EXPLORATION = ((0.3, 0.2), (0.0, 0.2), (0.0, 0.05), (0.03, 0.02), (0.0, 0.02))
+"""(random_eps, noise_eps) pairs ``tatd probe hold`` measures: HER's; its noise alone; t_precision's quiet
+arm; HER's times 0.1 (``explore_delta`` at 0.5 cm); that without random actions."""
+HOLD_LIFT = 4
+"""Steps of lifting (full speed up, fingers closed) before the hold is timed: 10-20 cm above the table."""
+HOLD_DROP = 0.05
+"""A fall of the held cube this far below its height after the lift counts as a drop (m)."""
+
+
+def hold(
+    exploration: tuple[tuple[float, float], ...] = HOLD_EXPLORATION,
+    episodes: int = 20,
+    steps: int = 50,
+    seed: int = EVAL_SEED,
+) -> Any:
+    """How long cube 2, grasped (``TwoCubeEnv.grasp``) and lifted ``HOLD_LIFT`` steps, stays up under the
+    core's exploration while the commanded action is "hold still, fingers closed": each step the command
+    plus Gaussian noise of std ``noise_eps``, clipped, replaced with probability ``random_eps`` by a uniform
+    action (as ``HerDDPG._sample_action`` acts). One row per (random_eps, noise_eps): the share of
+    ``episodes`` that held the cube all ``steps`` steps, and the median steps held. Episodes use seeds
+    ``seed + i`` for the layout and the noise, the same for every pair. A diagnostic of the env, not a score."""
+    import pandas as pd
+
+    from envs.two_cube import TwoCubeEnv
+
+    hold_still = np.array([0.0, 0.0, 0.0, -1.0])
+    lift = np.array([0.0, 0.0, 1.0, -1.0])
+    rows = []
+    for random_eps, noise_eps in exploration:
+        held = []
+        for i in range(episodes):
+            env = TwoCubeEnv(task="T")
+            env.reset(seed=seed + i)
+            env.grasp(1)
+            rng = np.random.default_rng(seed + i)
+            for _ in range(HOLD_LIFT):
+                obs, *_ = env.step(lift)
+            top = obs["achieved_goal"][5]
+            t = 0
+            while t < steps:
+                action = np.clip(hold_still + rng.normal(0.0, noise_eps, 4), -1.0, 1.0)
+                if rng.uniform() < random_eps:
+                    action = rng.uniform(-1.0, 1.0, 4)
+                obs, *_ = env.step(action)
+                if obs["achieved_goal"][5] < top - HOLD_DROP:
+                    break
+                t += 1
+            held.append(t)
+            env.close()
+        rows.append(
+            {
+                "random_eps": random_eps,
+                "noise_eps": noise_eps,
+                "episodes": episodes,
+                "steps": steps,
+                "held_all_steps": float(np.mean(np.array(held) == steps)),
+                "median_steps_held": float(np.median(held)),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
 def add_parsers(sub: argparse._SubParsersAction) -> None:
-    """Add ``tatd probe {film,episodes,cubes,goals}``."""
+    """Add ``tatd probe {film,episodes,cubes,goals,hold}``."""
     probe = sub.add_parser("probe", help="run a stored policy and store what it did beside it (the report reads it)")
     kinds = probe.add_subparsers(dest="probe", required=True)
     p = kinds.add_parser("film", help=f"frames of the best finished {FILMED} trial of a store, for its report")
@@ -292,6 +355,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="first reset seed (default: the protocols' eval.seed)")
     p.set_defaults(func=cmd_goals)
+    p = kinds.add_parser("hold", help="how long a cube held in the air survives the core's exploration noise")
+    p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per exploration setting)")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--steps", type=int, default=50, help="steps the hold is timed over")
+    p.set_defaults(func=cmd_hold)
 
 
 def cmd_film(args: argparse.Namespace) -> int:
@@ -331,6 +399,17 @@ def cmd_goals(args: argparse.Namespace) -> int:
         return 2
     store.atomic_write_text(args.out, table.to_csv(index=False))
     print(table.drop(columns="state").round(3).to_string(index=False))
+    print(f"stored in {args.out}")
+    return 0
+
+
+def cmd_hold(args: argparse.Namespace) -> int:
+    if args.episodes < 1 or args.steps < 1:
+        print("tatd probe hold: --episodes and --steps must be >= 1", file=sys.stderr)
+        return 2
+    table = hold(episodes=args.episodes, steps=args.steps)
+    store.atomic_write_text(args.out, table.to_csv(index=False))
+    print(table.to_string(index=False))
     print(f"stored in {args.out}")
     return 0
 

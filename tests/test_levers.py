@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -508,3 +509,14 @@ def test_explore_delta_scales_noise_and_random_actions_with_delta_and_only_when_
     assert "noise_eps" not in plain[-1] and "random_eps" not in plain[-1]
     with pytest.raises(ValueError, match="explore_delta scales exploration with a curriculum"):
         methods.make_method("her", {**TINY_HER, "explore_delta": True}).train("FetchPush-v4", Budget(300, 150), 0)
+
+
+def test_hold_probe_a_held_cube_stays_up_without_noise_and_falls_under_random_actions(tmp_path: Path) -> None:
+    """`tatd probe hold`: with no exploration the grasped, lifted cube stays up the whole window; with a
+    random action every step it falls within it; a bad count writes nothing."""
+    from protocols import cli, probes
+
+    table = probes.hold(((0.0, 0.0), (1.0, 0.0)), episodes=3, steps=30)
+    assert list(table["held_all_steps"]) == [1.0, 0.0] and table["median_steps_held"][1] < 30
+    out = tmp_path / "hold.csv"
+    assert cli.main(["probe", "hold", "--out", str(out), "--episodes", "0"]) == 2 and not out.exists()
