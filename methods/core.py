@@ -41,6 +41,10 @@ def _split_head(net: th.nn.Module) -> tuple[th.nn.Module, th.nn.Module]:
     return net[:last], net[last:]
 
 
+GRIP = 3
+"""The gripper's dimension of a Fetch action (the first three move the arm)."""
+
+
 class HerDDPG(DDPG):
     """DDPG with HER's training details.
 
@@ -49,6 +53,8 @@ class HerDDPG(DDPG):
     :param action_l2: L2 penalty on the actor's (tanh-bounded) action, added to the actor loss.
     :param clip_target: clip critic targets to ``[-1/(1-gamma), 0]`` (sparse rewards in {-1, 0}).
     :param random_eps: probability of a uniformly random action per step and sub-env.
+    :param random_keeps_grip: a random action replaces the arm's part only (the first three dimensions);
+        the gripper's stays the policy's, noise included.
     :param polyak_per_cycle: update the targets once after all gradient steps of a cycle (HER) instead of
         after every gradient step (SB3).
     :param norm_eps: floor of the normaliser's std; ``norm_clip``: clip of normalised inputs.
@@ -76,6 +82,7 @@ class HerDDPG(DDPG):
         action_l2: float = 1.0,
         clip_target: bool = True,
         random_eps: float = 0.3,
+        random_keeps_grip: bool = False,
         polyak_per_cycle: bool = True,
         norm_eps: float = 0.01,
         demo_buffer: CurriculumHerBuffer | None = None,
@@ -94,6 +101,7 @@ class HerDDPG(DDPG):
         self.action_l2 = action_l2
         self.clip_target = clip_target
         self.random_eps = random_eps
+        self.random_keeps_grip = random_keeps_grip
         self.polyak_per_cycle = polyak_per_cycle
         self.norm_eps = norm_eps
         self.demo_buffer = demo_buffer
@@ -132,6 +140,8 @@ class HerDDPG(DDPG):
         action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
         if self.random_eps > 0:
             rand = np.random.uniform(-1.0, 1.0, size=buffer_action.shape).astype(buffer_action.dtype)
+            if self.random_keeps_grip:
+                rand[:, GRIP] = buffer_action[:, GRIP]
             pick = np.random.uniform(size=(n_envs, 1)) < self.random_eps
             buffer_action = np.where(pick, rand, buffer_action)
             action = self.policy.unscale_action(buffer_action)

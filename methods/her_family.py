@@ -211,6 +211,7 @@ class HerFamilyMethod(Method):
             action_l2=cfg.action_l2,
             clip_target=cfg.clip_target,
             random_eps=cfg.random_eps,
+            random_keeps_grip=cfg.random_keeps_grip,
             polyak_per_cycle=cfg.polyak_per_cycle,
             norm_eps=cfg.norm_eps,
             demo_buffer=demo_buffer,

@@ -234,9 +234,15 @@ class LeverSettings:
     noise's std (``noise_eps``) and the random-action probability (``random_eps``) are the configured ones
     times delta / delta_start, so a stage explores as HER does at 5 cm and ten times less at 0.5 cm
     (``methods.callbacks.ExplorationFollowsDelta``). On T the gripper's action is a step of the finger
-    position, so HER's random actions open the fingers about every 7th step and drop a cube held in the air,
-    and its noise moves the gripper ~1 cm per step: no training episode meets an air target at 1 cm.
+    position, so HER's random actions open the fingers about every 7th step and drop a cube held in the air
+    (``random_keeps_grip``), and its noise moves the gripper ~1 cm per step.
     Needs a curriculum (a two-cube task)."""
+    random_keeps_grip: bool = False
+    """A lever (not the paper's): a uniformly random exploration action moves the arm only; its gripper
+    command stays the policy's (with the Gaussian noise), so random actions explore motion without opening
+    the fingers on a held cube. ``tatd probe hold`` (results/t_precision/hold.csv): under HER's exploration
+    a cube lifted in the closed gripper leaves it within 50 steps in 20 of 20 episodes (median 5 steps);
+    with random actions that keep the grip, and the same noise, it stays in all 20."""
 
     def check(self) -> None:
         """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
@@ -248,7 +254,7 @@ class LeverSettings:
         checks.one_of(self, "layout", envs.LAYOUTS)
         checks.within(self, "swap_cubes", 0.0, 1.0)
         checks.one_of(self, "goal_norm", ("running", "workspace"))
-        checks.flags(self, "twin_critics", "explore_delta")
+        checks.flags(self, "twin_critics", "explore_delta", "random_keeps_grip")
         checks.non_negative(self, "target_noise")
         checks.positive(self, "target_noise_clip")
 

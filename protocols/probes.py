@@ -270,17 +270,25 @@ def goal_inputs(sources: list[Path], n: int = 50, seed: int = EVAL_SEED, clip: f
     return pd.DataFrame(rows)
 
 
-HOLD_EXPLORATION = ((0.3, 0.2), (0.0, 0.2), (0.0, 0.05), (0.03, 0.02), (0.0, 0.02))
-"""(random_eps, noise_eps) pairs ``tatd probe hold`` measures: HER's; its noise alone; t_precision's quiet
-arm; HER's times 0.1 (``explore_delta`` at 0.5 cm); that without random actions."""
+HOLD_EXPLORATION = (
+    (0.3, 0.2, False),
+    (0.3, 0.2, True),
+    (0.0, 0.2, False),
+    (0.0, 0.05, False),
+    (0.03, 0.02, False),
+    (0.03, 0.02, True),
+)
+"""(random_eps, noise_eps, random_keeps_grip) that ``tatd probe hold`` measures: HER's, and with random
+actions that keep the grip; its noise alone; t_precision's quiet arm; HER's times 0.1 (``explore_delta`` at
+0.5 cm), and that keeping the grip."""
 HOLD_LIFT = 4
 """Steps of lifting (full speed up, fingers closed) before the hold is timed: 10-20 cm above the table."""
-HOLD_DROP = 0.05
-"""A fall of the held cube this far below its height after the lift counts as a drop (m)."""
+HOLD_DROP = 0.04
+"""The held cube this far from the gripper's centre (its grip site) counts as dropped (m)."""
 
 
 def hold(
-    exploration: tuple[tuple[float, float], ...] = HOLD_EXPLORATION,
+    exploration: tuple[tuple[float, float, bool], ...] = HOLD_EXPLORATION,
     episodes: int = 20,
     steps: int = 50,
     seed: int = EVAL_SEED,
@@ -288,17 +296,18 @@ def hold(
     """How long cube 2, grasped (``TwoCubeEnv.grasp``) and lifted ``HOLD_LIFT`` steps, stays up under the
     core's exploration while the commanded action is "hold still, fingers closed": each step the command
     plus Gaussian noise of std ``noise_eps``, clipped, replaced with probability ``random_eps`` by a uniform
-    action (as ``HerDDPG._sample_action`` acts). One row per (random_eps, noise_eps): the share of
+    action, whose gripper part is the noisy command's with ``random_keeps_grip`` (as ``HerDDPG._sample_action``
+    acts). One row per setting: the share of
     ``episodes`` that held the cube all ``steps`` steps, and the median steps held. Episodes use seeds
     ``seed + i`` for the layout and the noise, the same for every pair. A diagnostic of the env, not a score."""
     import pandas as pd
 
-    from envs.two_cube import TwoCubeEnv
+    from envs.two_cube import OBS_GRIP_POS, TwoCubeEnv
 
     hold_still = np.array([0.0, 0.0, 0.0, -1.0])
     lift = np.array([0.0, 0.0, 1.0, -1.0])
     rows = []
-    for random_eps, noise_eps in exploration:
+    for random_eps, noise_eps, keeps_grip in exploration:
         held = []
         for i in range(episodes):
             env = TwoCubeEnv(task="T")
@@ -307,14 +316,16 @@ def hold(
             rng = np.random.default_rng(seed + i)
             for _ in range(HOLD_LIFT):
                 obs, *_ = env.step(lift)
-            top = obs["achieved_goal"][5]
             t = 0
             while t < steps:
                 action = np.clip(hold_still + rng.normal(0.0, noise_eps, 4), -1.0, 1.0)
                 if rng.uniform() < random_eps:
+                    grip = action[3]
                     action = rng.uniform(-1.0, 1.0, 4)
+                    if keeps_grip:
+                        action[3] = grip
                 obs, *_ = env.step(action)
-                if obs["achieved_goal"][5] < top - HOLD_DROP:
+                if np.linalg.norm(obs["achieved_goal"][3:6] - obs["observation"][OBS_GRIP_POS]) > HOLD_DROP:
                     break
                 t += 1
             held.append(t)
@@ -323,6 +334,7 @@ def hold(
             {
                 "random_eps": random_eps,
                 "noise_eps": noise_eps,
+                "random_keeps_grip": keeps_grip,
                 "episodes": episodes,
                 "steps": steps,
                 "held_all_steps": float(np.mean(np.array(held) == steps)),

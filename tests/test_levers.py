@@ -253,6 +253,7 @@ SET_ONLY_DEFAULTS = {
     "target_noise": 0.0,
     "target_noise_clip": 0.5,
     "explore_delta": False,
+    "random_keeps_grip": False,
     "delta_rule": "linear",
     "delta_level": 0.3,
     "delta_rungs": 20,
@@ -513,10 +514,29 @@ def test_explore_delta_scales_noise_and_random_actions_with_delta_and_only_when_
 
 def test_hold_probe_a_held_cube_stays_up_without_noise_and_falls_under_random_actions(tmp_path: Path) -> None:
     """`tatd probe hold`: with no exploration the grasped, lifted cube stays up the whole window; with a
-    random action every step it falls within it; a bad count writes nothing."""
+    random action every step it falls within it, unless the random actions keep the grip (then the arm's
+    random moves do not shake it loose); a bad count writes nothing."""
     from protocols import cli, probes
 
-    table = probes.hold(((0.0, 0.0), (1.0, 0.0)), episodes=3, steps=30)
-    assert list(table["held_all_steps"]) == [1.0, 0.0] and table["median_steps_held"][1] < 30
+    table = probes.hold(((0.0, 0.0, False), (1.0, 0.0, False), (1.0, 0.0, True)), episodes=3, steps=30)
+    assert list(table["held_all_steps"]) == [1.0, 0.0, 1.0] and table["median_steps_held"][1] < 30
     out = tmp_path / "hold.csv"
     assert cli.main(["probe", "hold", "--out", str(out), "--episodes", "0"]) == 2 and not out.exists()
+
+
+@pytest.mark.parametrize("keeps_grip", [False, True])
+def test_random_keeps_grip_replaces_the_arm_s_part_of_a_random_action_only(keeps_grip: bool) -> None:
+    """With every action random (random_eps 1, no Gaussian noise): the arm's dimensions are uniform draws,
+    and the gripper's is the policy's own command only with ``random_keeps_grip``."""
+    settings = {**TINY_HER, "random_eps": 1.0, "noise_eps": 0.0, "random_keeps_grip": keeps_grip}
+    model: Any = methods.make_method("her", settings).build("FetchPush-v4", Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
+    model._last_obs = model.env.reset()
+    policy_grip, arm, grip = [], [], []
+    for _ in range(40):
+        own = model.policy.scale_action(model.predict(model._last_obs, deterministic=True)[0])
+        _, buffer_action = model._sample_action(0, model.action_noise, 1)
+        policy_grip.append(own[0, 3])
+        arm.append(buffer_action[0, :3] - own[0, :3])
+        grip.append(buffer_action[0, 3])
+    assert np.abs(np.array(arm)).max() > 0.5  # the arm's part is random either way
+    assert np.allclose(grip, policy_grip) == keeps_grip

@@ -264,6 +264,8 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "twin_critics": [1],
         "target_noise": [-0.2],
         "target_noise_clip": [0.0, -0.5],
+        "explore_delta": [1],
+        "random_keeps_grip": ["yes"],
         "init_from": [" runs/a1/state", 3],
         "stage_snapshots": ["true"],
     },
