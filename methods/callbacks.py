@@ -18,7 +18,6 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
-from stable_baselines3.common.noise import NormalActionNoise
 
 import envs
 from methods.base import CheckpointFn
@@ -132,7 +131,9 @@ class CurriculumCallback(BaseCallback):
 class ExplorationFollowsDelta(BaseCallback):
     """A lever (``explore_delta``, not the paper's): at each cycle start, after the curriculum's step, the
     Gaussian noise's std and the random-action probability are ``noise_eps`` and ``random_eps`` times
-    delta / D_k0, the current threshold's share of the stage's first one. Its extras are the values in use."""
+    delta / D_k0, the current threshold's share of the stage's first one. The noise object SB3 acts with is
+    changed in place (its ``learn`` hands it to every cycle's rollout, wrapped per sub-env once at the
+    start), so the cycle about to be collected uses the new std. Its extras are the values in use."""
 
     STATE: ClassVar[tuple[str, ...]] = ()  # a function of the curriculum's delta, which is saved
 
@@ -142,18 +143,23 @@ class ExplorationFollowsDelta(BaseCallback):
         self.noise_eps = noise_eps
         self.random_eps = random_eps
 
+    def _noises(self) -> list[Any]:
+        noise: Any = self.model.action_noise
+        return list(getattr(noise, "noises", [noise]))  # SB3's VectorizedActionNoise holds one per sub-env
+
     def _on_step(self) -> bool:
         return True
 
     def _on_rollout_start(self) -> None:
         scale = self.curriculum.delta / self.curriculum.d0
+        for noise in self._noises():
+            noise._sigma = self.noise_eps * scale * np.ones_like(noise._sigma)
         model: Any = self.model
-        model.action_noise = NormalActionNoise(np.zeros(4), self.noise_eps * scale * np.ones(4))
         model.random_eps = self.random_eps * scale
 
     def extras(self) -> dict[str, Any]:
         model: Any = self.model
-        return {"noise_eps": float(model.action_noise._sigma[0]), "random_eps": float(model.random_eps)}
+        return {"noise_eps": float(self._noises()[0]._sigma[0]), "random_eps": float(model.random_eps)}
 
 
 class TrainingDiagnostics(BaseCallback):
@@ -285,7 +291,8 @@ class TrainingCallbacks(CallbackList):
         return self.stop.stopped
 
     def members(self) -> dict[str, StopOnRequest | CurriculumCallback | TrainingDiagnostics | Checkpoints]:
-        """The callbacks, by the name their part of a saved state goes under."""
+        """The callbacks, by the name their part of a saved state goes under (the exploration callback
+        has none: its values follow the curriculum's saved delta)."""
         return {
             "stop": self.stop,
             "schedule": self.schedule,

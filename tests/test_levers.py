@@ -491,23 +491,43 @@ def test_per_cube_relabelling_leaves_a1_to_her_s_relabelling() -> None:
     np.testing.assert_array_equal(goals["joint"], goals["per_cube"])
 
 
-def test_explore_delta_scales_noise_and_random_actions_with_delta_and_only_when_set() -> None:
-    """Through the method, under the success rule stepping delta 1 -> 0.75 -> 0.5 m: HER's exploration times
-    delta / D_k0 at every cycle, as the checkpoints' extras report; off, the extras carry no such column."""
-    settings = {**TINY_HER, "stages": ["A1"], "delta_start": 1.0, "delta_end": 0.5, "delta_rule": "success"}
-    settings |= {"delta_rungs": 2, "delta_window": 1, "delta_level": 1.0, "noise_eps": 0.2, "random_eps": 0.3}
+def test_explore_delta_scales_noise_and_random_actions_with_delta_and_only_when_set(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Through the method on two sub-envs, under the success rule stepping delta 1 -> 0.75 -> 0.5 m: every
+    cycle acts with HER's exploration times delta / D_k0 (the noise SB3 hands to the actions, each sub-env's,
+    and the random-action probability), as the checkpoints' extras report; off, no such column."""
+    from methods.core import HerDDPG
+
+    used: list = []
+    sample = HerDDPG._sample_action
+
+    def spy(self: Any, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:
+        used.append((sorted({float(n._sigma[0]) for n in action_noise.noises}), self.random_eps))
+        return sample(self, learning_starts, action_noise, n_envs)
+
+    monkeypatch.setattr(HerDDPG, "_sample_action", spy)
+    settings = {**TINY_HER, "n_envs": 2, "stages": ["A1"], "delta_start": 1.0, "delta_end": 0.5}
+    settings |= {"delta_rule": "success", "delta_rungs": 2, "delta_window": 1, "delta_level": 1.0}
+    settings |= {"noise_eps": 0.2, "random_eps": 0.3}
     rows: list = []
     method = methods.make_method("tatd_her", {**settings, "explore_delta": True})
-    method.train("A1", Budget(600, 150), 0, on_checkpoint=lambda s, p, e: rows.append(e))
+    method.train("A1", Budget(1200, 300), 0, on_checkpoint=lambda s, p, e: rows.append(e))
     assert [r["delta"] for r in rows] == pytest.approx([1.0, 0.75, 0.5, 0.5])
     assert [r["noise_eps"] for r in rows] == pytest.approx([0.2, 0.15, 0.1, 0.1])
     assert [r["random_eps"] for r in rows] == pytest.approx([0.3, 0.225, 0.15, 0.15])
-    model: Any = method.model  # type: ignore[attr-defined]
-    assert model.random_eps == pytest.approx(0.15) and model.action_noise._sigma == pytest.approx([0.1] * 4)
+    per_cycle = envs.episode_steps(envs.env_id("A1"))  # one episode per sub-env per cycle: H vectorised steps
+    assert len(used) == 4 * per_cycle
+    cycles = used[::per_cycle]
+    assert [c[0] for c in cycles] == [pytest.approx([0.2]), pytest.approx([0.15])] + [pytest.approx([0.1])] * 2
+    assert [c[1] for c in cycles] == pytest.approx([0.3, 0.225, 0.15, 0.15])
+    used.clear()
     plain: list = []
     off = methods.make_method("tatd_her", settings)
-    off.train("A1", Budget(300, 150), 0, on_checkpoint=lambda s, p, e: plain.append(e))
+    off.train("A1", Budget(600, 300), 0, on_checkpoint=lambda s, p, e: plain.append(e))
     assert "noise_eps" not in plain[-1] and "random_eps" not in plain[-1]
+    assert {round(u[0][0], 6) for u in used} == {0.2}
+    assert {u[1] for u in used} == {0.3}
     with pytest.raises(ValueError, match="explore_delta scales exploration with a curriculum"):
         methods.make_method("her", {**TINY_HER, "explore_delta": True}).train("FetchPush-v4", Budget(300, 150), 0)
 
