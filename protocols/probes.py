@@ -7,6 +7,8 @@ so that the report only reads (``tatd probe ...``).
 - ``tatd probe cubes FOLDER...``: a two-cube policy on A1 goals, A2 goals and placed starts (``probe.csv``).
 - ``tatd probe goals STATE... --out CSV``: how T's air targets normalise under saved states' goal statistics.
 - ``tatd probe hold --out CSV``: how long a cube held in the air survives the core's exploration noise.
+- ``tatd probe rewards PROTOCOL ARM STATE... --out CSV``: which replayed samples the training sampler rewards,
+  at several deltas, on saved states' buffers.
 
 Rendering runs in its own process (``python -m protocols.probes``) so that the renderer is chosen before
 MuJoCo is imported (``MUJOCO_GL=egl``, ``PYOPENGL_PLATFORM=egl`` unless set) and so that a renderer that
@@ -344,6 +346,77 @@ def hold(
     return pd.DataFrame(rows)
 
 
+REWARD_DELTAS = (0.05, 0.01, 0.005)
+"""Thresholds ``tatd probe rewards`` recomputes the sampled rewards at (m)."""
+AIR = 0.02
+"""A goal slice this far above the table is an air goal (m)."""
+
+
+def rewarded(
+    protocol: Path,
+    arm: str,
+    sources: list[Path],
+    deltas: tuple[float, ...] = REWARD_DELTAS,
+    batches: int = 20,
+    batch_size: int = 2048,
+    seed: int = 0,
+) -> Any:
+    """What the training sampler of ``arm`` (a method of ``protocol``, built as its first seed's trial)
+    rewards on the replay buffer of each saved state in ``sources``: ``batches`` batches drawn as training
+    draws them (relabelling, swaps), the rewards recomputed at each of ``deltas``. One row per (state, delta):
+    the share of samples whose goal puts a cube in the air (a slice ``AIR`` above the table), the share of
+    those rewarded, of the table-only ones rewarded, and the air goals' share of all rewarded samples. A
+    diagnostic of the sampler, never a score."""
+    import pandas as pd
+    import torch as th
+
+    import methods
+    from methods import state
+    from methods.base import Budget
+    from protocols.spec import load_protocol
+    from protocols.trials import expand
+
+    spec = load_protocol(protocol)
+    trials = [t for t in expand(spec, seeds=[spec.seeds[0]]) if t.method == arm]
+    if not trials:
+        raise ValueError(f"{protocol} has no method {arm!r}")
+    trial = trials[0]
+    overrides = {k: v for k, v in trial.overrides.items() if k != "init_from"}
+    method: Any = methods.make_method(trial.registry_name, overrides)
+    budget = Budget(trial.total_steps, trial.eval_interval, dict(trial.stage_steps))
+    rows = []
+    for source in sources:
+        model, _ = method.build(trial.task, budget, trial.seed, None)
+        state.warm_start(model, source)
+        envs_ = [e.unwrapped for e in model.env.envs]
+        table = float(envs_[0].height_offset)
+        for delta in deltas:
+            for env in envs_:
+                env.set_difficulty(delta)
+            np.random.seed(seed)
+            th.manual_seed(seed)
+            air_n = table_n = air_r = table_r = 0
+            for _ in range(batches):
+                batch = model.replay_buffer.sample(batch_size)
+                goal = batch.observations["desired_goal"].numpy()
+                met = batch.rewards.numpy().ravel() == 0
+                air = (goal[:, 2::3] > table + AIR).any(axis=1)
+                air_n, table_n = air_n + int(air.sum()), table_n + int((~air).sum())
+                air_r, table_r = air_r + int((met & air).sum()), table_r + int((met & ~air).sum())
+            rows.append(
+                {
+                    "state": str(source),
+                    "delta": delta,
+                    "samples": air_n + table_n,
+                    "air_goal_share": air_n / max(air_n + table_n, 1),
+                    "air_goals_rewarded": air_r / max(air_n, 1),
+                    "table_goals_rewarded": table_r / max(table_n, 1),
+                    "air_share_of_rewarded": air_r / max(air_r + table_r, 1),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
 def add_parsers(sub: argparse._SubParsersAction) -> None:
     """Add ``tatd probe {film,episodes,cubes,goals,hold}``."""
     probe = sub.add_parser("probe", help="run a stored policy and store what it did beside it (the report reads it)")
@@ -372,6 +445,21 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--steps", type=int, default=50, help="steps the hold is timed over")
     p.set_defaults(func=cmd_hold)
+    p = kinds.add_parser("rewards", help="which replayed samples an arm's training sampler rewards, at several deltas")
+    p.add_argument("protocol", type=Path)
+    p.add_argument("arm", help="the protocol's method whose sampler draws (its first seed's trial)")
+    p.add_argument("states", type=Path, nargs="+", help="saved training states (state/ or the folder holding one)")
+    p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per state and delta)")
+    p.add_argument("--batches", type=int, default=20)
+    p.set_defaults(func=cmd_rewards)
+
+
+def _store_table(table: Any, out: Path, shown: Any) -> int:
+    """Write a probe's ``table`` to the CSV ``out``, print ``shown`` (the table as read) and where it went."""
+    store.atomic_write_text(out, table.to_csv(index=False))
+    print(shown.to_string(index=False))
+    print(f"stored in {out}")
+    return 0
 
 
 def cmd_film(args: argparse.Namespace) -> int:
@@ -409,10 +497,7 @@ def cmd_goals(args: argparse.Namespace) -> int:
     except FileNotFoundError as error:
         print(f"tatd probe goals: {error}", file=sys.stderr)
         return 2
-    store.atomic_write_text(args.out, table.to_csv(index=False))
-    print(table.drop(columns="state").round(3).to_string(index=False))
-    print(f"stored in {args.out}")
-    return 0
+    return _store_table(table, args.out, table.drop(columns="state").round(3))
 
 
 def cmd_hold(args: argparse.Namespace) -> int:
@@ -420,10 +505,19 @@ def cmd_hold(args: argparse.Namespace) -> int:
         print("tatd probe hold: --episodes and --steps must be >= 1", file=sys.stderr)
         return 2
     table = hold(episodes=args.episodes, steps=args.steps)
-    store.atomic_write_text(args.out, table.to_csv(index=False))
-    print(table.to_string(index=False))
-    print(f"stored in {args.out}")
-    return 0
+    return _store_table(table, args.out, table)
+
+
+def cmd_rewards(args: argparse.Namespace) -> int:
+    if args.batches < 1:
+        print("tatd probe rewards: --batches must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        table = rewarded(args.protocol, args.arm, args.states, batches=args.batches)
+    except (FileNotFoundError, ValueError) as error:  # a ProtocolError is a ValueError
+        print(f"tatd probe rewards: {error}", file=sys.stderr)
+        return 2
+    return _store_table(table, args.out, table.drop(columns="state").round(3))
 
 
 if __name__ == "__main__":

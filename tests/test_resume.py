@@ -374,3 +374,27 @@ def test_sigterm_to_the_runner_stops_its_trials_with_their_state_and_the_rerun_r
     assert record["status"] == "done" and record["resumed_at_step"] == saved["step"] and record["attempt"] == 2
     steps = [int(r["step"]) for r in store.read_evals(evals)]
     assert steps == sorted(set(steps)) and steps[-1] == 30000
+
+
+def test_probe_rewards_recomputes_an_arm_s_sampled_rewards_at_each_delta_on_a_saved_buffer(tmp_path: Path) -> None:
+    """`tatd probe rewards`: the arm's sampler on a saved T state's buffer. At a delta of 1 m every sample is
+    rewarded, air goals (T's real ones) and table ones alike; at 0.5 cm fewer are; a wrong arm writes nothing."""
+    from protocols import probes
+
+    settings = {**TINY, "stages": ("T",), "stage_snapshots": True}
+    work = tmp_path / "run"
+    methods.make_method("tatd_her", settings).train("T", Budget(600, 300), 0, workdir=work)
+    arm = "\n".join(f"{k} = {json.dumps(list(v) if isinstance(v, tuple) else v)}" for k, v in settings.items())
+    protocol = tmp_path / "p.toml"
+    protocol.write_text(
+        'name = "p"\ntask = "T"\nseeds = [0]\n[budget]\ntotal_steps = 600\n[eval]\ninterval = 300\n'
+        f'[methods.arm]\nmethod = "tatd_her"\n{arm}\n'
+    )
+    state_dir = work / state.SNAPSHOTS / "T"
+    table = probes.rewarded(protocol, "arm", [state_dir], deltas=(1.0, 0.005), batches=2, batch_size=64)
+    loose, tight = table.iloc[0], table.iloc[1]
+    assert loose["air_goal_share"] > 0.2 and loose["air_goals_rewarded"] == loose["table_goals_rewarded"] == 1.0
+    assert tight["air_goals_rewarded"] < 1.0 and tight["samples"] == 128
+    out = tmp_path / "rewards.csv"
+    assert cli.main(["probe", "rewards", str(protocol), "nope", str(state_dir), "--out", str(out)]) == 2
+    assert not out.exists()
