@@ -54,22 +54,29 @@ EVAL_COLUMNS = (
 success on the current stage at its current delta)."""
 
 _EVAL_DIAGNOSTICS = ("final_distance", "success_5cm", "dist_cube1", "dist_cube2", "moved_cube2")
-DIAGNOSTIC_COLUMNS = (
-    *_EVAL_DIAGNOSTICS,
-    *(f"{k}_stage" for k in _EVAL_DIAGNOSTICS),
-    "success_delta_stage",
+TRAINING_COLUMNS = (
     "train_success",
     "train_moved_cube2",
     "critic_loss",
     "actor_loss",
     "q_mean",
+    "noise_eps",
+    "random_eps",
+)
+"""Columns of an ``evals.csv`` row that the training side reports (``train/...`` in TensorBoard; the rest of
+the row is the runner's evaluation, ``eval/...``)."""
+DIAGNOSTIC_COLUMNS = (
+    *_EVAL_DIAGNOSTICS,
+    *(f"{k}_stage" for k in _EVAL_DIAGNOSTICS),
+    "success_delta_stage",
+    *TRAINING_COLUMNS,
 )
 """Diagnostics that follow the scores in ``evals.csv``, never scores themselves: the evaluation's
 ``protocols.evaluation.CHECKPOINT_KEYS`` beyond success and return and the suite's task family's (the cube
 distances of ``envs.two_cube.episode_diagnostics``; empty on other envs), on the eval task, then ``_stage``,
 the stage's success at the curriculum's current delta (curricula only), and the training side's last
-statistics (empty where a method has none). Another family's diagnostics follow them, named as it names
-them."""
+statistics (empty where a method has none), then the exploration in use (the ``explore_delta`` lever
+only). Another family's diagnostics follow them, named as it names them."""
 
 EVALS_HEADER = (*EVAL_COLUMNS, *DIAGNOSTIC_COLUMNS)
 """The header of ``evals.csv``."""

@@ -87,9 +87,7 @@ WORK = "work"
 """A trial's work folder: where a resumable method keeps its training state when stopped."""
 TENSORBOARD = "tensorboard"
 """A trial's TensorBoard folder (``tatd run --tensorboard``): SB3's runs (``DDPG_1``, ``PPO_1``) and ``runner``."""
-TRAINING_COLUMNS = ("train_success", "train_moved_cube2", "critic_loss", "actor_loss", "q_mean")
-"""Columns of an ``evals.csv`` row that the training side reports (``train/...`` in TensorBoard; the rest of
-the row is the runner's evaluation, ``eval/...``)."""
+TRAINING_COLUMNS = store.TRAINING_COLUMNS
 
 
 def thread_env(threads: int) -> dict[str, str]:

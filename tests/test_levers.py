@@ -560,3 +560,26 @@ def test_random_keeps_grip_replaces_the_arm_s_part_of_a_random_action_only(keeps
         grip.append(buffer_action[0, 3])
     assert np.abs(np.array(arm)).max() > 0.5  # the arm's part is random either way
     assert np.allclose(grip, policy_grip) == keeps_grip
+
+
+def test_a_protocol_run_with_explore_delta_stores_the_exploration_in_its_evals(tmp_path: Path) -> None:
+    """Through the runner (the real methods): the exploration each checkpoint's cycles acted with is a column
+    of the trial's evals.csv, delta 1 -> 0.5 m by the success rule; a run without the lever leaves it empty."""
+    from protocols import cli, store
+
+    tiny = "\n".join(f"{k} = {v}" for k, v in TINY_HER.items())
+    lever = 'stages = ["A1"]\ndelta_start = 1.0\ndelta_end = 0.5\ndelta_rule = "success"\ndelta_rungs = 2\n'
+    lever += "delta_window = 1\ndelta_level = 1.0\n"
+    path = tmp_path / "p.toml"
+    path.write_text(
+        'name = "p"\ntask = "A1"\nseeds = [0]\n[budget]\ntotal_steps = 600\n[eval]\ninterval = 150\nepisodes = 1\n'
+        'task = "A1"\n'
+        f'[methods.on]\nmethod = "tatd_her"\n{tiny}\n{lever}explore_delta = true\n'
+        f'[methods.off]\nmethod = "tatd_her"\n{tiny}\n{lever}'
+    )
+    out = tmp_path / "out"
+    assert cli.main(["run", str(path), "--out", str(out), "--workers", "1", "--yes"]) == 0
+    on = store.read_evals(out / "on/seed-0/evals.csv")
+    assert [float(r["noise_eps"]) for r in on] == pytest.approx([0.2, 0.15, 0.1, 0.1])
+    assert [float(r["random_eps"]) for r in on] == pytest.approx([0.3, 0.225, 0.15, 0.15])
+    assert {r["noise_eps"] for r in store.read_evals(out / "off/seed-0/evals.csv")} == {""}
