@@ -45,6 +45,19 @@ GRIP = 3
 """The gripper's dimension of a Fetch action (the first three move the arm)."""
 
 
+def random_actions(
+    actions: np.ndarray, random_eps: float, keeps_grip: bool = False, rng: Any = np.random
+) -> np.ndarray:
+    """HER's random exploration: each row of ``actions`` (``(n_envs, dim)``, in [-1, 1]) replaced with
+    probability ``random_eps`` by a uniform draw, whose gripper part stays the row's own with ``keeps_grip``
+    (``random_keeps_grip``). ``rng``: NumPy's global state (training) or a ``Generator`` (probes)."""
+    rand = rng.uniform(-1.0, 1.0, size=actions.shape).astype(actions.dtype)
+    if keeps_grip:
+        rand[:, GRIP] = actions[:, GRIP]
+    pick = rng.uniform(size=(actions.shape[0], 1)) < random_eps
+    return np.where(pick, rand, actions)
+
+
 class HerDDPG(DDPG):
     """DDPG with HER's training details.
 
@@ -139,11 +152,7 @@ class HerDDPG(DDPG):
         """SB3's action (policy + Gaussian noise), replaced by a uniform random action w.p. ``random_eps``."""
         action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
         if self.random_eps > 0:
-            rand = np.random.uniform(-1.0, 1.0, size=buffer_action.shape).astype(buffer_action.dtype)
-            if self.random_keeps_grip:
-                rand[:, GRIP] = buffer_action[:, GRIP]
-            pick = np.random.uniform(size=(n_envs, 1)) < self.random_eps
-            buffer_action = np.where(pick, rand, buffer_action)
+            buffer_action = random_actions(buffer_action, self.random_eps, self.random_keeps_grip)
             action = self.policy.unscale_action(buffer_action)
         return action, buffer_action
 

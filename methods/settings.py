@@ -241,7 +241,7 @@ class LeverSettings:
     """A lever (not the paper's): a uniformly random exploration action moves the arm only; its gripper
     command stays the policy's (with the Gaussian noise), so random actions explore motion without opening
     the fingers on a held cube. ``tatd probe hold`` (results/t_precision/hold.csv): under HER's exploration
-    a cube lifted in the closed gripper leaves it within 50 steps in 20 of 20 episodes (median 5 steps);
+    a cube lifted in the closed gripper leaves it within 50 steps in 20 of 20 episodes (median 6 steps);
     with random actions that keep the grip, and the same noise, it stays in all 20."""
 
     def check(self) -> None:

@@ -297,14 +297,14 @@ def hold(
 ) -> Any:
     """How long cube 2, grasped (``TwoCubeEnv.grasp``) and lifted ``HOLD_LIFT`` steps, stays up under the
     core's exploration while the commanded action is "hold still, fingers closed": each step the command
-    plus Gaussian noise of std ``noise_eps``, clipped, replaced with probability ``random_eps`` by a uniform
-    action, whose gripper part is the noisy command's with ``random_keeps_grip`` (as ``HerDDPG._sample_action``
-    acts). One row per setting: the share of
+    plus Gaussian noise of std ``noise_eps``, clipped, then the core's own random exploration
+    (``methods.core.random_actions``, keeping the grip with ``random_keeps_grip``). One row per setting: the share of
     ``episodes`` that held the cube all ``steps`` steps, and the median steps held. Episodes use seeds
     ``seed + i`` for the layout and the noise, the same for every pair. A diagnostic of the env, not a score."""
     import pandas as pd
 
     from envs.two_cube import OBS_GRIP_POS, TwoCubeEnv
+    from methods.core import random_actions
 
     hold_still = np.array([0.0, 0.0, 0.0, -1.0])
     lift = np.array([0.0, 0.0, 1.0, -1.0])
@@ -320,13 +320,8 @@ def hold(
                 obs, *_ = env.step(lift)
             t = 0
             while t < steps:
-                action = np.clip(hold_still + rng.normal(0.0, noise_eps, 4), -1.0, 1.0)
-                if rng.uniform() < random_eps:
-                    grip = action[3]
-                    action = rng.uniform(-1.0, 1.0, 4)
-                    if keeps_grip:
-                        action[3] = grip
-                obs, *_ = env.step(action)
+                noisy = np.clip(hold_still + rng.normal(0.0, noise_eps, 4), -1.0, 1.0)[None]  # SB3's noise
+                obs, *_ = env.step(random_actions(noisy, random_eps, keeps_grip, rng)[0])
                 if np.linalg.norm(obs["achieved_goal"][3:6] - obs["observation"][OBS_GRIP_POS]) > HOLD_DROP:
                     break
                 t += 1
@@ -418,7 +413,7 @@ def rewarded(
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
-    """Add ``tatd probe {film,episodes,cubes,goals,hold}``."""
+    """Add ``tatd probe {film,episodes,cubes,goals,hold,rewards}``."""
     probe = sub.add_parser("probe", help="run a stored policy and store what it did beside it (the report reads it)")
     kinds = probe.add_subparsers(dest="probe", required=True)
     p = kinds.add_parser("film", help=f"frames of the best finished {FILMED} trial of a store, for its report")

@@ -87,7 +87,6 @@ WORK = "work"
 """A trial's work folder: where a resumable method keeps its training state when stopped."""
 TENSORBOARD = "tensorboard"
 """A trial's TensorBoard folder (``tatd run --tensorboard``): SB3's runs (``DDPG_1``, ``PPO_1``) and ``runner``."""
-TRAINING_COLUMNS = store.TRAINING_COLUMNS
 
 
 def thread_env(threads: int) -> dict[str, str]:
@@ -238,13 +237,13 @@ def method_source(module_name: str) -> dict[str, str]:
 
 def tensorboard_scalars(row: Mapping[str, Any]) -> dict[str, float]:
     """The numbers of an ``evals.csv`` row as TensorBoard tags: ``train/COLUMN`` (less a ``train_`` prefix) for
-    :data:`TRAINING_COLUMNS`, the charts of SB3's own ``train/`` statistics; ``eval/COLUMN`` for the rest (not
+    :data:`store.TRAINING_COLUMNS`, the charts of SB3's own ``train/`` statistics; ``eval/COLUMN`` for the rest (not
     the step, the run's clock or the stage's name)."""
     out = {}
     for key, value in row.items():
         if key in ("step", "wall_time_s") or isinstance(value, bool) or not isinstance(value, numbers.Real):
             continue
-        tag = f"train/{key.removeprefix('train_')}" if key in TRAINING_COLUMNS else f"eval/{key}"
+        tag = f"train/{key.removeprefix('train_')}" if key in store.TRAINING_COLUMNS else f"eval/{key}"
         out[tag] = float(value)
     return out
 
