@@ -341,6 +341,65 @@ def hold(
     return pd.DataFrame(rows)
 
 
+PLACE_NEAR = 0.01
+"""A cube this close to its target counts as brought there (m): ``tatd probe place`` times its first arrival."""
+
+
+def _trajectories(env: Any, kept: dict[int, list[np.ndarray]]) -> Any:
+    """``env`` wrapped to keep each episode's achieved goals (both cubes), keyed by its reset seed."""
+    import gymnasium as gym
+
+    class Trajectories(gym.Wrapper):
+        def reset(self, *, seed: int | None = None, options: Any = None) -> Any:
+            obs, info = self.env.reset(seed=seed, options=options)
+            kept[int(seed or 0)] = self.path = [np.array(obs["achieved_goal"])]
+            return obs, info
+
+        def step(self, action: Any) -> Any:
+            out = self.env.step(action)
+            self.path.append(np.array(out[0]["achieved_goal"]))
+            return out
+
+    return Trajectories(env)
+
+
+def placement(policy: Any, n: int = 50, seed: int = EVAL_SEED, delta: float = 0.005) -> Any:
+    """How a two-cube policy's evaluation episodes on T (the runner's routine, seeds ``seed + i``) bring
+    each cube to its target, one row per episode: success at ``delta``; per cube, the final and the closest
+    distance, the first step within ``PLACE_NEAR``, and how far the cube moved from where it came closest
+    to where it ended (``drift``). Tells a cube placed loosely (closest ~ final, small drift) from one placed
+    within ``delta`` and knocked off later (closest < delta, drift > 0). A diagnostic, never a score."""
+    import pandas as pd
+
+    from envs import make_env
+    from protocols.evaluation import Evaluator
+
+    kept: dict[int, list[np.ndarray]] = {}
+    evaluator = Evaluator("T", factory=lambda task: _trajectories(make_env(task), kept))
+    try:
+        records = evaluator.episodes(policy, n, seed, delta=delta)
+    finally:
+        evaluator.close()
+    rows = []
+    for i, e in enumerate(records):
+        path = np.stack(kept[e.seed])  # (steps + 1, 6): both cubes' positions
+        goal = np.asarray(e.first_obs["desired_goal"])
+        row: dict[str, Any] = {"episode": i, "success": float(e.success)}
+        for k in (0, 1):
+            where = path[:, 3 * k : 3 * k + 3]
+            dist = np.linalg.norm(where - goal[3 * k : 3 * k + 3], axis=1)
+            near = np.flatnonzero(dist < PLACE_NEAR)
+            closest = int(np.argmin(dist))
+            row |= {
+                f"cube{k + 1}_final": float(dist[-1]),
+                f"cube{k + 1}_closest": float(dist[closest]),
+                f"cube{k + 1}_near_step": int(near[0]) if near.size else -1,
+                f"cube{k + 1}_drift": float(np.linalg.norm(where[-1] - where[closest])),
+            }
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 REWARD_DELTAS = (0.05, 0.01, 0.005)
 """Thresholds ``tatd probe rewards`` recomputes the sampled rewards at (m)."""
 AIR = 0.02
@@ -413,7 +472,7 @@ def rewarded(
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
-    """Add ``tatd probe {film,episodes,cubes,goals,hold,rewards}``."""
+    """Add ``tatd probe {film,episodes,cubes,goals,hold,rewards,place}``."""
     probe = sub.add_parser("probe", help="run a stored policy and store what it did beside it (the report reads it)")
     kinds = probe.add_subparsers(dest="probe", required=True)
     p = kinds.add_parser("film", help=f"frames of the best finished {FILMED} trial of a store, for its report")
@@ -447,6 +506,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per state and delta)")
     p.add_argument("--batches", type=int, default=20)
     p.set_defaults(func=cmd_rewards)
+    p = kinds.add_parser("place", help="how a two-cube policy's T evaluation episodes bring each cube to its target")
+    p.add_argument("folder", type=Path, help="a finished trial folder (its policy)")
+    p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per episode)")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
+    p.set_defaults(func=cmd_place)
 
 
 def _store_table(table: Any, out: Path, shown: Any) -> int:
@@ -513,6 +578,22 @@ def cmd_rewards(args: argparse.Namespace) -> int:
         print(f"tatd probe rewards: {error}", file=sys.stderr)
         return 2
     return _store_table(table, args.out, table.drop(columns="state").round(3))
+
+
+def cmd_place(args: argparse.Namespace) -> int:
+    from methods.policy import SB3Policy
+
+    if args.episodes < 1:
+        print("tatd probe place: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        policy = SB3Policy.load(_policy_file(args.folder))
+    except FileNotFoundError as error:
+        print(f"tatd probe place: {error}", file=sys.stderr)
+        return 2
+    table = placement(policy, args.episodes, _episode_seed(args.folder, args.seed))
+    shown = table.drop(columns="episode").describe().loc[["mean", "25%", "50%", "75%"]].round(4)
+    return _store_table(table, args.out, shown.reset_index())
 
 
 if __name__ == "__main__":

@@ -128,6 +128,27 @@ def test_probe_tells_the_three_conditions_apart() -> None:
     assert table.loc["A1 goals", "dist_cube2"] < 1e-6 and table.loc["A2 goals", "dist_cube2"] > 0.08
 
 
+def test_place_probe_follows_each_episode_s_cubes_by_its_seed(tmp_path: Path) -> None:
+    """`tatd probe place`: under a still arm every cube stays where the episode's reset put it, so each
+    row's closest and final distances are that reset's (episodes seeded seed + i, batched as evaluation
+    batches them), nothing drifts and no cube comes near its target; a missing policy writes nothing."""
+    from envs.two_cube import TwoCubeEnv
+    from protocols import cli, probes
+
+    table = probes.placement(_Still(), n=5, seed=7)
+    assert table["episode"].tolist() == list(range(5)) and (table["success"] == 0.0).all()
+    for i, row in table.iterrows():
+        obs, _ = TwoCubeEnv(task="T").reset(seed=7 + int(i))
+        for k in (1, 2):
+            start = np.linalg.norm(obs["achieved_goal"][3 * k - 3 : 3 * k] - obs["desired_goal"][3 * k - 3 : 3 * k])
+            assert row[f"cube{k}_final"] == pytest.approx(start, abs=2e-3)
+            assert row[f"cube{k}_closest"] <= row[f"cube{k}_final"] + 1e-9 and row[f"cube{k}_drift"] < 2e-3
+            assert row[f"cube{k}_near_step"] == -1
+    assert table["cube1_final"].nunique() == 5  # five layouts, not one repeated
+    out = tmp_path / "place.csv"
+    assert cli.main(["probe", "place", str(tmp_path), "--out", str(out)]) == 2 and not out.exists()
+
+
 def test_last_checkpoints_give_each_run_its_last_row_and_best_stage_success() -> None:
     from report.reference import last_checkpoints
 
