@@ -351,8 +351,9 @@ def _trajectories(env: Any, kept: dict[int, list[np.ndarray]]) -> Any:
 
     class Trajectories(gym.Wrapper):
         def reset(self, *, seed: int | None = None, options: Any = None) -> Any:
+            assert seed is not None, "the evaluation seeds every reset"
             obs, info = self.env.reset(seed=seed, options=options)
-            kept[int(seed or 0)] = self.path = [np.array(obs["achieved_goal"])]
+            kept[seed] = self.path = [np.array(obs["achieved_goal"])]
             return obs, info
 
         def step(self, action: Any) -> Any:
@@ -363,12 +364,26 @@ def _trajectories(env: Any, kept: dict[int, list[np.ndarray]]) -> Any:
     return Trajectories(env)
 
 
-def placement(policy: Any, n: int = 50, seed: int = EVAL_SEED, delta: float = 0.005) -> Any:
-    """How a two-cube policy's evaluation episodes on T (the runner's routine, seeds ``seed + i``) bring
-    each cube to its target, one row per episode: success at ``delta``; per cube, the final and the closest
-    distance, the first step within ``PLACE_NEAR``, and how far the cube moved from where it came closest
-    to where it ended (``drift``). Tells a cube placed loosely (closest ~ final, small drift) from one placed
-    within ``delta`` and knocked off later (closest < delta, drift > 0). A diagnostic, never a score."""
+def approach(path: np.ndarray, target: np.ndarray, near: float = PLACE_NEAR) -> dict[str, float]:
+    """How one cube's positions ``path`` (steps, 3) came to ``target``: its final and closest distance, the
+    first step within ``near`` (-1: never), and its ``drift``, how far it moved from where it came closest
+    to where it ended. A pure function of the path."""
+    dist = np.linalg.norm(path - target, axis=1)
+    within = np.flatnonzero(dist < near)
+    closest = int(np.argmin(dist))
+    return {
+        "final": float(dist[-1]),
+        "closest": float(dist[closest]),
+        "near_step": float(within[0]) if within.size else -1.0,
+        "drift": float(np.linalg.norm(path[-1] - path[closest])),
+    }
+
+
+def placement(policy: Any, n: int = 50, seed: int = EVAL_SEED) -> Any:
+    """How a two-cube policy's evaluation episodes on T (the runner's routine at the nominal 0.5 cm, seeds
+    ``seed + i``) bring each cube to its target, one row per episode: success; per cube, :func:`approach`.
+    Tells a cube placed loosely (closest ~ final, small drift) from one placed within 0.5 cm and knocked
+    off later (closest < 0.5 cm, drift > 0). A diagnostic, never a score."""
     import pandas as pd
 
     from envs import make_env
@@ -377,25 +392,17 @@ def placement(policy: Any, n: int = 50, seed: int = EVAL_SEED, delta: float = 0.
     kept: dict[int, list[np.ndarray]] = {}
     evaluator = Evaluator("T", factory=lambda task: _trajectories(make_env(task), kept))
     try:
-        records = evaluator.episodes(policy, n, seed, delta=delta)
+        records = evaluator.episodes(policy, n, seed)
     finally:
         evaluator.close()
     rows = []
     for i, e in enumerate(records):
-        path = np.stack(kept[e.seed])  # (steps + 1, 6): both cubes' positions
+        path = np.stack(kept[e.seed])  # (steps + 1, 6): both cubes' positions, the reset's first
         goal = np.asarray(e.first_obs["desired_goal"])
         row: dict[str, Any] = {"episode": i, "success": float(e.success)}
         for k in (0, 1):
-            where = path[:, 3 * k : 3 * k + 3]
-            dist = np.linalg.norm(where - goal[3 * k : 3 * k + 3], axis=1)
-            near = np.flatnonzero(dist < PLACE_NEAR)
-            closest = int(np.argmin(dist))
-            row |= {
-                f"cube{k + 1}_final": float(dist[-1]),
-                f"cube{k + 1}_closest": float(dist[closest]),
-                f"cube{k + 1}_near_step": int(near[0]) if near.size else -1,
-                f"cube{k + 1}_drift": float(np.linalg.norm(where[-1] - where[closest])),
-            }
+            cube = approach(path[:, 3 * k : 3 * k + 3], goal[3 * k : 3 * k + 3])
+            row |= {f"cube{k + 1}_{key}": value for key, value in cube.items()}
         rows.append(row)
     return pd.DataFrame(rows)
 

@@ -130,23 +130,35 @@ def test_probe_tells_the_three_conditions_apart() -> None:
 
 def test_place_probe_follows_each_episode_s_cubes_by_its_seed(tmp_path: Path) -> None:
     """`tatd probe place`: under a still arm every cube stays where the episode's reset put it, so each
-    row's closest and final distances are that reset's (episodes seeded seed + i, batched as evaluation
-    batches them), nothing drifts and no cube comes near its target; a missing policy writes nothing."""
+    row's distances are that reset's, across two evaluation batches (10 env copies, reused for episodes
+    10 and 11), nothing drifts and no cube comes near its target; a missing policy writes nothing."""
     from envs.two_cube import TwoCubeEnv
     from protocols import cli, probes
 
-    table = probes.placement(_Still(), n=5, seed=7)
-    assert table["episode"].tolist() == list(range(5)) and (table["success"] == 0.0).all()
+    table = probes.placement(_Still(), n=12, seed=7)
+    assert table["episode"].tolist() == list(range(12)) and (table["success"] == 0.0).all()
     for i, row in table.iterrows():
         obs, _ = TwoCubeEnv(task="T").reset(seed=7 + int(i))
         for k in (1, 2):
             start = np.linalg.norm(obs["achieved_goal"][3 * k - 3 : 3 * k] - obs["desired_goal"][3 * k - 3 : 3 * k])
-            assert row[f"cube{k}_final"] == pytest.approx(start, abs=2e-3)
-            assert row[f"cube{k}_closest"] <= row[f"cube{k}_final"] + 1e-9 and row[f"cube{k}_drift"] < 2e-3
+            assert row[f"cube{k}_final"] == pytest.approx(start, abs=2e-3) and row[f"cube{k}_drift"] < 2e-3
             assert row[f"cube{k}_near_step"] == -1
-    assert table["cube1_final"].nunique() == 5  # five layouts, not one repeated
+    assert table["cube1_final"].nunique() == 12  # twelve layouts, not one repeated
     out = tmp_path / "place.csv"
     assert cli.main(["probe", "place", str(tmp_path), "--out", str(out)]) == 2 and not out.exists()
+
+
+def test_approach_tells_a_cube_knocked_off_from_one_placed_loosely() -> None:
+    """A cube brought within 0.3 cm at step 2, then pushed 1 cm away: closest 0.3 cm, first within 1 cm
+    at step 2, drift 1 cm; one that stops 0.8 cm short: closest = final, no drift."""
+    from protocols.probes import approach
+
+    target = np.zeros(3)
+    knocked = np.array([[0.05, 0, 0], [0.02, 0, 0], [0.003, 0, 0], [0.003, 0, 0], [0.013, 0, 0]])
+    assert approach(knocked, target) == pytest.approx({"final": 0.013, "closest": 0.003, "near_step": 2, "drift": 0.01})
+    loose = np.array([[0.05, 0, 0], [0.02, 0, 0], [0.008, 0, 0]])
+    assert approach(loose, target) == pytest.approx({"final": 0.008, "closest": 0.008, "near_step": 2, "drift": 0.0})
+    assert approach(loose, target, near=0.005)["near_step"] == -1
 
 
 def test_last_checkpoints_give_each_run_its_last_row_and_best_stage_success() -> None:
