@@ -39,6 +39,10 @@ class SuccessRule:
     """What is measured: ``"training"``, the training episodes' success (exploration noise included); or
     ``"evaluation"``, the runner's greedy success on the stage at the current delta at each checkpoint
     (``success_delta_stage``), one rung per checkpoint that reaches ``level`` (``window`` unused)."""
+    back_level: float | None = None
+    """``"evaluation"`` only: a checkpoint whose greedy success on the stage at 5 cm (``success_5cm_stage``)
+    falls below this moves delta one rung back up instead (None: never back). A policy that comes apart at
+    a tight delta gets the coarser reward it last held at."""
 
 
 @dataclass(frozen=True)
@@ -87,7 +91,9 @@ class Curriculum:
         rule = None
         if settings.delta_rule in ("success", "evaluated"):
             signal = "training" if settings.delta_rule == "success" else "evaluation"
-            rule = SuccessRule(settings.delta_level, settings.delta_rungs, settings.delta_window, signal)
+            rule = SuccessRule(
+                settings.delta_level, settings.delta_rungs, settings.delta_window, signal, settings.delta_back_level
+            )
         return cls(
             [Stage(t, s, int(settings.anneal_fraction * s / cycle_steps)) for t, s in stage_steps.items()],
             settings.delta_start,
@@ -109,14 +115,19 @@ class Curriculum:
 
     def observe(self, metrics: Mapping[str, float] | None) -> None:
         """Take the runner's evaluation of the current stage: it may end the stage early, and under an
-        ``"evaluation"`` success rule, its success at the current delta moves delta one rung down."""
+        ``"evaluation"`` success rule, its success at the current delta moves delta one rung down (or, with
+        ``back_level``, its success at 5 cm below that level one rung back up)."""
         thr = self.converge_threshold
         if thr is not None and metrics and metrics.get("success_stage", 0.0) >= thr:
             self.converged = True
         rule = self.success_rule
-        if rule is not None and rule.signal == "evaluation" and self.rung < rule.rungs and metrics:
-            if metrics.get("success_delta_stage", 0.0) >= rule.level:
-                self.rung += 1
+        if rule is None or rule.signal != "evaluation" or not metrics:
+            return
+        coarse = metrics.get("success_5cm_stage")
+        if rule.back_level is not None and coarse is not None and coarse < rule.back_level:
+            self.rung = max(self.rung - 1, 0)
+        elif self.rung < rule.rungs and metrics.get("success_delta_stage", 0.0) >= rule.level:
+            self.rung += 1
 
     def end_cycle(self, num_timesteps: int, successes: Sequence[bool] = ()) -> bool:
         """Advance one iteration, given the successes of the training episodes it finished; move to the next

@@ -114,6 +114,10 @@ class CurriculumSettings:
     """Equal steps from delta_start to delta_end ("success" and "evaluated" rules)."""
     delta_window: int = 64
     """Training episodes since the last step that the success is measured over ("success" rule)."""
+    delta_back_level: float | None = None
+    """A lever ("evaluated" rule only): at a checkpoint whose greedy success on the stage at 5 cm falls below
+    this, delta steps one rung back up instead of down (None: never). On T every arm that tightened delta
+    came apart at its tightest delta (t_precision), losing what it had held at 5 cm."""
     stage_shares: tuple[float, ...] = ()
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
@@ -143,6 +147,10 @@ class CurriculumSettings:
         checks.one_of(self, "delta_rule", ("linear", "success", "evaluated"))
         checks.within(self, "delta_level", 0.0, 1.0, open_low=True)
         checks.integers(self, 1, "delta_rungs", "delta_window")
+        if self.delta_back_level is not None:
+            checks.within(self, "delta_back_level", 0.0, 1.0, open_low=True)
+            if self.delta_rule != "evaluated":
+                raise ValueError(f'delta_back_level needs delta_rule = "evaluated", got {self.delta_rule!r}')
 
     def __post_init__(self) -> None:
         self.check()

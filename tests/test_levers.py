@@ -258,6 +258,7 @@ SET_ONLY_DEFAULTS = {
     "delta_level": 0.3,
     "delta_rungs": 20,
     "delta_window": 64,
+    "delta_back_level": None,
 }
 """A SET_ONLY field at its default is left out of a trial's settings and id: changing the default would
 silently change what every committed trial that left it unset means. Add new fields here; never edit one."""
@@ -359,6 +360,42 @@ def test_evaluated_rule_steps_delta_down_on_the_runner_s_success_at_the_current_
     cur.observe({"success_delta_stage": 1.0})
     assert cur.delta == pytest.approx(0.005)  # at D_kn, and no further
     assert cur.end_cycle(10_000) and cur.stage.task == "A2" and cur.delta == pytest.approx(0.05)
+
+
+def test_evaluated_rule_steps_back_up_when_the_stage_s_5cm_success_falls() -> None:
+    from methods.curriculum import Curriculum, Stage, SuccessRule
+
+    rule = SuccessRule(0.5, 2, 4, signal="evaluation", back_level=0.8)
+    cur = Curriculum([Stage("A1", 10_000, 0), Stage("A2", 10_000, 0)], 0.05, 0.005, None, rule)
+    cur.observe({"success_delta_stage": 1.0, "success_5cm_stage": 0.7})  # at the first rung: nowhere back to
+    assert cur.delta == pytest.approx(0.05)
+    cur.observe({"success_delta_stage": 1.0, "success_5cm_stage": 0.9})
+    cur.observe({"success_delta_stage": 1.0, "success_5cm_stage": 0.8})  # at the level: not below it
+    assert cur.delta == pytest.approx(0.005)
+    cur.observe({"success_delta_stage": 1.0, "success_5cm_stage": 0.6})  # back wins over down
+    assert cur.delta == pytest.approx(0.0275)
+    cur.observe({"success_delta_stage": 1.0})  # no 5 cm score: the plain rule
+    assert cur.delta == pytest.approx(0.005)
+    plain = Curriculum([Stage("A1", 10_000, 0)], 0.05, 0.005, None, SuccessRule(0.5, 2, 4, signal="evaluation"))
+    plain.observe({"success_delta_stage": 1.0, "success_5cm_stage": 0.0})  # without back_level: down
+    assert plain.delta == pytest.approx(0.0275)
+
+
+def test_delta_back_level_reaches_the_curriculum_through_the_method() -> None:
+    """Through the method: a checkpoint whose stage success at 5 cm is below the level moves delta back."""
+    method = methods.make_method(
+        "tatd_her",
+        {**TINY_HER, "stages": ["A1"], "delta_start": 1.0, "delta_end": 0.5, "delta_rule": "evaluated"}
+        | {"delta_rungs": 2, "delta_level": 0.5, "delta_back_level": 0.5},
+    )
+    calls: list = []
+
+    def runner(step: int, policy: Any, extras: Any) -> dict[str, float]:
+        calls.append(extras["delta"])
+        return {"success_stage": 0.0, "success_delta_stage": 1.0, "success_5cm_stage": 0.0 if step == 450 else 1.0}
+
+    method.train("A1", Budget(750, 150), 0, on_checkpoint=runner)
+    assert calls == pytest.approx([1.0, 0.75, 0.5, 0.75, 0.5])
 
 
 def test_the_runner_scores_the_stage_at_the_curriculum_s_delta_too() -> None:
