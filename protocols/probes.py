@@ -381,7 +381,8 @@ def approach(path: np.ndarray, target: np.ndarray, near: float = PLACE_NEAR) -> 
 
 def placement(policy: Any, n: int = 50, seed: int = EVAL_SEED) -> Any:
     """How a two-cube policy's evaluation episodes on T (the runner's routine at the nominal 0.5 cm, seeds
-    ``seed + i``) bring each cube to its target, one row per episode: success; per cube, :func:`approach`.
+    ``seed + i``) bring each cube to its target, one row per episode: success, cube 2's target height above
+    its start; per cube, :func:`approach`.
     Tells a cube placed loosely (closest ~ final, small drift) from one placed within 0.5 cm and knocked
     off later (closest < 0.5 cm, drift > 0). A diagnostic, never a score."""
     import pandas as pd
@@ -399,7 +400,7 @@ def placement(policy: Any, n: int = 50, seed: int = EVAL_SEED) -> Any:
     for i, e in enumerate(records):
         path = np.stack(kept[e.seed])  # (steps + 1, 6): both cubes' positions, the reset's first
         goal = np.asarray(e.first_obs["desired_goal"])
-        row: dict[str, Any] = {"episode": i, "success": float(e.success)}
+        row: dict[str, Any] = {"episode": i, "success": float(e.success), "goal2_height": float(goal[5] - path[0, 5])}
         for k in (0, 1):
             cube = approach(path[:, 3 * k : 3 * k + 3], goal[3 * k : 3 * k + 3])
             row |= {f"cube{k + 1}_{key}": value for key, value in cube.items()}

@@ -143,6 +143,7 @@ def test_place_probe_follows_each_episode_s_cubes_by_its_seed(tmp_path: Path) ->
             start = np.linalg.norm(obs["achieved_goal"][3 * k - 3 : 3 * k] - obs["desired_goal"][3 * k - 3 : 3 * k])
             assert row[f"cube{k}_final"] == pytest.approx(start, abs=2e-3) and row[f"cube{k}_drift"] < 2e-3
             assert row[f"cube{k}_near_step"] == -1
+        assert row["goal2_height"] == pytest.approx(obs["desired_goal"][5] - obs["achieved_goal"][5], abs=1e-3)
     assert table["cube1_final"].nunique() == 12  # twelve layouts, not one repeated
     out = tmp_path / "place.csv"
     assert cli.main(["probe", "place", str(tmp_path), "--out", str(out)]) == 2 and not out.exists()
