@@ -129,19 +129,28 @@ class CurriculumCallback(BaseCallback):
 
 
 class ExplorationFollowsDelta(BaseCallback):
-    """A lever (``explore_delta``, not the paper's): at each cycle start, after the curriculum's step, the
-    Gaussian noise's std and the random-action probability are ``noise_eps`` and ``random_eps`` times
-    delta / D_k0, the current threshold's share of the stage's first one. The noise object SB3 acts with is
-    changed in place (its ``learn`` hands it to every cycle's rollout, wrapped per sub-env once at the
-    start), so the cycle about to be collected uses the new std. Its extras are the values in use."""
+    """Levers (``explore_delta``, ``smooth_delta``, not the paper's): at each cycle start, after the
+    curriculum's step, the Gaussian noise's std and the random-action probability (``explore_delta``) and
+    the critic target's smoothing noise (``smooth_delta``) are their configured values times delta / D_k0,
+    the current threshold's share of the stage's first one; a value given as None is left alone. The noise
+    object SB3 acts with is changed in place (its ``learn`` hands it to every cycle's rollout, wrapped per
+    sub-env once at the start), so the cycle about to be collected uses the new std, and the cycle's
+    updates the new smoothing. Its extras are the values in use."""
 
     STATE: ClassVar[tuple[str, ...]] = ()  # a function of the curriculum's delta, which is saved
 
-    def __init__(self, curriculum: Curriculum, noise_eps: float, random_eps: float) -> None:
+    def __init__(
+        self,
+        curriculum: Curriculum,
+        noise_eps: float | None,
+        random_eps: float | None,
+        target_noise: float | None = None,
+    ) -> None:
         super().__init__()
         self.curriculum = curriculum
         self.noise_eps = noise_eps
         self.random_eps = random_eps
+        self.target_noise = target_noise
 
     def _noises(self) -> list[Any]:
         noise: Any = self.model.action_noise
@@ -152,14 +161,25 @@ class ExplorationFollowsDelta(BaseCallback):
 
     def _on_rollout_start(self) -> None:
         scale = self.curriculum.delta / self.curriculum.d0
-        for noise in self._noises():
-            noise._sigma = self.noise_eps * scale * np.ones_like(noise._sigma)
         model: Any = self.model
-        model.random_eps = self.random_eps * scale
+        if self.noise_eps is not None:
+            for noise in self._noises():
+                noise._sigma = self.noise_eps * scale * np.ones_like(noise._sigma)
+        if self.random_eps is not None:
+            model.random_eps = self.random_eps * scale
+        if self.target_noise is not None:
+            model.target_policy_noise = self.target_noise * scale
 
     def extras(self) -> dict[str, Any]:
         model: Any = self.model
-        return {"noise_eps": float(self._noises()[0]._sigma[0]), "random_eps": float(model.random_eps)}
+        out: dict[str, Any] = {}
+        if self.noise_eps is not None:
+            out["noise_eps"] = float(self._noises()[0]._sigma[0])
+        if self.random_eps is not None:
+            out["random_eps"] = float(model.random_eps)
+        if self.target_noise is not None:
+            out["target_noise"] = float(model.target_policy_noise)
+        return out
 
 
 class TrainingDiagnostics(BaseCallback):

@@ -238,12 +238,20 @@ class HerFamilyMethod(Method):
         return model, curriculum
 
     def exploration(self, curriculum: Curriculum | None) -> ExplorationFollowsDelta | None:
-        """The ``explore_delta`` lever's callback, or None when it is off."""
-        if not self.config.explore_delta:
+        """The callback of the ``explore_delta`` and ``smooth_delta`` levers, or None when both are off."""
+        cfg = self.config
+        if not (cfg.explore_delta or cfg.smooth_delta):
             return None
         if curriculum is None:
-            raise ValueError("explore_delta scales exploration with a curriculum's delta: a two-cube task only")
-        return ExplorationFollowsDelta(curriculum, self.config.noise_eps, self.config.random_eps)
+            lever = "explore_delta" if cfg.explore_delta else "smooth_delta"
+            raise ValueError(f"{lever} scales with a curriculum's delta: a two-cube task only")
+        explore = cfg.explore_delta
+        return ExplorationFollowsDelta(
+            curriculum,
+            cfg.noise_eps if explore else None,
+            cfg.random_eps if explore else None,
+            cfg.target_noise if cfg.smooth_delta else None,
+        )
 
     def stage_budgets(self, stages: tuple[str, ...], budget: Budget) -> list[int]:
         if budget.stage_steps:

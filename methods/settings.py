@@ -251,6 +251,11 @@ class LeverSettings:
     the fingers on a held cube. ``tatd probe hold`` (results/t_precision/hold.csv): under HER's exploration
     a cube lifted in the closed gripper leaves it within 50 steps in 20 of 20 episodes (median 6 steps);
     with random actions that keep the grip, and the same noise, it stays in all 20."""
+    smooth_delta: bool = False
+    """A lever (not the paper's): TD3's target smoothing at the scale of the threshold: at each cycle start
+    its std is ``target_noise`` times delta / delta_start (``methods.callbacks.ExplorationFollowsDelta``).
+    On T the smoothing held the policy at 5 cm (t_from_t's fixed5_td3) and took it apart at 0.5 cm, where
+    it blurs the target over 1-2.5 cm of motion (t_precision). Needs ``target_noise`` > 0 and a curriculum."""
 
     def check(self) -> None:
         """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
@@ -262,9 +267,11 @@ class LeverSettings:
         checks.one_of(self, "layout", envs.LAYOUTS)
         checks.within(self, "swap_cubes", 0.0, 1.0)
         checks.one_of(self, "goal_norm", ("running", "workspace"))
-        checks.flags(self, "twin_critics", "explore_delta", "random_keeps_grip")
+        checks.flags(self, "twin_critics", "explore_delta", "random_keeps_grip", "smooth_delta")
         checks.non_negative(self, "target_noise")
         checks.positive(self, "target_noise_clip")
+        if self.smooth_delta and not self.target_noise:
+            raise ValueError("smooth_delta scales target_noise: set target_noise > 0")
 
     def __post_init__(self) -> None:
         self.check()

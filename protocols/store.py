@@ -62,6 +62,7 @@ TRAINING_COLUMNS = (
     "q_mean",
     "noise_eps",
     "random_eps",
+    "target_noise",
 )
 """Columns of an ``evals.csv`` row that the training side reports (``train/...`` in TensorBoard; the rest of
 the row is the runner's evaluation, ``eval/...``)."""

@@ -254,6 +254,7 @@ SET_ONLY_DEFAULTS = {
     "target_noise_clip": 0.5,
     "explore_delta": False,
     "random_keeps_grip": False,
+    "smooth_delta": False,
     "delta_rule": "linear",
     "delta_level": 0.3,
     "delta_rungs": 20,
@@ -565,8 +566,46 @@ def test_explore_delta_scales_noise_and_random_actions_with_delta_and_only_when_
     assert "noise_eps" not in plain[-1] and "random_eps" not in plain[-1]
     assert {round(u[0][0], 6) for u in used} == {0.2}
     assert {u[1] for u in used} == {0.3}
-    with pytest.raises(ValueError, match="explore_delta scales exploration with a curriculum"):
+    with pytest.raises(ValueError, match="explore_delta scales with a curriculum"):
         methods.make_method("her", {**TINY_HER, "explore_delta": True}).train("FetchPush-v4", Budget(300, 150), 0)
+
+
+def test_smooth_delta_scales_the_critic_target_s_smoothing_with_delta_and_leaves_exploration_alone(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Through the method, delta 1 -> 0.75 -> 0.5 m by the success rule: each cycle's updates smooth the
+    target action with target_noise times delta / D_k0, as the checkpoints' extras report, while the
+    exploration keeps its configured scale; without target_noise the lever is refused."""
+    from methods.core import HerDDPG
+
+    used: list = []
+    target_action = HerDDPG.target_action
+
+    def spy(self: Any, next_obs: Any) -> Any:
+        used.append(self.target_policy_noise)
+        return target_action(self, next_obs)
+
+    monkeypatch.setattr(HerDDPG, "target_action", spy)
+    settings = {
+        **TINY_HER,
+        "n_envs": 2,
+        "stages": ["A1"],
+        "delta_start": 1.0,
+        "delta_end": 0.5,
+        "delta_rule": "success",
+    }
+    settings |= {"delta_rungs": 2, "delta_window": 1, "delta_level": 1.0, "twin_critics": True}
+    settings |= {"target_noise": 0.2, "smooth_delta": True, "noise_eps": 0.2, "random_eps": 0.3}
+    rows: list = []
+    method = methods.make_method("tatd_her", settings)
+    method.train("A1", Budget(1200, 300), 0, on_checkpoint=lambda s, p, e: rows.append(e))
+    assert [r["delta"] for r in rows] == pytest.approx([1.0, 0.75, 0.5, 0.5])
+    assert [r["target_noise"] for r in rows] == pytest.approx([0.2, 0.15, 0.1, 0.1])
+    assert "noise_eps" not in rows[-1] and "random_eps" not in rows[-1]  # exploration is not scaled
+    per_cycle = len(used) // 4
+    assert per_cycle > 0 and [used[i * per_cycle] for i in range(4)] == pytest.approx([0.2, 0.15, 0.1, 0.1])
+    with pytest.raises(ValueError, match="smooth_delta scales target_noise"):
+        methods.make_method("tatd_her", {**settings, "target_noise": 0.0})
 
 
 def test_hold_probe_a_held_cube_stays_up_without_noise_and_falls_under_random_actions(tmp_path: Path) -> None:
