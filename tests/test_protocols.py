@@ -103,16 +103,20 @@ def test_paper_and_working_share_everything_but_the_ddpg_setting() -> None:
 
 def test_paper_recipe_gives_the_shared_levers_to_every_method_alike() -> None:
     """Fig. 1(d) with the recipe: paper_working's tables, seeds and evaluation, with one set of levers on
-    every method but PPO (no replay buffer), and no lever that is curriculum."""
+    every method but PPO (no replay buffer), and TATD-HER's own curriculum in its table alone."""
     working, recipe = load_protocol("paper_working"), load_protocol("paper_recipe")
     assert (working.seeds, working.eval) == (recipe.seeds, recipe.eval)
     shared = {
-        **{"relabel": "per_cube", "swap_cubes": 0.5, "placed_start": 0.5, "placed_cube": "either", "layout": "fetch"},
+        **{"relabel": "per_cube", "swap_cubes": 0.5, "placed_start": 0.5, "placed_cube": "either"},
+        **{"layout": "fetch_a2", "reward": "per_cube", "goal_norm": "workspace", "random_keeps_grip": True},
         **{"twin_critics": True, "target_noise": 0.2},
     }
+    curriculum = {"delta_rule": "evaluated", "delta_level": 0.5, "delta_rungs": 9, "explore_delta": True}
+    own = {"tatd_her": {**curriculum, "smooth_delta": True, "stage_snapshots": True}}
     for work, with_levers in zip(working.methods, recipe.methods, strict=True):
         levers = {} if work.name == "ppo" else shared
-        assert dict(with_levers.overrides) == {**levers, **work.overrides}, work.name
+        expected = {**levers, **work.overrides, **own.get(work.name, {})}
+        assert dict(with_levers.overrides) == expected, work.name
 
 
 def test_quick_is_the_paper_table_at_a_short_budget() -> None:
