@@ -103,7 +103,8 @@ def test_paper_and_working_share_everything_but_the_ddpg_setting() -> None:
 
 def test_paper_recipe_gives_the_shared_levers_to_every_method_alike() -> None:
     """Fig. 1(d) with the recipe: paper_working's tables, seeds and evaluation, with one set of levers on
-    every method but PPO (no replay buffer), and TATD-HER's own curriculum in its table alone."""
+    every method but PPO (no replay buffer); TATD-HER's curriculum in its own table and in each ablation's that
+    keeps that part of it."""
     working, recipe = load_protocol("paper_working"), load_protocol("paper_recipe")
     assert (working.seeds, working.eval) == (recipe.seeds, recipe.eval)
     shared = {
@@ -112,7 +113,9 @@ def test_paper_recipe_gives_the_shared_levers_to_every_method_alike() -> None:
         **{"twin_critics": True, "target_noise": 0.2},
     }
     curriculum = {"delta_rule": "evaluated", "delta_level": 0.5, "delta_rungs": 9, "explore_delta": True}
-    own = {"tatd_her": {**curriculum, "smooth_delta": True, "stage_snapshots": True}}
+    recipe_curriculum = {**curriculum, "smooth_delta": True, "stage_snapshots": True}
+    own = {name: recipe_curriculum for name in ("tatd_her", "tatd_her_no_her", "tatd_her_no_ta")}
+    own["tatd_her_no_td"] = {"stage_snapshots": True}  # delta fixed at 0.5 cm: nothing follows it
     for work, with_levers in zip(working.methods, recipe.methods, strict=True):
         levers = {} if work.name == "ppo" else shared
         expected = {**levers, **work.overrides, **own.get(work.name, {})}
