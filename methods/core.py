@@ -22,6 +22,26 @@ from stable_baselines3.common.utils import polyak_update
 from methods.buffer import CurriculumHerBuffer
 from methods.network import GoalNormalizer
 
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+"""CPU flags (Linux's /proc/cpuinfo) of native bf16 arithmetic."""
+
+
+def native_bf16(cpuinfo: str | None = None) -> bool:
+    """Whether this CPU computes bf16 natively (AMX or AVX512-BF16), read from ``cpuinfo`` (the text of
+    /proc/cpuinfo; read here when None; False where there is none). Without it PyTorch emulates bf16 and an
+    update at batch 2048 under autocast runs ~3.6x slower than fp32 (a Xeon with AVX-512 but neither flag,
+    2026-12-17), where with AMX it runs ~5x faster."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            return False
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            return bool(set(line.split(":", 1)[-1].split()) & set(BF16_FLAGS))
+    return False
+
 
 @dataclass
 class Batch:

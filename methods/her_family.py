@@ -24,7 +24,7 @@ from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
 from methods.callbacks import ExplorationFollowsDelta, TrainingCallbacks
-from methods.core import HerDDPG
+from methods.core import HerDDPG, native_bf16
 from methods.curriculum import Curriculum
 from methods.network import FixedMeanStd, policy_kwargs
 from methods.policy import SB3Policy
@@ -220,7 +220,7 @@ class HerFamilyMethod(Method):
             bc_lambda1=cfg.bc_lambda1,
             bc_lambda2=cfg.bc_lambda2,
             q_filter=cfg.q_filter,
-            bf16=cfg.bf16,
+            bf16=cfg.bf16 and native_bf16(),  # emulated bf16 is slower than fp32
             twin_critics=cfg.twin_critics,
             target_noise=cfg.target_noise,
             target_noise_clip=cfg.target_noise_clip,

@@ -66,7 +66,10 @@ class CoreSettings:
     norm_clip: float = 5.0
     """Clip of normalised inputs (HER: 5)."""
     bf16: bool = True
-    """Hidden layers of the update under bf16 autocast (outputs fp32); ~5x faster on AMX CPUs at batch 2048."""
+    """Hidden layers of the update under bf16 autocast (outputs fp32) where the CPU computes bf16 natively
+    (``methods.core.native_bf16``: AMX or AVX512-BF16; ~5x faster at batch 2048 with AMX), fp32 elsewhere,
+    where emulated bf16 is slower. The trial records which (``bf16_native`` in trial.json): results are
+    deterministic on one machine, not across the two precisions."""
     shaping_scale: float = 0.0
     """Scale of the potential-based shaping term (0: sparse reward only)."""
 

@@ -158,6 +158,7 @@ def run_trial(job: Job) -> str:
     """Run ``job``; returns the final status that its ``trial.json`` records: ``done``, ``interrupted`` (a
     SIGTERM or SIGINT stopped training with its state saved: a rerun resumes it) or ``failed``."""
     from methods.base import TrainingInterrupted
+    from methods.core import native_bf16
 
     trial = job.trial
     folder = Path(job.folder)
@@ -178,6 +179,7 @@ def run_trial(job: Job) -> str:
         "host": socket.gethostname(),
         "pid": os.getpid(),
         "cpu": cpu_description(),
+        "bf16_native": native_bf16(),  # a DDPG+HER trial's bf16 setting runs in fp32 without it
         "threads": job.threads,
         "versions": package_versions(),
         "started_at": _iso(time.time()),

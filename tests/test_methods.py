@@ -410,6 +410,7 @@ def test_fast_update_matches_the_reference_math(bf16: bool, twin: bool) -> None:
     method = methods.make_method("her", {**TINY_HER, "bf16": bf16, "twin_critics": twin})
     method.train("T", Budget(300, 300), 0)
     model = method.model  # type: ignore[attr-defined]
+    model.bf16 = bf16  # the autocast path itself, also on a CPU whose trials run it in fp32 (native_bf16)
     assert len(model.critic.q_networks) == len(model.critic_target.q_networks) == (2 if twin else 1)
     data = model.replay_buffer.sample(256)
     ext = model._ext
@@ -433,6 +434,29 @@ def test_fast_update_matches_the_reference_math(bf16: bool, twin: bool) -> None:
         assert cosine > 0.95
     else:
         np.testing.assert_allclose(fast_params, ref_params, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    ("flags", "native"),
+    [("fpu sse avx2 avx512f avx512bw", False), ("fpu avx512f amx_bf16 amx_tile", True), ("avx512_bf16", True)],
+)
+def test_native_bf16_reads_the_cpu_flags(flags: str, native: bool) -> None:
+    from methods.core import native_bf16
+
+    assert native_bf16(f"processor\t: 0\nmodel name\t: Xeon\nflags\t\t: {flags}\n") is native
+    assert native_bf16("processor\t: 0\n") is False  # no flags line (not Linux's x86 cpuinfo): fp32
+
+
+@pytest.mark.parametrize(("setting", "native"), [(True, True), (True, False), (False, True)])
+def test_the_bf16_setting_runs_in_bf16_only_where_the_cpu_computes_it(
+    monkeypatch: pytest.MonkeyPatch, setting: bool, native: bool
+) -> None:
+    import methods.her_family
+
+    monkeypatch.setattr(methods.her_family, "native_bf16", lambda: native)
+    method = methods.make_method("her", {**TINY_HER, "bf16": setting})
+    model, _ = method.build("T", Budget(300, 300), 0, None)  # type: ignore[attr-defined]
+    assert model.bf16 is (setting and native)
 
 
 def test_twin_critics_regress_on_the_smaller_target_value_and_smoothing_stays_in_its_clip() -> None:

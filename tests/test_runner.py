@@ -213,6 +213,9 @@ def test_local_run_stores_everything_and_resume_skips(tmp_path: Path) -> None:
     assert record["settings"]["seed"] == 1 and record["versions"]["numpy"] == np.__version__
     assert record["policy_file"] == "policy.pt" and (out / "fake_flat/seed-1/policy.pt").exists()
     assert record["env_steps"] == 400 and record["wall_time_s"] > 0 and record["threads"] == 1
+    from methods.core import native_bf16
+
+    assert record["bf16_native"] is native_bf16()  # this machine's: which precision a bf16 trial ran in
     rows = store.read_evals(out / "fake_curriculum/seed-0/evals.csv")
     assert [int(r["step"]) for r in rows] == [100, 200, 300, 400]
     assert [r["stage"] for r in rows] == ["A1", "A2", "T", "T"]
