@@ -22,6 +22,7 @@ def test_limit_loop_does_the_math_of_one_core_update(bf16: bool) -> None:
         "her", {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 32, "bf16": bf16}
     )
     model, _ = method.build("T", Budget(300, 300), 0, None)  # type: ignore[attr-defined]
+    model.bf16 = bf16  # the autocast path itself, also on a CPU whose trials run it in fp32 (native_bf16)
     model.learn(300)  # optimiser states and normaliser statistics that are not the initial ones
     batch = model.sample_batch(256)
     loop = LimitLoop.from_model(model, bf16=bf16, fp32_heads=True)
