@@ -8,6 +8,7 @@ WORKERS  ?= 2
 PROTOCOL ?= paper
 YES      ?=
 TORCH_INDEX ?=
+TEST_WORKERS ?= auto
 LOCAL    := results/local
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
@@ -25,8 +26,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[dev,ray,tensorboard]'
 	touch $(STAMP)
 
+# One pytest process per core (pytest-xdist; TEST_WORKERS=0 runs them in this process).
 test: $(STAMP)
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(TEST_WORKERS)
 
 test-expensive: $(STAMP)
 	$(BIN)/pytest -q -m expensive
