@@ -215,6 +215,13 @@ same length interleaved in time meet the same contention, so the same quantile o
 SPLIT = ("sampling", "reward", "normalise", "update", "collection")
 
 
+def core_variant(batch: int, core_bf16: bool) -> Variant:
+    """The limit loop's variant that does the core's update at ``batch`` in the precision the core runs at
+    (``core_bf16``: the built model's ``bf16``, which is False on a CPU without native bf16 whatever the
+    setting; see :func:`methods.core.native_bf16`). The core's optimisers are always fused Adam."""
+    return (batch, HEADS if core_bf16 else "fp32", True)
+
+
 @dataclass
 class Row:
     """An SB3 model trained cycle by cycle (``learn`` of one cycle's env steps) with its timers."""
@@ -524,7 +531,8 @@ def run(args: argparse.Namespace) -> int:
     limit = {v: float(np.percentile(c, QUANTILE)) + per_update_polyak for v, c in calls.items()}
     packed = {} if args.no_packing else pack.run()
     phases = {"setup": t_setup, "rounds": t_rounds, "packing": time.perf_counter() - t0 - t_setup - t_rounds}
-    report(args, rounds, limit, {p.name: p.best() for p in (*paths, fp32)}, memory, packed, phases)
+    best = {p.name: p.best() for p in (*paths, fp32)}
+    report(args, rounds, limit, best, memory, packed, phases, core_bf16=bool(suite.model.bf16))
     return 0
 
 
@@ -546,6 +554,7 @@ def report(
     memory: dict[str, dict[str, Any]],
     pack: dict[str, float],
     phases: dict[str, float],
+    core_bf16: bool = True,
 ) -> None:
     W = args.n_envs
     B = 256 * W
@@ -556,6 +565,8 @@ def report(
         f"+ 40 gradient steps; {args.threads} torch thread(s); best of {rounds} interleaved rounds; "
         + ", ".join(f"{k} {v:.0f} s" for k, v in phases.items())
     )
+    precision = "bf16 hidden layers, fp32 heads" if core_bf16 else "fp32 (this CPU has no native bf16)"
+    print(f"the core's update runs in {precision}")
     print(
         f"\ncompute limit: plain torch, eager, tensors in memory; ms per update, the {QUANTILE}th percentile of "
         "per-call times, plus 1/40 of a polyak update"
@@ -569,7 +580,8 @@ def report(
     for b, v in fastest.items():
         print(f"  fastest at batch {b}: {_fmt_limit(v)} ({limit[v] * 1e3:.2f} ms)")
     lim = limit[fastest[B]]
-    same = limit[(B, HEADS, True)]
+    core = core_variant(B, core_bf16)
+    same = limit[core]
 
     print(f"\nthroughput at batch {B} (limit: the fastest above; other rows: their fastest train phase)")
     rows = [["limit", f"{1 / lim:.1f}", f"{lim * 1e3:.2f}", f"{lim * 1e3:.2f}", f"{lim * 1e3:.2f}", "-", "-"]]
@@ -610,7 +622,7 @@ def report(
         ("suite fp32/stock gradient steps/s (no bf16)", stock["grad_step"] / best["suite fp32"]["grad_step"], ""),
         ("suite/stock env steps/s over whole cycles", stock["total"] / suite["total"], ""),
         (f"suite/limit time per update (p{QUANTILE} per call)", suite["update_call"] / lim, "(goal <= 1.25x)"),
-        (f"suite/limit at the core's precision (p{QUANTILE}, fp32 heads)", suite["update_call"] / same, ""),
+        (f"suite/limit at the core's precision ({core[1]}, p{QUANTILE})", suite["update_call"] / same, ""),
         ("suite/limit time per update (fastest train phase)", suite["update_step"] / lim, ""),
         ("suite/limit time per gradient step, with sampling", suite["grad_step"] / lim, ""),
     ]
@@ -637,6 +649,7 @@ def report(
                     "n_envs": W,
                     "threads": args.threads,
                     "phases": phases,
+                    "core_bf16": core_bf16,
                 },
                 f,
                 indent=2,

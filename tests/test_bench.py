@@ -110,3 +110,16 @@ def test_tatd_bench_train_is_registered() -> None:
 
     args = build_parser().parse_args(["bench", "train", "--seconds", "60", "--n-envs", "2", "--no-packing"])
     assert args.func.__name__ == "bench_train" and args.seconds == 60 and args.n_envs == 2 and args.no_packing
+
+
+@pytest.mark.parametrize(("native", "precision"), [(True, "bf16, fp32 heads"), (False, "fp32")])
+def test_bench_sets_the_suite_beside_the_limit_at_the_precision_the_core_runs(
+    monkeypatch: pytest.MonkeyPatch, native: bool, precision: str
+) -> None:
+    """On a CPU without native bf16 the core trains in fp32, so its limit row is the fp32 loop, not bf16's."""
+    import methods.her_family
+    from protocols.bench import core_variant, suite_model
+
+    monkeypatch.setattr(methods.her_family, "native_bf16", lambda: native)
+    model = suite_model(1, 0, 1, {"bf16": True})
+    assert core_variant(2048, model.bf16) == (2048, precision, True)
