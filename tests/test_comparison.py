@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tiny import TINY_HER
 
 import envs
 import methods
@@ -17,7 +18,6 @@ from protocols.spec import ProtocolError, load_protocol, registry_checker
 from protocols.trials import expand
 
 SHIPPED = sorted(Path(methods.__file__).resolve().parent.parent.joinpath("protocols").glob("*.toml"))
-TINY_HER = {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 1, "batch_per_env": 32, "buffer_size": 2_000}
 TINY_PPO = {"n_envs": 1, "episodes_per_env": 1, "batch_size": 50, "n_epochs": 1}
 
 

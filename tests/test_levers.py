@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from tiny import TINY_HER, Still
 
 import envs
 import methods
@@ -19,7 +20,6 @@ from methods.buffer import CurriculumHerBuffer, PerSliceRelabel
 from methods.callbacks import TrainingCallbacks
 from protocols.trials import resolved_config
 
-TINY_HER = {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 1, "batch_per_env": 32, "buffer_size": 2_000}
 H = 20
 
 
@@ -404,21 +404,14 @@ def test_the_runner_scores_the_stage_at_the_curriculum_s_delta_too() -> None:
 
     scorer = CheckpointEvaluator("T", 4, 10_000)
     try:
-        plain = scorer(_Still(), "A2")
-        loose = scorer(_Still(), "A2", training_delta=1.0)  # every cube is within 1 m of its target
-        tight = scorer(_Still(), "A2", training_delta=0.001)
+        plain = scorer(Still(), "A2")
+        loose = scorer(Still(), "A2", training_delta=1.0)  # every cube is within 1 m of its target
+        tight = scorer(Still(), "A2", training_delta=0.001)
     finally:
         scorer.close()
     assert "success_delta_stage" not in plain
     assert loose["success_delta_stage"] == 1.0 and tight["success_delta_stage"] == 0.0
     assert loose["success_stage"] == tight["success_stage"] == 0.0  # the score stays at the nominal 0.5 cm
-
-
-class _Still:
-    """A policy that never moves the arm."""
-
-    def act(self, obs: Any, deterministic: bool = True) -> np.ndarray:
-        return np.zeros((len(obs["observation"]), 4), dtype=np.float32)
 
 
 def test_success_rule_reads_the_training_episodes_of_a_run() -> None:

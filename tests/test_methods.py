@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch as th
+from tiny import TINY_HER as ONE_STEP
 
 import envs
 import methods
@@ -18,13 +19,7 @@ from methods.buffer import CurriculumHerBuffer
 from methods.curriculum import Curriculum, Stage, delta_schedule
 from methods.policy import SB3Policy
 
-TINY_HER = {
-    "n_envs": 1,
-    "episodes_per_env": 1,
-    "gradient_steps": 2,
-    "batch_per_env": 32,
-    "buffer_size": 2_000,
-}
+TINY_HER = {**ONE_STEP, "gradient_steps": 2}
 TINY: dict[str, dict] = {name: dict(TINY_HER) for name in methods.REGISTRY}
 TINY["ppo"] = {"n_envs": 1, "episodes_per_env": 1, "batch_size": 50, "n_epochs": 1}
 TINY["overcoming"] = {**TINY_HER, "demos": 2, "demo_batch": 8}

@@ -22,7 +22,6 @@ from protocols.spec import load_protocol, registry_checker
 from protocols.trials import expand
 
 FIXTURES = Path(__file__).parent / "fixtures"
-sys.path.insert(0, str(FIXTURES))
 
 EXAMPLE = "methods.examples.her_big_batch"
 EXAMPLE_FILE = Path(methods.__file__).parent / "examples" / "her_big_batch.py"

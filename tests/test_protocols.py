@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,7 +12,6 @@ from protocols.spec import ProtocolError, load_protocol, registry_checker, resol
 from protocols.trials import expand
 
 FIXTURES = Path(__file__).parent / "fixtures"
-sys.path.insert(0, str(FIXTURES))
 
 PAPER_ORDER = [
     "tatd_her",
@@ -158,6 +156,7 @@ BAD = [
     (GOOD.replace("interval = 100", "interval = 0"), "eval.interval", "positive integer"),
     (GOOD.replace("episodes = 4", "episodes = 2.5"), "eval.episodes", "must be int"),
     (GOOD.replace('name = "t"', 'name = "t"\nbudjet = 3'), "budjet", "unknown key"),
+    (GOOD + "[cost]\nsteps_per_second_fp32 = 0\n", "cost.steps_per_second_fp32", "must be positive"),
     (GOOD.replace("[methods.fake_curriculum]\n[methods.fake_flat]\nfinal_gain = 0.5", ""), "methods", ""),
     (GOOD + "[shared]\nfinal_gain = 0.7\n", "methods.fake_flat.final_gain", "also set in [shared]"),
     (GOOD + "[shared]\nfinal_gan = 0.7\n", "methods.fake_curriculum", "final_gan"),

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from tiny import Still
 
 from envs.seeds import REFERENCE_EVAL
 from report.reference import experiments, figure, milestones, runs, warm_started
@@ -109,17 +110,10 @@ def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path
     assert pd.read_csv(trial / EPISODES_FILE)["final_distance"].tolist() != stored["final_distance"].tolist()
 
 
-class _Still:
-    """A policy that never moves: the arm holds its pose and the fingers their opening."""
-
-    def act(self, obs: dict, deterministic: bool = True) -> np.ndarray:
-        return np.zeros((len(obs["observation"]), 4), dtype=np.float32)
-
-
 def test_probe_tells_the_three_conditions_apart() -> None:
     from protocols.probes import PROBES, cubes
 
-    table = cubes(_Still(), n=12).set_index("probe")
+    table = cubes(Still(), n=12).set_index("probe")
     assert table.index.tolist() == [name for name, _, _ in PROBES]
     assert (table["success"] == 0.0).all() and (table["cube1_held"] == 0.0).all()
     assert (table["moved_cube2"] == 0.0).all()  # a still arm touches nothing
@@ -135,7 +129,7 @@ def test_place_probe_follows_each_episode_s_cubes_by_its_seed(tmp_path: Path) ->
     from envs.two_cube import TwoCubeEnv
     from protocols import cli, probes
 
-    table = probes.placement(_Still(), n=12, seed=7)
+    table = probes.placement(Still(), n=12, seed=7)
     assert table["episode"].tolist() == list(range(12)) and (table["success"] == 0.0).all()
     for i, row in table.iterrows():
         obs, _ = TwoCubeEnv(task="T").reset(seed=7 + int(i))
