@@ -32,6 +32,8 @@ class Cost:
     """Estimated CPU-hours (one core per trial)."""
     steps_per_second: float
     """The training-throughput assumption used."""
+    basis: str = ""
+    """Where that assumption was measured, for the line (see :func:`throughput`)."""
 
     def wall_hours(self, cores: int) -> float:
         """Wall-clock hours on ``cores`` cores running one single-threaded trial each."""
@@ -42,14 +44,27 @@ class Cost:
         return (
             f"estimated cost: {self.trials} trials, {self.cpu_hours:.2f} CPU-hours "
             f"(about {self.wall_hours(cores):.2f} h on {cores} cores), assuming {self.steps_per_second:g} "
-            f"training env steps/s per trial on one core and {EVAL_STEPS_PER_SECOND:g} evaluation steps/s "
+            f"training env steps/s per trial on one core{self.basis} and {EVAL_STEPS_PER_SECOND:g} evaluation steps/s "
             f"with {EPISODE_STEPS}-step episodes (measure: `tatd bench train`, or time `tatd run PROTOCOL --methods M`)"
         )
 
 
-def estimate(trials: list[Trial], steps_per_second: float) -> Cost:
-    """Cost of ``trials`` when training runs at ``steps_per_second`` per trial per core."""
+def throughput(native: float, fp32: float | None, native_bf16: bool) -> tuple[float, str]:
+    """The training rate to assume on this CPU, and where it was measured: the protocol's ``native`` rate
+    (``cost.steps_per_second``, a CPU with native bf16) or its ``fp32`` one (``cost.steps_per_second_fp32``,
+    a CPU without, where the update runs in fp32), by ``native_bf16`` (``methods.core.native_bf16()``).
+    Without an fp32 rate a CPU without native bf16 gets the native one, with a warning that it is optimistic."""
+    if native_bf16:
+        return native, " (measured with native bf16, as this CPU has)"
+    if fp32 is not None:
+        return fp32, " (measured without native bf16, as on this CPU)"
+    return native, " (measured with native bf16, which this CPU lacks: expect several times slower)"
+
+
+def estimate(trials: list[Trial], steps_per_second: float, basis: str = "") -> Cost:
+    """Cost of ``trials`` when training runs at ``steps_per_second`` per trial per core (measured as ``basis``
+    says)."""
     train = sum(t.total_steps for t in trials)
     evals = sum(2 * math.ceil(t.total_steps / t.eval_interval) * t.eval_episodes * EPISODE_STEPS for t in trials)
     seconds = train / steps_per_second + evals / EVAL_STEPS_PER_SECOND
-    return Cost(len(trials), train, evals, seconds / 3600.0, steps_per_second)
+    return Cost(len(trials), train, evals, seconds / 3600.0, steps_per_second, basis)

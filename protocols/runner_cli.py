@@ -187,7 +187,10 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
     cores = os.cpu_count() or 1
     out: Path = args.out or LOCAL_RESULTS / protocol.name
     todo, done = runner.pending(trials, out)
-    estimate = cost.estimate(todo, protocol.steps_per_second)
+    from methods.core import native_bf16
+
+    sps, basis = cost.throughput(protocol.steps_per_second, protocol.steps_per_second_fp32, native_bf16())
+    estimate = cost.estimate(todo, sps, basis)
     print(
         f"protocol {protocol.name} ({protocol.path}): {len(trials)} trials, {len(done)} already done, "
         f"{len(todo)} to run "

@@ -23,6 +23,7 @@ default)::
 
     [cost]
     steps_per_second = 150.0                  # assumed training throughput of one trial on one core
+    steps_per_second_fp32 = 40.0              # optional: the same on a CPU without native bf16
 
     [methods.tatd_her]                        # one table per method, in the figure's order
     [methods.her]
@@ -134,7 +135,11 @@ class Protocol:
     description: str = ""
     """One line for people."""
     steps_per_second: float = 150.0
-    """Cost-model assumption: environment steps per second of one trial on one core (with its updates)."""
+    """Cost-model assumption: environment steps per second of one trial on one core (with its updates), on a
+    CPU that computes bf16 natively (``methods.core.native_bf16``) where the trials' update runs in bf16."""
+    steps_per_second_fp32: float | None = None
+    """The same on a CPU without native bf16, where the update runs in fp32 (several times slower: 92 against
+    440 for ``paper_recipe``); ``None``: not measured, and the estimate says so."""
     methods_modules: tuple[str, ...] = ()
     """Modules of methods of one's own (``methods_module``), added to the registry beside the suite's."""
 
@@ -149,7 +154,7 @@ class Protocol:
 _TOP_KEYS = {"name", "description", "task", "seeds", "budget", "eval", "cost", "methods", "methods_module", "shared"}
 _BUDGET_KEYS = {"total_steps", "stage_steps"}
 _EVAL_KEYS = {"interval", "episodes", "task", "delta", "seed"}
-_COST_KEYS = {"steps_per_second"}
+_COST_KEYS = {"steps_per_second", "steps_per_second_fp32"}
 
 MethodChecker = Callable[[str, Mapping[str, Any]], None]
 """``check(name, overrides)`` raises ``ValueError`` (or ``KeyError``) for an unknown method or setting."""
@@ -233,6 +238,9 @@ def parse_protocol(raw: Mapping[str, Any], path: str | Path, check_method: Metho
     sps = _get(cost_raw, "steps_per_second", float, path, "cost.", default=150.0)
     if not sps > 0:
         raise ProtocolError(path, "cost.steps_per_second", f"must be positive, got {sps}")
+    sps_fp32 = _get(cost_raw, "steps_per_second_fp32", float, path, "cost.", default=None)
+    if sps_fp32 is not None and not sps_fp32 > 0:
+        raise ProtocolError(path, "cost.steps_per_second_fp32", f"must be positive, got {sps_fp32}")
     modules = _parse_modules(raw.get("methods_module", []), path)
     if check_method is not None:
         load_methods_modules(modules, path, "methods_module")
@@ -257,6 +265,7 @@ def parse_protocol(raw: Mapping[str, Any], path: str | Path, check_method: Metho
         task=task,
         description=description,
         steps_per_second=float(sps),
+        steps_per_second_fp32=None if sps_fp32 is None else float(sps_fp32),
         methods_modules=modules,
     )
 

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from fake_methods import ENV_ID, GainPolicy
 
 from envs.two_cube import DIAGNOSTIC_KEYS
 from protocols import cli, store
@@ -30,9 +31,6 @@ from protocols.spec import load_protocol, registry_checker
 from protocols.trials import Trial, expand
 
 FIXTURES = Path(__file__).parent / "fixtures"
-sys.path.insert(0, str(FIXTURES))
-
-from fake_methods import ENV_ID, GainPolicy  # noqa: E402
 
 FAKE = (FIXTURES / "fake.toml").read_text()
 
@@ -304,6 +302,60 @@ def test_tensorboard_logs_the_runners_evaluations(tmp_path: Path, capsys: pytest
         "tatd run: error: --tensorboard: local backend only (a Ray trial runs in a scratch folder on its node and "
         "sends back only its record, evaluations, policy and log)"
     )
+
+
+@pytest.mark.parametrize(
+    ("native", "fp32", "expected"),
+    [
+        (
+            True,
+            True,
+            "2.23 CPU-hours (about 2.23 h on 1 cores), assuming 0.05 training env steps/s per trial on one "
+            "core (measured with native bf16, as this CPU has)",
+        ),
+        (
+            False,
+            True,
+            "0.00 CPU-hours (about 0.00 h on 1 cores), assuming 1000 training env steps/s per trial on one "
+            "core (measured without native bf16, as on this CPU)",
+        ),
+        (
+            False,
+            False,
+            "2.23 CPU-hours (about 2.23 h on 1 cores), assuming 0.05 training env steps/s per trial on one "
+            "core (measured with native bf16, which this CPU lacks: expect several times slower)",
+        ),
+    ],
+)
+def test_the_estimate_takes_the_rate_measured_at_the_precision_this_cpu_trains_in(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    native: bool,
+    fp32: bool,
+    expected: str,
+) -> None:
+    """A CPU without native bf16 trains the update in fp32, several times slower: its own measured rate."""
+    import methods.core
+
+    monkeypatch.setattr(methods.core, "native_bf16", lambda: native)
+    rates = "steps_per_second = 0.05" + ("\nsteps_per_second_fp32 = 1000.0" if fp32 else "")
+    path = protocol_file(tmp_path, **{"steps_per_second = 1000.0": rates})
+    args = [
+        "run",
+        str(path),
+        "--out",
+        str(tmp_path / "out"),
+        "--methods",
+        "fake_flat",
+        "--seeds",
+        "0",
+        "--workers",
+        "1",
+        "--dry-run",
+    ]
+    assert cli.main(args) == 0
+    assert f"estimated cost: 1 trials, {expected}" in capsys.readouterr().out
 
 
 def test_a_local_run_far_beyond_the_machine_starts_only_with_yes(
