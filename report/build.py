@@ -429,13 +429,16 @@ def write_pdf(report: Report, html_path: Path, path: Path) -> str | None:
     return note
 
 
-def write(report: Report) -> tuple[Path, Path]:
+def write(report: Report, out: Path | None = None) -> tuple[Path, Path]:
     """Write ``report.html``, ``report.pdf`` (see :func:`write_pdf`; :attr:`Report.pdf_note` says which),
-    ``summary.csv`` and the bar chart as ``fig1d.png`` (small, for a README) into the results folder,
-    atomically."""
-    html_path, pdf_path = report.root / "report.html", report.root / "report.pdf"
+    ``summary.csv`` and the bar chart as ``fig1d.png`` (small, for a README) into ``out`` (made if missing;
+    default: the results folder itself), atomically. Nothing is written into the results folder when ``out``
+    is elsewhere, so a store on a read-only or shared mount renders too."""
+    out = report.root if out is None else out
+    out.mkdir(parents=True, exist_ok=True)
+    html_path, pdf_path = out / "report.html", out / "report.pdf"
     store.atomic_write_text(html_path, to_html(report))
-    fd, tmp = tempfile.mkstemp(prefix=".report.pdf.", suffix=".tmp", dir=report.root)
+    fd, tmp = tempfile.mkstemp(prefix=".report.pdf.", suffix=".tmp", dir=out)
     os.close(fd)
     try:
         report.pdf_note = write_pdf(report, html_path, Path(tmp))
@@ -444,10 +447,10 @@ def write(report: Report) -> tuple[Path, Path]:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    store.atomic_write_text(report.root / "summary.csv", report.table.to_csv(index=False))
-    fd, tmp = tempfile.mkstemp(prefix=".fig1d.", suffix=".png", dir=report.root)
+    store.atomic_write_text(out / "summary.csv", report.table.to_csv(index=False))
+    fd, tmp = tempfile.mkstemp(prefix=".fig1d.", suffix=".png", dir=out)
     os.close(fd)
     report.figures[BAR_TITLE].savefig(tmp, format="png", dpi=90)
     os.chmod(tmp, 0o644)
-    os.replace(tmp, report.root / "fig1d.png")
+    os.replace(tmp, out / "fig1d.png")
     return html_path, pdf_path

@@ -19,6 +19,9 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
         type=Path,
         help="a results folder to set beside this one (e.g. the committed results/quick): its mean final success",
     )
+    report.add_argument(
+        "--out", type=Path, help="folder to write the report into (default: the results folder; made if missing)"
+    )
     report.set_defaults(func=cmd_report)
 
 
@@ -29,7 +32,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.reps <= 0:
         raise ValueError(f"--reps: must be positive, got {args.reps}")
     report = build(args.results, reps=args.reps, with_filmstrip=not args.no_filmstrip, reference=args.reference)
-    html_path, pdf_path = write(report)
+    html_path, pdf_path = write(report, args.out)
     for banner in report.banners:
         print(banner)
     for claim in report.claims:

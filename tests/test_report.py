@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from report_store import FINAL, make_store
 
 from protocols import cli, store
 from protocols.worker import package_versions
@@ -26,9 +27,6 @@ from report.figures import LABELS
 from report.stats import Aggregate, Estimate
 
 FIXTURES = Path(__file__).parent / "fixtures"
-sys.path.insert(0, str(FIXTURES))
-
-from report_store import FINAL, make_store  # noqa: E402
 
 REPS = 200
 
@@ -213,6 +211,20 @@ def test_report_lists_a_failed_trial_with_its_error(tmp_path: Path, capsys: pyte
     assert cli.main(["report", str(root), "--reps", str(REPS), "--no-filmstrip"]) == 0
     assert "her seed 1 (failed: RuntimeError" in capsys.readouterr().out
     assert "her seed 1 (failed: RuntimeError" in (root / "report.html").read_text()
+
+
+def test_report_out_writes_elsewhere_and_leaves_the_store_as_it_was(tmp_path: Path) -> None:
+    root = make_store(tmp_path / "res", seeds=(0,))
+
+    def tree() -> dict[str, bytes]:
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    before = tree()
+    out = tmp_path / "rendered" / "res"
+    assert cli.main(["report", str(root), "--reps", str(REPS), "--no-filmstrip", "--out", str(out)]) == 0
+    assert tree() == before
+    assert sorted(p.name for p in out.iterdir()) == ["fig1d.png", "report.html", "report.pdf", "summary.csv"]
+    assert "<code>" + str(root) + "</code>" in (out / "report.html").read_text()
 
 
 def test_report_names_the_trials_run_from_a_dirty_tree(tmp_path: Path) -> None:
