@@ -627,7 +627,7 @@ def report(
         ("suite/limit time per gradient step, with sampling", suite["grad_step"] / lim, ""),
     ]
     for label, value, goal in ratios:
-        print(f"  {label:<54} {value:.2f}x  {goal}".rstrip())
+        print(f"  {label:<60} {value:.2f}x  {goal}".rstrip())
     if pack:
         two, one = pack["2 x 1 thread"], pack["1 x 2 threads"]
         print(

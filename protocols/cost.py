@@ -49,11 +49,14 @@ class Cost:
         )
 
 
-def throughput(native: float, fp32: float | None, native_bf16: bool) -> tuple[float, str]:
-    """The training rate to assume on this CPU, and where it was measured: the protocol's ``native`` rate
+def throughput(native: float, fp32: float | None, native_bf16: bool | None) -> tuple[float, str]:
+    """The training rate to assume, and where it was measured: the protocol's ``native`` rate
     (``cost.steps_per_second``, a CPU with native bf16) or its ``fp32`` one (``cost.steps_per_second_fp32``,
-    a CPU without, where the update runs in fp32), by ``native_bf16`` (``methods.core.native_bf16()``).
+    a CPU without, where a bf16 core's update runs in fp32), by ``native_bf16`` (this CPU's,
+    ``methods.core.native_bf16()``; ``None``: the trials run on other machines, a Ray cluster's).
     Without an fp32 rate a CPU without native bf16 gets the native one, with a warning that it is optimistic."""
+    if native_bf16 is None:
+        return native, " (measured with native bf16; a cluster CPU without it trains several times slower)"
     if native_bf16:
         return native, " (measured with native bf16, as this CPU has)"
     if fp32 is not None:

@@ -189,7 +189,8 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
     todo, done = runner.pending(trials, out)
     from methods.core import native_bf16
 
-    sps, basis = cost.throughput(protocol.steps_per_second, protocol.steps_per_second_fp32, native_bf16())
+    here = native_bf16() if args.backend == "local" else None  # Ray: the cluster's CPUs, not this one's
+    sps, basis = cost.throughput(protocol.steps_per_second, protocol.steps_per_second_fp32, here)
     estimate = cost.estimate(todo, sps, basis)
     print(
         f"protocol {protocol.name} ({protocol.path}): {len(trials)} trials, {len(done)} already done, "

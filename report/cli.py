@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 
@@ -26,11 +27,13 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    """``tatd report RESULTS [--reference OTHER]``."""
+    """``tatd report RESULTS [--reference OTHER] [--out DIR]``: the report into ``DIR`` (default: RESULTS)."""
     from report.build import build, write
 
     if args.reps <= 0:
         raise ValueError(f"--reps: must be positive, got {args.reps}")
+    if args.out is not None:
+        _check_out(args.out)
     report = build(args.results, reps=args.reps, with_filmstrip=not args.no_filmstrip, reference=args.reference)
     html_path, pdf_path = write(report, args.out)
     for banner in report.banners:
@@ -41,3 +44,12 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(note)
     print(f"wrote {html_path} and {pdf_path}")
     return 0
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an ``--out`` that is not a folder and cannot be made one, before anything is computed or made."""
+    existing = next((p for p in (out, *out.parents) if p.exists()), None)
+    if existing is None or not existing.is_dir():
+        raise ValueError(f"--out: {existing if existing is not None else out} is not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"--out: {existing} is not writable")

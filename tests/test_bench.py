@@ -3,6 +3,8 @@ fast float32 buffer samples exactly what SB3's scan-every-time sampler would."""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch as th
@@ -121,5 +123,31 @@ def test_bench_sets_the_suite_beside_the_limit_at_the_precision_the_core_runs(
     from protocols.bench import core_variant, suite_model
 
     monkeypatch.setattr(methods.her_family, "native_bf16", lambda: native)
-    model = suite_model(1, 0, 1, {"bf16": True})
+    threads = th.get_num_threads()
+    try:
+        model = suite_model(1, 0, 1, {"bf16": True})
+        model.env.close()
+    finally:
+        th.set_num_threads(threads)  # suite_model sets the caller's thread count, as the bench's caller
     assert core_variant(2048, model.bf16) == (2048, precision, True)
+
+
+@pytest.mark.parametrize(
+    ("core_bf16", "precision", "ratio"), [(True, "bf16, fp32 heads", "2.00"), (False, "fp32", "1.00")]
+)
+def test_bench_report_divides_by_the_limit_of_the_cores_precision(
+    capsys: pytest.CaptureFixture[str], core_bf16: bool, precision: str, ratio: str
+) -> None:
+    """The report's ratio at the core's precision takes that variant's limit (fp32 10 ms, bf16 5 ms here)."""
+    import argparse
+
+    from protocols.bench import LIMIT_COLUMNS, SPLIT, report
+
+    limit = {(b, *column): 0.02 for b in (256, 2048) for column in LIMIT_COLUMNS}
+    limit[(2048, "fp32", True)], limit[(2048, "bf16, fp32 heads", True)] = 0.010, 0.005
+    row = {"grad_step": 0.02, "update_step": 0.01, "update_call": 0.01, "total": 6.0, **dict.fromkeys(SPLIT, 1.0)}
+    best = {"SB3 stock": row, "suite core": row, "suite fp32": row}
+    args = argparse.Namespace(n_envs=8, threads=1, json=None)
+    report(args, 2, limit, best, {}, {}, {"setup": 1.0}, core_bf16=core_bf16)
+    found = re.search(r"suite/limit at the core's precision \((.+), p25\) +([\d.]+)x", capsys.readouterr().out)
+    assert found is not None and found.groups() == (precision, ratio)

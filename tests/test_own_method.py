@@ -21,8 +21,6 @@ from protocols import cli
 from protocols.spec import load_protocol, registry_checker
 from protocols.trials import expand
 
-FIXTURES = Path(__file__).parent / "fixtures"
-
 EXAMPLE = "methods.examples.her_big_batch"
 EXAMPLE_FILE = Path(methods.__file__).parent / "examples" / "her_big_batch.py"
 SMOKE_SIZES = "n_envs = 1\nepisodes_per_env = 1\ngradient_steps = 2\nbatch_per_env = 32\nbuffer_size = 5_000\n"

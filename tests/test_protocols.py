@@ -11,8 +11,6 @@ from protocols import cli, store
 from protocols.spec import ProtocolError, load_protocol, registry_checker, resolve_path
 from protocols.trials import expand
 
-FIXTURES = Path(__file__).parent / "fixtures"
-
 PAPER_ORDER = [
     "tatd_her",
     "reward_shaping",

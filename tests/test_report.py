@@ -227,6 +227,19 @@ def test_report_out_writes_elsewhere_and_leaves_the_store_as_it_was(tmp_path: Pa
     assert "<code>" + str(root) + "</code>" in (out / "report.html").read_text()
 
 
+@pytest.mark.parametrize("where", ["a_file", "a_file/below"])
+def test_report_out_that_is_no_folder_is_one_line_and_writes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str
+) -> None:
+    root = make_store(tmp_path / "res", seeds=(0,))
+    (tmp_path / "a_file").write_text("mine")
+    before = sorted(tmp_path.rglob("*"))
+    args = ["report", str(root), "--reps", str(REPS), "--no-filmstrip", "--out", str(tmp_path / where)]
+    assert cli.main(args) == 2
+    assert capsys.readouterr().err == f"tatd report: error: --out: {tmp_path / 'a_file'} is not a folder\n"
+    assert sorted(tmp_path.rglob("*")) == before and (tmp_path / "a_file").read_text() == "mine"
+
+
 def test_report_names_the_trials_run_from_a_dirty_tree(tmp_path: Path) -> None:
     root = make_store(tmp_path / "res", dirty=(("ppo", 2), ("her", 0)))
     text = to_html(build(root, reps=REPS, with_filmstrip=False))

@@ -356,6 +356,12 @@ def test_the_estimate_takes_the_rate_measured_at_the_precision_this_cpu_trains_i
     ]
     assert cli.main(args) == 0
     assert f"estimated cost: 1 trials, {expected}" in capsys.readouterr().out
+    # on Ray the trials run on the cluster's CPUs, whatever this one computes: the native rate, with a warning
+    assert cli.main([*args, "--backend", "ray"]) == 0
+    assert (
+        "assuming 0.05 training env steps/s per trial on one core (measured with native bf16; a cluster CPU "
+        "without it trains several times slower)"
+    ) in capsys.readouterr().out
 
 
 def test_a_local_run_far_beyond_the_machine_starts_only_with_yes(
