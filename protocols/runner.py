@@ -7,6 +7,10 @@ a resumable method saved when SIGTERM or SIGINT stopped it (the DDPG+HER family;
 state are kept). A trial that fails is recorded with its
 traceback and the others go on; :func:`run` returns the summary and the CLI exits non-zero if any failed.
 
+Each trial folder is locked while a run may write there (``store.trial_locks``), so runs of other methods
+or seeds write into one store side by side; a trial that another live run holds is left to it (listed as
+``elsewhere`` in the summary), and a run left with nothing else to do is refused with one line.
+
 Every trial to run is ``queued`` in the store from the start of the run; it is printed as started, and
 ``running`` in the store, only once a worker has begun it (the local backend: when the trial process has
 written its record; Ray: when the task's first message comes back from its worker).
@@ -59,6 +63,8 @@ class Summary:
     """Trial id -> (trial, one-line error)."""
     interrupted: dict[str, tuple[Trial, str]] = field(default_factory=dict)
     """Trial id -> (trial, where its state is saved): stopped by a signal, resumed by a rerun."""
+    elsewhere: dict[str, tuple[Trial, str]] = field(default_factory=dict)
+    """Trial id -> (trial, "host pid" of the process holding its folder): another run's, left alone."""
 
     @property
     def ok(self) -> bool:
@@ -70,10 +76,14 @@ class Summary:
         out = [f"{len(self.done)} done, {len(self.skipped)} already done, {len(self.failed)} failed"]
         if self.interrupted:
             out[0] += f", {len(self.interrupted)} interrupted (rerun the same command to resume them)"
+        if self.elsewhere:
+            out[0] += f", {len(self.elsewhere)} left to another run writing them"
         for trial, error in self.failed.values():
             out.append(f"  FAILED {trial.method} seed {trial.seed}: {error}")
         for trial, where in self.interrupted.values():
             out.append(f"  interrupted {trial.method} seed {trial.seed}: {where}")
+        for trial, holder in self.elsewhere.values():
+            out.append(f"  elsewhere {trial.method} seed {trial.seed}: run by host pid {holder}")
         return out
 
 
@@ -118,12 +128,19 @@ def _saved_state(folder: Path) -> bool:
 
 def run(trials: Sequence[Trial], options: RunOptions, progress_stream: IO[str] | None = None) -> Summary:
     """Run every trial of ``trials`` that is not done yet; see the module docstring."""
-    with store.run_lock(options.out):
-        todo, done = pending(trials, options.out)
+    with store.trial_locks(options.out, [t.relpath for t in trials]) as busy:
+        elsewhere = [t for t in trials if t.relpath in busy]
+        todo, done = pending([t for t in trials if t.relpath not in busy], options.out)
+        if elsewhere and not todo:
+            holders = ", ".join(sorted(set(busy.values())))
+            raise store.FolderBusy(
+                f"{options.out}: another run (host pid: {holders}) is writing the trials left to run here "
+                f"({len(elsewhere)}); wait for it, or run other methods or seeds"
+            )
         for trial in todo:
             store.mark_queued(options.out / trial.relpath, identity(trial))
-        summary = Summary(skipped=done)
-        progress = Progress(len(trials), len(done), progress_stream)
+        summary = Summary(skipped=done, elsewhere={t.id: (t, busy[t.relpath]) for t in elsewhere})
+        progress = Progress(len(trials) - len(elsewhere), len(done), progress_stream)
         try:
             if options.backend == "local":
                 from protocols.local import run_local

@@ -23,7 +23,7 @@ import uuid
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 TRIAL_FILE = "trial.json"
 EVALS_FILE = "evals.csv"
@@ -262,38 +262,52 @@ def scan(root: Path) -> list[TrialState]:
 
 
 class FolderBusy(RuntimeError):
-    """Another live ``tatd`` process holds the folder's lock."""
+    """Another live ``tatd`` process holds the lock of every trial folder a run would write."""
+
+
+def _holder(handle: IO[str]) -> str:
+    handle.seek(0)
+    return handle.read().strip() or "unknown"
 
 
 @contextlib.contextmanager
-def run_lock(root: Path) -> Iterator[None]:
-    """Hold an exclusive lock on a run's folder (a results root of ``tatd run``, the ``--out`` of ``tatd
-    train``) while the run writes there; the kernel releases it when the process ends, even on ``kill -9``.
+def trial_locks(root: Path, relpaths: Sequence[str | Path]) -> Iterator[dict[Path, str]]:
+    """Hold an exclusive lock on each trial folder ``root/RELPATH`` (its ``.lock``) that no other live process
+    holds, while this run may write there; yield ``{relpath: "host pid"}`` of the folders another process
+    holds, which this run must leave alone. The kernel releases a lock when its process ends, even on
+    ``kill -9``. So runs of other methods or seeds write into one store side by side (a cluster's array
+    jobs, two shells), and a second run of the same trials finds them held.
 
-    A folder the lock created and the run left empty (a run refused on bad input) is removed again.
-
-    :raises FolderBusy: when another process holds it.
+    Folders made here that the run left holding nothing but the lock (a run refused on bad input, or with
+    nothing to do) are removed again, up to ``root``.
     """
-    created = not root.exists()
-    root.mkdir(parents=True, exist_ok=True)
-    handle = (root / LOCK_FILE).open("a+")  # not "w": the holder's "host pid" line stays while it runs
-    held = False
+    paths = [Path(r) for r in relpaths]
+    candidates = [root, *(root / r.parent for r in paths), *(root / r for r in paths)]
+    made = [d for d in dict.fromkeys(candidates) if not d.exists()]
+    handles: dict[Path, IO[str]] = {}
+    busy: dict[Path, str] = {}
     try:
-        try:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-            held = True
-        except BlockingIOError:
-            handle.seek(0)
-            holder = handle.read().strip() or "unknown"
-            raise FolderBusy(
-                f"{root}: another run (host pid: {holder}) is writing here; wait for it or choose another folder"
-            ) from None
-        handle.truncate(0)
-        handle.write(f"{socket.gethostname()} {os.getpid()}\n")
-        handle.flush()
-        yield
+        for relpath in paths:
+            folder = root / relpath
+            folder.mkdir(parents=True, exist_ok=True)
+            handle: IO[str] = (folder / LOCK_FILE).open("a+")  # not "w": the holder's "host pid" line stays
+            try:
+                fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                busy[relpath] = _holder(handle)
+                handle.close()
+                continue
+            handles[relpath] = handle
+            handle.truncate(0)
+            handle.write(f"{socket.gethostname()} {os.getpid()}\n")
+            handle.flush()
+        yield busy
     finally:
-        if held and created and [p.name for p in root.iterdir()] == [LOCK_FILE]:
-            (root / LOCK_FILE).unlink()
-            root.rmdir()
-        handle.close()
+        for relpath, handle in handles.items():
+            folder = root / relpath
+            if folder in made and [p.name for p in folder.iterdir()] == [LOCK_FILE]:
+                (folder / LOCK_FILE).unlink()
+            handle.close()
+        for folder in sorted(made, key=lambda d: len(d.parts), reverse=True):
+            with contextlib.suppress(OSError):  # not empty (another run's, or this run's results): kept
+                folder.rmdir()

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import socket
 from pathlib import Path
 
 import pytest
@@ -217,15 +219,21 @@ def test_cli_bad_protocol_exits_2_and_writes_nothing(
     assert not out.exists()
 
 
-def test_cli_refuses_a_results_folder_another_run_is_writing(
+def test_cli_refuses_a_run_whose_trials_another_run_is_writing(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.setenv("TATD_METHODS_MODULE", "fake_methods")
-    out = tmp_path / "results"
-    with store.run_lock(out):
-        assert cli.main(["run", str(write(tmp_path, GOOD)), "--out", str(out)]) == 2
-    assert f"tatd run: error: {out}: another run (host pid: " in capsys.readouterr().err
-    assert not list(out.glob("*/seed-*"))
+    out, path = tmp_path / "results", write(tmp_path, GOOD)
+    trials = expand(load_protocol(path, CHECK), methods_module="fake_methods")
+    with store.trial_locks(out, [t.relpath for t in trials]) as busy:  # the same command, still running
+        assert busy == {}
+        assert cli.main(["run", str(path), "--out", str(out)]) == 2
+    holder = f"{socket.gethostname()} {os.getpid()}"
+    assert capsys.readouterr().err == (
+        f"tatd run: error: {out}: another run (host pid: {holder}) is writing the trials left to run here (4); "
+        "wait for it, or run other methods or seeds\n"
+    )
+    assert not out.exists()  # the holder's lock folders went with it; the refused run wrote nothing
 
 
 def test_expansion_and_ids(tmp_path: Path) -> None:

@@ -291,7 +291,7 @@ def test_tatd_train_resumes_its_trial_and_a_warm_start_names_it(
     assert not (tmp_path / "cold").exists()
 
     before = {f: (folder / f).read_bytes() for f in (store.TRIAL_FILE, store.EVALS_FILE)}
-    with store.run_lock(tmp_path):  # a run still writing there: a second run on its --out is refused, touching nothing
+    with store.trial_locks(tmp_path, [trial.relpath]):  # a run still writing it: a second run is refused, untouched
         assert main(args) == 2
     assert f"pid: {socket.gethostname()} {os.getpid()}) is writing here" in capsys.readouterr().err
     assert {f: (folder / f).read_bytes() for f in before} == before

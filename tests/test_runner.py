@@ -239,6 +239,38 @@ def test_a_run_without_out_goes_to_a_local_folder_not_a_committed_store(
     assert not (tmp_path / "results" / name).exists()
 
 
+def test_runs_of_other_seeds_write_into_one_store_side_by_side(tmp_path: Path) -> None:
+    """Two processes, one store, a seed each (a cluster's array jobs): both run, and neither waits."""
+    path, out = protocol_file(tmp_path), tmp_path / "out"
+    procs = [cli_process("run", str(path), "--seeds", s, "--workers", "1", "--out", str(out)) for s in ("0", "1")]
+    outputs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outputs
+    assert all("2 done, 0 already done, 0 failed" in o for o in outputs)
+    assert {t.status for t in store.scan(out)} == {"done"} and len(store.scan(out)) == 4
+
+
+def test_a_trial_another_run_holds_is_left_to_it_and_the_rest_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, out = protocol_file(tmp_path), tmp_path / "out"
+    args = ["run", str(path), "--out", str(out), "--workers", "2"]
+    held = ["fake_curriculum/seed-0", "fake_flat/seed-0"]
+    with store.trial_locks(out, held) as busy:  # seed 0 of both methods: another run's
+        assert busy == {}
+        assert cli.main(args) == 0
+        assert [p.name for p in (out / "fake_flat/seed-0").iterdir()] == [".lock"]  # untouched
+    printed = capsys.readouterr().out
+    holder = f"{socket.gethostname()} {os.getpid()}"
+    assert "2 done, 0 already done, 0 failed, 2 left to another run writing them" in printed
+    assert f"  elsewhere fake_flat seed 0: run by host pid {holder}" in printed
+    assert {(t.method, t.seed) for t in store.scan(out) if t.status == "done"} == {
+        ("fake_curriculum", 1),
+        ("fake_flat", 1),
+    }
+    assert cli.main(args) == 0  # released: the rerun runs them and skips the others
+    assert "2 done, 2 already done, 0 failed" in capsys.readouterr().out
+
+
 def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = protocol_file(tmp_path, **{"final_gain = 0.9": "fail_at_step = 200"})
     out = tmp_path / "out"
