@@ -128,9 +128,11 @@ def _saved_state(folder: Path) -> bool:
 
 def run(trials: Sequence[Trial], options: RunOptions, progress_stream: IO[str] | None = None) -> Summary:
     """Run every trial of ``trials`` that is not done yet; see the module docstring."""
-    with store.trial_locks(options.out, [t.relpath for t in trials]) as busy:
-        elsewhere = [t for t in trials if t.relpath in busy]
-        todo, done = pending([t for t in trials if t.relpath not in busy], options.out)
+    todo, done = pending(trials, options.out)  # done trials are only read: they are neither locked nor written
+    with store.trial_locks(options.out, [t.relpath for t in todo]) as busy:
+        elsewhere = [t for t in todo if t.relpath in busy]
+        todo, finished = pending([t for t in todo if t.relpath not in busy], options.out)  # again, under the lock
+        done += finished
         if elsewhere and not todo:
             holders = ", ".join(sorted(set(busy.values())))
             raise store.FolderBusy(

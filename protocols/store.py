@@ -270,6 +270,41 @@ def _holder(handle: IO[str]) -> str:
     return handle.read().strip() or "unknown"
 
 
+def _lock(folder: Path) -> tuple[IO[str] | None, str]:
+    """Lock ``folder``'s ``.lock`` without waiting: (the open file holding the lock, "") or (None, its holder's
+    "host pid"). Retried where the file was replaced meanwhile (a run that made the folder removed it), so the
+    lock held is always the one at the path.
+
+    :raises ValueError: where the filesystem has no ``flock`` (some cluster mounts): one line saying so.
+    """
+    while True:
+        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            handle: IO[str] = (folder / LOCK_FILE).open("a+")  # not "w": the holder's "host pid" line stays
+        except FileNotFoundError:  # the folder went between mkdir and open
+            continue
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(handle)
+            handle.close()
+            return None, holder
+        except OSError as exc:
+            handle.close()
+            if not (folder / LOCK_FILE).stat().st_size:  # made just now by the open: nothing to leave behind
+                (folder / LOCK_FILE).unlink()
+            raise ValueError(
+                f"{folder}: this filesystem does not lock files (flock: {exc.strerror}); use an --out on one that does"
+            ) from None
+        try:
+            same = os.fstat(handle.fileno()).st_ino == os.stat(folder / LOCK_FILE).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            return handle, ""
+        handle.close()
+
+
 @contextlib.contextmanager
 def trial_locks(root: Path, relpaths: Sequence[str | Path]) -> Iterator[dict[Path, str]]:
     """Hold an exclusive lock on each trial folder ``root/RELPATH`` (its ``.lock``) that no other live process
@@ -278,8 +313,10 @@ def trial_locks(root: Path, relpaths: Sequence[str | Path]) -> Iterator[dict[Pat
     ``kill -9``. So runs of other methods or seeds write into one store side by side (a cluster's array
     jobs, two shells), and a second run of the same trials finds them held.
 
-    Folders made here that the run left holding nothing but the lock (a run refused on bad input, or with
-    nothing to do) are removed again, up to ``root``.
+    Folders made here that the run left holding nothing but the lock (a run with nothing to do, or stopped
+    before it queued its trials) are removed again, up to ``root``.
+
+    :raises ValueError: where the filesystem cannot lock files.
     """
     paths = [Path(r) for r in relpaths]
     candidates = [root, *(root / r.parent for r in paths), *(root / r for r in paths)]
@@ -288,14 +325,9 @@ def trial_locks(root: Path, relpaths: Sequence[str | Path]) -> Iterator[dict[Pat
     busy: dict[Path, str] = {}
     try:
         for relpath in paths:
-            folder = root / relpath
-            folder.mkdir(parents=True, exist_ok=True)
-            handle: IO[str] = (folder / LOCK_FILE).open("a+")  # not "w": the holder's "host pid" line stays
-            try:
-                fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                busy[relpath] = _holder(handle)
-                handle.close()
+            handle, holder = _lock(root / relpath)
+            if handle is None:
+                busy[relpath] = holder
                 continue
             handles[relpath] = handle
             handle.truncate(0)

@@ -293,7 +293,9 @@ def test_tatd_train_resumes_its_trial_and_a_warm_start_names_it(
     before = {f: (folder / f).read_bytes() for f in (store.TRIAL_FILE, store.EVALS_FILE)}
     with store.trial_locks(tmp_path, [trial.relpath]):  # a run still writing it: a second run is refused, untouched
         assert main(args) == 2
-    assert f"pid: {socket.gethostname()} {os.getpid()}) is writing here" in capsys.readouterr().err
+    assert f"pid: {socket.gethostname()} {os.getpid()}) is writing the trials left to run here (1)" in (
+        capsys.readouterr().err
+    )
     assert {f: (folder / f).read_bytes() for f in before} == before
 
     assert main(args) == 0  # the same command resumes it

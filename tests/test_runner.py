@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import os
@@ -240,13 +241,35 @@ def test_a_run_without_out_goes_to_a_local_folder_not_a_committed_store(
 
 
 def test_runs_of_other_seeds_write_into_one_store_side_by_side(tmp_path: Path) -> None:
-    """Two processes, one store, a seed each (a cluster's array jobs): both run, and neither waits."""
-    path, out = protocol_file(tmp_path), tmp_path / "out"
-    procs = [cli_process("run", str(path), "--seeds", s, "--workers", "1", "--out", str(out)) for s in ("0", "1")]
-    outputs = [p.communicate(timeout=600)[0] for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], outputs
-    assert all("2 done, 0 already done, 0 failed" in o for o in outputs)
-    assert {t.status for t in store.scan(out)} == {"done"} and len(store.scan(out)) == 4
+    """Two processes, one store, a seed each (a cluster's array jobs): the second runs while the first does."""
+    path = protocol_file(tmp_path, **{"final_gain = 0.9": "final_gain = 0.9\nsleep_s = 30.0"})
+    out = tmp_path / "out"
+    first = cli_process("run", str(path), "--methods", "fake_flat", "--seeds", "0", "--workers", "1", "--out", str(out))
+    try:
+        wait_for(lambda: store.trial_state(out / "fake_flat/seed-0").status == "running")
+        args = ("--methods", "fake_curriculum", "--seeds", "1", "--workers", "1", "--out", str(out))
+        second = cli_process("run", str(path), *args)
+        printed = second.communicate(timeout=600)[0]
+        assert second.returncode == 0 and "1 done, 0 already done, 0 failed" in printed, printed
+        assert first.poll() is None  # fake_flat seed 0 (30 s a checkpoint) still runs beside it
+    finally:
+        first.kill()
+        first.wait()
+    assert store.trial_state(out / "fake_curriculum/seed-1").status == "done"
+
+
+def test_a_store_on_a_filesystem_without_locks_is_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    def no_locks(fd: int, operation: int) -> None:
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(store.fcntl, "flock", no_locks)
+    out = tmp_path / "out"
+    assert cli.main(["run", str(protocol_file(tmp_path)), "--out", str(out), "--seeds", "0", "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tatd run: error: ") and "does not lock files (flock: No locks available)" in err
+    assert err.count("\n") == 1 and not out.exists()
 
 
 def test_a_trial_another_run_holds_is_left_to_it_and_the_rest_run(
@@ -269,6 +292,9 @@ def test_a_trial_another_run_holds_is_left_to_it_and_the_rest_run(
     }
     assert cli.main(args) == 0  # released: the rerun runs them and skips the others
     assert "2 done, 2 already done, 0 failed" in capsys.readouterr().out
+    with store.trial_locks(out, held):  # a run that finished them and goes on with others: done is done
+        assert cli.main(args) == 0
+    assert "0 done, 4 already done, 0 failed" in capsys.readouterr().out
 
 
 def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
