@@ -250,6 +250,19 @@ def tensorboard_scalars(row: Mapping[str, Any]) -> dict[str, float]:
     return out
 
 
+def checkpoint_line(row: Mapping[str, Any], eval_delta: float) -> str:
+    """train.log's line for one checkpoint: success at the nominal delta on the evaluation task and on the
+    stage, then, where a curriculum trains at another delta, the stage's success at that delta (the
+    number the curriculum steps on)."""
+    line = (
+        f"step {row['step']}: success {row['success']:.3f} at {eval_delta * 100:g} cm "
+        f"(stage {row['stage']}: {row['success_stage']:.3f}"
+    )
+    if "success_delta_stage" in row and float(row["delta"]) != eval_delta:
+        line += f"; at its training delta {float(row['delta']) * 100:g} cm: {row['success_delta_stage']:.3f}"
+    return line + ")"
+
+
 def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -> Any:
     from methods.base import Budget
     from protocols.evaluation import CheckpointEvaluator
@@ -290,11 +303,7 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
             for tag, value in tensorboard_scalars(row).items():
                 board.record(tag, value)
             board.dump(row["step"])
-        print(
-            f"step {row['step']}: success {row['success']:.3f} (stage {row['stage']} at "
-            f"{row['delta']:.4f}: {row['success_stage']:.3f})",
-            flush=True,
-        )
+        print(checkpoint_line(row, trial.eval_delta), flush=True)
         return row
 
     def on_checkpoint(step: int, policy: Any, extras: Mapping[str, Any]) -> dict[str, float]:

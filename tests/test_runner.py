@@ -220,13 +220,26 @@ def test_local_run_stores_everything_and_resume_skips(tmp_path: Path) -> None:
     assert [r["stage"] for r in rows] == ["A1", "A2", "T", "T"]
     assert float(rows[2]["delta"]) == pytest.approx(0.0275)  # stage T halfway through its difficulty ramp
     assert float(rows[-1]["success"]) >= float(rows[0]["success"])
-    assert "step 400: success" in (out / "fake_curriculum/seed-0/train.log").read_text()
+    log = (out / "fake_curriculum/seed-0/train.log").read_text()
+    assert "step 400: success" in log and "step 300: success" in log
+    assert "at its training delta 2.75 cm" in log  # stage T's ramp: the stage's success at the delta it trains at
     assert not list(out.rglob(".*.tmp"))  # no leftovers of atomic writes
     assert sorted(starts(marker)) == ["fake_flat 0", "fake_flat 1"]
     # rerun: everything is skipped, nothing is retrained
     again = run(trials, RunOptions(out=out, workers=2, methods_module="fake_methods"))
     assert len(again.skipped) == 4 and not again.done
     assert len(starts(marker)) == 2
+
+
+def test_the_checkpoint_line_names_the_delta_of_each_success() -> None:
+    from protocols.worker import checkpoint_line
+
+    row = {"step": 950, "success": 0.0, "stage": "A1", "delta": 0.04, "success_stage": 0.06}
+    assert checkpoint_line(row, 0.005) == "step 950: success 0.000 at 0.5 cm (stage A1: 0.060)"
+    line = checkpoint_line({**row, "success_delta_stage": 0.56}, 0.005)
+    assert line == "step 950: success 0.000 at 0.5 cm (stage A1: 0.060; at its training delta 4 cm: 0.560)"
+    # a stage already at the nominal delta: the two numbers are one, printed once
+    assert "training delta" not in checkpoint_line({**row, "delta": 0.005, "success_delta_stage": 0.06}, 0.005)
 
 
 def test_a_run_without_out_goes_to_a_local_folder_not_a_committed_store(
