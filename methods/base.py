@@ -92,6 +92,17 @@ class TrainingInterrupted(Exception):
         """Folder of the saved state (inside the ``workdir`` given to ``train``)."""
 
 
+def without_temp_logs(model: Any) -> Any:
+    """``model`` (an SB3 algorithm) with a logger that writes nothing, where it has no TensorBoard folder and
+    prints nothing (``verbose`` 0): SB3's ``learn`` otherwise makes an empty ``SB3-<time>`` folder in the
+    system's temp folder at every call (one per trial, one per cycle in ``tatd bench``)."""
+    from stable_baselines3.common.logger import Logger
+
+    if model.tensorboard_log is None and not model.verbose:
+        model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
+
+
 class Method(abc.ABC):
     """A trainable method. Subclasses set ``name``, ``description`` and ``Config`` (a frozen dataclass)."""
 

@@ -21,7 +21,7 @@ import envs
 from envs import seeds
 from envs.levers import GraspedStart, PlacedStart
 from methods import state
-from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted
+from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted, without_temp_logs
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
 from methods.callbacks import ExplorationFollowsDelta, TrainingCallbacks
 from methods.core import HerDDPG, native_bf16
@@ -228,6 +228,7 @@ class HerFamilyMethod(Method):
             seed=seed,
             device="cpu",
         )
+        without_temp_logs(model)
         if cfg.goal_norm == "workspace":
             model.normalizer.goal = FixedMeanStd(*reward_env.goal_workspace())
             model.normalizer.apply(model.policy)

@@ -15,7 +15,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs
 from methods import checks
-from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy
+from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, without_temp_logs
 from methods.callbacks import TrainingCallbacks
 from methods.her_family import horizon
 from methods.network import GoalNormalizer, policy_kwargs
@@ -131,6 +131,7 @@ class PPOMethod(Method):
             seed=seed,
             device="cpu",
         )
+        without_temp_logs(model)
         training = TrainingCallbacks(
             budget.eval_interval, on_checkpoint, task=task, before=[NormalizerCallback(cfg.norm_eps)]
         )

@@ -277,6 +277,7 @@ def stock_path(n_envs: int, seed: int) -> Row:
     from stable_baselines3.common.noise import NormalActionNoise
 
     import envs  # noqa: F401  (registers TwoCube-*-v0)
+    from methods.base import without_temp_logs
 
     H = horizon()
     env = make_vec_env(ENV_ID, n_envs=n_envs, seed=seed)
@@ -298,6 +299,7 @@ def stock_path(n_envs: int, seed: int) -> Row:
         seed=seed,
         device="cpu",
     )
+    without_temp_logs(model)
     timers = Timers()
     timers.patch(model, "collect_rollouts", "collection")
     timers.patch(model, "train", "train")

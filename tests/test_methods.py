@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -40,8 +41,12 @@ def _obs(seed: int = 3) -> dict[str, np.ndarray]:
 
 
 @pytest.mark.parametrize("name", list(methods.REGISTRY))
-def test_every_method_trains_a_step_and_acts_in_bounds(name: str) -> None:
+def test_every_method_trains_a_step_and_acts_in_bounds(
+    name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # SB3's logger would make its folders here
     method, policy, calls = _train(name)
+    assert not list(tmp_path.glob("SB3-*"))  # no empty SB3-<time> folder left by learn()
     assert method.model._n_updates >= 1  # type: ignore[attr-defined]
     assert [s for s, _ in calls] == [150, 300]  # the runner is handed the policy at each interval
     assert all("stage" in e and "delta" in e for _, e in calls)
