@@ -349,9 +349,11 @@ def test_sigterm_to_the_runner_stops_its_trials_with_their_state_and_the_rerun_r
     old = "total_steps = 450\nstage_steps = { A1 = 150, A2 = 150, T = 150 }"
     assert old in protocol
     path = tmp_path / "long.toml"
-    longer = protocol.replace(old, "total_steps = 30000\nstage_steps = { A1 = 10000, A2 = 10000, T = 10000 }")
+    # long enough that the SIGTERM after the first checkpoint (600) comes well before the end; the rerun
+    # trains the rest (at 30000 steps this was the suite's slowest test: 524 s beside two trainings)
+    longer = protocol.replace(old, "total_steps = 6000\nstage_steps = { A1 = 2000, A2 = 2000, T = 2000 }")
     assert "interval = 150\n" in longer
-    path.write_text(longer.replace("interval = 150\n", "interval = 3000\n"))
+    path.write_text(longer.replace("interval = 150\n", "interval = 600\n"))
     out = tmp_path / "out"
     command = [sys.executable, "-m", "protocols.cli", "run", str(path), "--methods", "tatd_her", "--out", str(out)]
     env = {**os.environ, "TATD_METHODS_MODULE": "methods"}
@@ -375,7 +377,7 @@ def test_sigterm_to_the_runner_stops_its_trials_with_their_state_and_the_rerun_r
     record = json.loads((folder / store.TRIAL_FILE).read_text())
     assert record["status"] == "done" and record["resumed_at_step"] == saved["step"] and record["attempt"] == 2
     steps = [int(r["step"]) for r in store.read_evals(evals)]
-    assert steps == sorted(set(steps)) and steps[-1] == 30000
+    assert steps == sorted(set(steps)) and steps[-1] == 6000
 
 
 def test_probe_rewards_recomputes_an_arm_s_sampled_rewards_at_each_delta_on_a_saved_buffer(tmp_path: Path) -> None:
