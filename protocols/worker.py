@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import json
+import math
 import numbers
 import os
 import platform
@@ -258,7 +259,7 @@ def checkpoint_line(row: Mapping[str, Any], eval_delta: float) -> str:
         f"step {row['step']}: success {row['success']:.3f} at {eval_delta * 100:g} cm "
         f"(stage {row['stage']}: {row['success_stage']:.3f}"
     )
-    if "success_delta_stage" in row and float(row["delta"]) != eval_delta:
+    if "success_delta_stage" in row and not math.isclose(float(row["delta"]), eval_delta, abs_tol=1e-6):
         line += f"; at its training delta {float(row['delta']) * 100:g} cm: {row['success_delta_stage']:.3f}"
     return line + ")"
 

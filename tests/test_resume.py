@@ -361,14 +361,14 @@ def test_sigterm_to_the_runner_stops_its_trials_with_their_state_and_the_rerun_r
     evals = out / "tatd_her" / "seed-0" / store.EVALS_FILE
     deadline = time.time() + 300
     while not store.read_evals(evals) and time.time() < deadline and runner.poll() is None:
-        time.sleep(0.5)
+        time.sleep(0.1)
     assert store.read_evals(evals), "no first checkpoint"
     runner.send_signal(signal.SIGTERM)  # as a scheduler preempting the job does
     output, _ = runner.communicate(timeout=300)
     assert runner.returncode == 130, output
     folder = evals.parent
     saved = state.saved_progress(folder / "work")
-    assert saved is not None and saved["step"] >= 150, output
+    assert saved is not None and 600 <= saved["step"] < 6000, output  # stopped between the checkpoint and the end
     record = json.loads((folder / store.TRIAL_FILE).read_text())
     assert record["status"] == "interrupted" and record["saved_state"]["step"] == saved["step"], record
 
