@@ -213,6 +213,25 @@ def warm_start(model: Any, source: str | Path) -> None:
     model.lineage = _lineage(path, progress)
 
 
+def load_policy(model: Any, source: str | Path) -> int:
+    """Give a freshly built ``model`` the networks and normaliser of the state saved in ``source`` (a
+    ``state/`` folder or the folder holding one), for probes of a stage's policy: no replay buffer or
+    optimiser state is read. Returns the state's step.
+
+    :raises FileNotFoundError: when ``source`` holds no saved state.
+    :raises ValueError: when the state's networks do not fit the model's.
+    """
+    path, progress = _source(source)
+    params = {k: v for k, v in th.load(path / "params.pt", weights_only=False).items() if k == "policy"}
+    try:
+        model.set_parameters(params, exact_match=False, device="cpu")
+    except (RuntimeError, ValueError, KeyError) as error:
+        raise ValueError(f"the state in {path} does not fit this model: {error}") from error
+    model.normalizer = progress["normalizer"]
+    model.normalizer.apply(model.policy)
+    return int(progress["num_timesteps"])
+
+
 def _source(source: str | Path) -> tuple[Path, dict[str, Any]]:
     """The saved state in ``source`` (a ``state/`` folder or the folder holding one) and its progress."""
     path = Path(source) if (Path(source) / "progress.pkl").exists() else _saved(source)

@@ -4,7 +4,8 @@ so that the report only reads (``tatd probe ...``).
 - ``tatd probe film STORE``: frames of the best finished TATD-HER trial's policy on its evaluation task,
   stored as ``filmstrip.npz`` in its trial folder; the report shows them (cf. Fig. 1(b)).
 - ``tatd probe episodes ENV FOLDER``: one row per evaluation episode of a Fetch policy (``episodes.csv``).
-- ``tatd probe cubes FOLDER...``: a two-cube policy on A1 goals, A2 goals and placed starts (``probe.csv``).
+- ``tatd probe cubes FOLDER...``: a two-cube policy on A1, A2 and T goals and placed starts (``probe.csv``);
+  saved states (stage snapshots) with ``--protocol P --arm A --out CSV``.
 - ``tatd probe goals STATE... --out CSV``: how T's air targets normalise under saved states' goal statistics.
 - ``tatd probe hold --out CSV``: how long a cube held in the air survives the core's exploration noise.
 - ``tatd probe rewards PROTOCOL ARM STATE... --out CSV``: which replayed samples the training sampler rewards,
@@ -178,9 +179,17 @@ def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = Non
     return pd.DataFrame(rows)
 
 
-PROBES = (("A1 goals", "A1", 0.0), ("A2 goals", "A2", 0.0), ("A2, cube 1 placed", "A2", 1.0))
-"""The probe's conditions: (name, task, placed_start). The A1 and A2 episodes share cube layouts and cube 1's
-target (a seed draws one layout for every task); only cube 2's target differs: its start in A1."""
+PROBES = (
+    ("A1 goals", "A1", 0.0),
+    ("A2 goals", "A2", 0.0),
+    ("A2, cube 1 placed", "A2", 1.0),
+    ("T goals", "T", 0.0),
+    ("T, cube 1 placed", "T", 1.0),
+)
+"""The probe's conditions: (name, task, placed_start). The episodes of every task share cube layouts and cube
+1's target (a seed draws one layout for every task); only cube 2's target differs: its start in A1, on the
+table in A2, in the air in T. So A2 against T goals tells whether an air target for cube 2 alone changes
+what the policy does with cube 1 (the A2 -> T switch)."""
 
 HELD = 0.03
 """Cube 1 counts as held at the end when it is within 3 cm of the grip point with the fingers closed on it."""
@@ -197,7 +206,8 @@ def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
     """A two-cube policy on the same episodes under :data:`PROBES`, through the evaluation routine, one row
     each: success at 0.5 cm, cube 1 on its target (< 0.5 cm) and held at the last step, cube 2's median final
     distance and share moved. Tells whether a policy that leaves cube 1 off its target on A2 goals has lost
-    the skill (it fails on A1 goals too) or withholds it when cube 2 has to move. A diagnostic, never a score."""
+    the skill (it fails on A1 goals too) or withholds it when cube 2 has to move, and whether it withholds it
+    when cube 2's target is in the air (T goals). A diagnostic, never a score."""
     from functools import partial
 
     import pandas as pd
@@ -414,6 +424,44 @@ AIR = 0.02
 """A goal slice this far above the table is an air goal (m)."""
 
 
+def _arm_builder(protocol: Path, arm: str) -> Any:
+    """A function building a fresh model of ``arm`` (a method of ``protocol``, as its first seed's trial,
+    without its warm start), for probes of saved states that arm's runs wrote.
+
+    :raises FileNotFoundError: when ``protocol`` does not exist.
+    :raises ValueError: when the protocol is bad or has no method ``arm``.
+    """
+    import methods
+    from methods.base import Budget
+    from protocols.spec import load_protocol
+    from protocols.trials import expand
+
+    spec = load_protocol(protocol)
+    trials = [t for t in expand(spec, seeds=[spec.seeds[0]]) if t.method == arm]
+    if not trials:
+        raise ValueError(f"{protocol} has no method {arm!r}")
+    trial = trials[0]
+    overrides = {k: v for k, v in trial.overrides.items() if k != "init_from"}
+    method: Any = methods.make_method(trial.registry_name, overrides)
+    budget = Budget(trial.total_steps, trial.eval_interval, dict(trial.stage_steps))
+    return lambda: method.build(trial.task, budget, trial.seed, None)[0]
+
+
+def state_policy(protocol: Path, arm: str, source: Path) -> Any:
+    """The policy saved in the training state ``source`` (a stage snapshot or a run's ``state/``) of a run of
+    ``arm`` of ``protocol``, with the normaliser it was trained with: a stage's policy to probe.
+
+    :raises FileNotFoundError: when ``protocol`` or the state does not exist.
+    :raises ValueError: when the protocol is bad, has no ``arm``, or the state does not fit its networks.
+    """
+    from methods import state
+    from methods.policy import SB3Policy
+
+    model = _arm_builder(protocol, arm)()
+    state.load_policy(model, source)
+    return SB3Policy(model.policy)
+
+
 def rewarded(
     protocol: Path,
     arm: str,
@@ -432,23 +480,12 @@ def rewarded(
     import pandas as pd
     import torch as th
 
-    import methods
     from methods import state
-    from methods.base import Budget
-    from protocols.spec import load_protocol
-    from protocols.trials import expand
 
-    spec = load_protocol(protocol)
-    trials = [t for t in expand(spec, seeds=[spec.seeds[0]]) if t.method == arm]
-    if not trials:
-        raise ValueError(f"{protocol} has no method {arm!r}")
-    trial = trials[0]
-    overrides = {k: v for k, v in trial.overrides.items() if k != "init_from"}
-    method: Any = methods.make_method(trial.registry_name, overrides)
-    budget = Budget(trial.total_steps, trial.eval_interval, dict(trial.stage_steps))
+    build = _arm_builder(protocol, arm)
     rows = []
     for source in sources:
-        model, _ = method.build(trial.task, budget, trial.seed, None)
+        model = build()
         state.warm_start(model, source)
         envs_ = [e.unwrapped for e in model.env.envs]
         table = float(envs_[0].height_offset)
@@ -492,9 +529,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("folder", type=Path, help="a trial folder (or an old tatd train run folder)")
     p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
     p.set_defaults(func=cmd_episodes)
-    p = kinds.add_parser("cubes", help="two-cube policies on A1 goals, A2 goals and placed starts (probe.csv)")
-    p.add_argument("folders", type=Path, nargs="+")
+    p = kinds.add_parser("cubes", help="two-cube policies on A1, A2 and T goals and placed starts (probe.csv)")
+    p.add_argument("folders", type=Path, nargs="+", help="trial folders, or saved states (with --protocol, --arm)")
     p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
+    p.add_argument("--protocol", type=Path, default=None, help="the protocol whose runs saved the states")
+    p.add_argument("--arm", default=None, help="the protocol's method whose runs saved the states")
+    p.add_argument("--out", type=Path, default=None, help="one CSV for all sources (default: probe.csv in each)")
     p.set_defaults(func=cmd_cubes)
     p = kinds.add_parser("goals", help="how T's air targets normalise under saved states' goal statistics")
     p.add_argument("states", type=Path, nargs="+", help="saved training states (state/ or the folder holding one)")
@@ -546,13 +586,44 @@ def cmd_episodes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _is_trial(folder: Path) -> bool:
+    """Whether ``folder`` is a trial (or old run) folder holding a policy, not a saved training state."""
+    return (folder / store.TRIAL_FILE).exists() or (folder / "policy.pt").exists()
+
+
 def cmd_cubes(args: argparse.Namespace) -> int:
+    import pandas as pd
+
     from methods.policy import SB3Policy
 
-    for folder in args.folders:
-        table = cubes(SB3Policy.load(_policy_file(folder)), seed=_episode_seed(folder, args.seed))
-        store.atomic_write_text(folder / CUBES_FILE, table.to_csv(index=False))
-        print(f"{folder.name} ({folder / CUBES_FILE}):\n{table.round(3).to_string(index=False)}")
+    states = [f for f in args.folders if not _is_trial(f)]
+    if states and (args.protocol is None or args.arm is None or args.out is None):
+        print(
+            f"tatd probe cubes: {states[0]} is no trial folder; a saved state needs --protocol, --arm and --out",
+            file=sys.stderr,
+        )
+        return 2
+    try:  # every policy loaded first: a bad source, protocol or arm runs nothing and writes nothing
+        policies = [
+            (f, SB3Policy.load(_policy_file(f)), _episode_seed(f, args.seed))
+            if _is_trial(f)
+            else (f, state_policy(args.protocol, args.arm, f), EVAL_SEED if args.seed is None else args.seed)
+            for f in args.folders
+        ]
+    except (FileNotFoundError, ValueError) as error:
+        print(f"tatd probe cubes: {error}", file=sys.stderr)
+        return 2
+    tables = []
+    for folder, policy, seed in policies:
+        table = cubes(policy, seed=seed)
+        print(f"{folder}:\n{table.round(3).to_string(index=False)}")
+        if args.out is None:
+            store.atomic_write_text(folder / CUBES_FILE, table.to_csv(index=False))
+            print(f"stored in {folder / CUBES_FILE}")
+        tables.append(table.assign(source=str(folder), seed=seed))
+    if args.out is not None:
+        store.atomic_write_text(args.out, pd.concat(tables).to_csv(index=False))
+        print(f"stored in {args.out}")
     return 0
 
 

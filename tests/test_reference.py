@@ -110,16 +110,19 @@ def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path
     assert pd.read_csv(trial / EPISODES_FILE)["final_distance"].tolist() != stored["final_distance"].tolist()
 
 
-def test_probe_tells_the_three_conditions_apart() -> None:
+def test_probe_tells_the_five_conditions_apart() -> None:
     from protocols.probes import PROBES, cubes
 
     table = cubes(Still(), n=12).set_index("probe")
     assert table.index.tolist() == [name for name, _, _ in PROBES]
     assert (table["success"] == 0.0).all() and (table["cube1_held"] == 0.0).all()
     assert (table["moved_cube2"] == 0.0).all()  # a still arm touches nothing
-    assert table.loc["A2, cube 1 placed", "cube1_placed"] == 1.0  # placed, and left there
-    assert table.loc["A1 goals", "cube1_placed"] == table.loc["A2 goals", "cube1_placed"] == 0.0  # 8 cm away
+    for placed in ("A2, cube 1 placed", "T, cube 1 placed"):
+        assert table.loc[placed, "cube1_placed"] == 1.0  # placed, and left there
+    for unplaced in ("A1 goals", "A2 goals", "T goals"):
+        assert table.loc[unplaced, "cube1_placed"] == 0.0  # 8 cm away
     assert table.loc["A1 goals", "dist_cube2"] < 1e-6 and table.loc["A2 goals", "dist_cube2"] > 0.08
+    assert table.loc["T goals", "dist_cube2"] > table.loc["A2 goals", "dist_cube2"]  # the same layout, lifted
 
 
 def test_place_probe_follows_each_episode_s_cubes_by_its_seed(tmp_path: Path) -> None:

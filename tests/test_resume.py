@@ -380,25 +380,55 @@ def test_sigterm_to_the_runner_stops_its_trials_with_their_state_and_the_rerun_r
     assert steps == sorted(set(steps)) and steps[-1] == 6000
 
 
-def test_probe_rewards_recomputes_an_arm_s_sampled_rewards_at_each_delta_on_a_saved_buffer(tmp_path: Path) -> None:
-    """`tatd probe rewards`: the arm's sampler on a saved T state's buffer. At a delta of 1 m every sample is
-    rewarded, air goals (T's real ones) and table ones alike; at 0.5 cm fewer are; a wrong arm writes nothing."""
-    from protocols import probes
-
+def _t_arm_snapshot(tmp_path: Path) -> tuple[Path, Path, Any]:
+    """A tiny TATD-HER run on T alone with stage snapshots, and a protocol whose method ``arm`` it is: the
+    protocol, T's snapshot (taken where the run ends) and the run's policy."""
     settings = {**TINY, "stages": ("T",), "stage_snapshots": True}
     work = tmp_path / "run"
-    methods.make_method("tatd_her", settings).train("T", Budget(600, 300), 0, workdir=work)
+    trained = methods.make_method("tatd_her", settings).train("T", Budget(600, 300), 0, workdir=work)
     arm = "\n".join(f"{k} = {json.dumps(list(v) if isinstance(v, tuple) else v)}" for k, v in settings.items())
     protocol = tmp_path / "p.toml"
     protocol.write_text(
         'name = "p"\ntask = "T"\nseeds = [0]\n[budget]\ntotal_steps = 600\n[eval]\ninterval = 300\n'
         f'[methods.arm]\nmethod = "tatd_her"\n{arm}\n'
     )
-    state_dir = work / state.SNAPSHOTS / "T"
+    return protocol, work / state.SNAPSHOTS / "T", trained
+
+
+def test_probe_rewards_recomputes_an_arm_s_sampled_rewards_at_each_delta_on_a_saved_buffer(tmp_path: Path) -> None:
+    """`tatd probe rewards`: the arm's sampler on a saved T state's buffer. At a delta of 1 m every sample is
+    rewarded, air goals (T's real ones) and table ones alike; at 0.5 cm fewer are; a wrong arm writes nothing."""
+    from protocols import probes
+
+    protocol, state_dir, _ = _t_arm_snapshot(tmp_path)
     table = probes.rewarded(protocol, "arm", [state_dir], deltas=(1.0, 0.005), batches=2, batch_size=64)
     loose, tight = table.iloc[0], table.iloc[1]
     assert loose["air_goal_share"] > 0.2 and loose["air_goals_rewarded"] == loose["table_goals_rewarded"] == 1.0
     assert tight["air_goals_rewarded"] < 1.0 and tight["samples"] == 128
     out = tmp_path / "rewards.csv"
     assert cli.main(["probe", "rewards", str(protocol), "nope", str(state_dir), "--out", str(out)]) == 2
+    assert not out.exists()
+
+
+def test_probe_cubes_reads_a_stage_s_policy_from_its_snapshot(tmp_path: Path) -> None:
+    """`tatd probe cubes --protocol P --arm A STATE`: a stage snapshot's policy, networks and normaliser, acts
+    as the run's policy at that point (the run ends where the snapshot is taken), not as a fresh model; a
+    state without the protocol and arm, or with an arm the protocol lacks, writes nothing."""
+    from envs import make_env
+    from methods.policy import SB3Policy
+    from protocols import probes
+
+    protocol, snapshot, trained = _t_arm_snapshot(tmp_path)
+    env = make_env("T")
+    obs = [env.reset(seed=s)[0] for s in range(5)]
+    env.close()
+    ours = np.stack([probes.state_policy(protocol, "arm", snapshot).act(o) for o in obs])
+    np.testing.assert_allclose(ours, np.stack([trained.act(o) for o in obs]), atol=1e-6)
+    untrained = SB3Policy(probes._arm_builder(protocol, "arm")().policy)
+    assert not np.allclose(ours, np.stack([untrained.act(o) for o in obs]), atol=1e-3)
+    out = tmp_path / "cubes.csv"
+    assert cli.main(["probe", "cubes", str(snapshot), "--out", str(out)]) == 2
+    assert (
+        cli.main(["probe", "cubes", str(snapshot), "--protocol", str(protocol), "--arm", "no", "--out", str(out)]) == 2
+    )
     assert not out.exists()
