@@ -222,10 +222,10 @@ def load_policy(model: Any, source: str | Path) -> int:
     :raises ValueError: when the state's networks do not fit the model's.
     """
     path, progress = _source(source)
-    params = {k: v for k, v in th.load(path / "params.pt", weights_only=False).items() if k == "policy"}
-    try:
-        model.set_parameters(params, exact_match=False, device="cpu")
-    except (RuntimeError, ValueError, KeyError) as error:
+    params = th.load(path / "params.pt", weights_only=False)
+    try:  # strict: a key missing or left over would keep a fresh network beside the saved normaliser
+        model.policy.load_state_dict(params["policy"], strict=True)
+    except (RuntimeError, KeyError) as error:
         raise ValueError(f"the state in {path} does not fit this model: {error}") from error
     model.normalizer = progress["normalizer"]
     model.normalizer.apply(model.policy)

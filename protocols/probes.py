@@ -27,6 +27,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from protocols import store
@@ -186,41 +187,57 @@ PROBES = (
     ("T goals", "T", 0.0),
     ("T, cube 1 placed", "T", 1.0),
 )
-"""The probe's conditions: (name, task, placed_start). The episodes of every task share cube layouts and cube
-1's target (a seed draws one layout for every task); only cube 2's target differs: its start in A1, on the
-table in A2, in the air in T. So A2 against T goals tells whether an air target for cube 2 alone changes
-what the policy does with cube 1 (the A2 -> T switch)."""
+"""The probe's conditions: (name, task, placed_start). The A2 and T episodes share cube layouts and both
+targets' table positions: a T episode is its A2 twin with cube 2's target lifted into the air
+(:class:`LiftedTarget`), so A2 against T goals tells whether an air target for cube 2 alone changes what the
+policy does with cube 1 (the A2 -> T switch). A1's episodes are A1's own resets: cube 2's target is its start,
+and in about half of them the cubes and cube 1's target differ from A2's (A1 keeps three points 8 cm apart,
+not four, so it accepts layouts A2 redraws)."""
 
 HELD = 0.03
 """Cube 1 counts as held at the end when it is within 3 cm of the grip point with the fingers closed on it."""
 
 
-def _placed_env(probability: float, task: str) -> Any:
+class LiftedTarget(gym.Wrapper):
+    """An ``A2`` episode with cube 2's target lifted by a height drawn as ``T`` draws one (uniform over
+    ``AIR_HEIGHT``, from the reset's seed): T's goal on A2's layout. T's own reset cannot give that pairing:
+    its 8 cm rejection rule measures the lifted target, so it accepts layouts A2 redraws and the same seed
+    gives other cubes in about half the episodes. A probe's construction, never a training env."""
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        from envs.two_cube import AIR_HEIGHT
+
+        _, info = self.env.reset(**kwargs)
+        base: Any = self.env.unwrapped
+        base.goal[5] += np.random.default_rng(kwargs.get("seed")).uniform(*AIR_HEIGHT)
+        return base._get_obs(), info
+
+
+def _probe_env(task: str, placed: float) -> Any:
+    """The env of a :data:`PROBES` condition (``task`` ``"T"``: an A2 env under :class:`LiftedTarget`)."""
     from envs import make_env
     from envs.levers import PlacedStart
 
-    return PlacedStart(make_env(task), probability)
+    env = LiftedTarget(make_env("A2")) if task == "T" else make_env(task)
+    return PlacedStart(env, placed) if placed else env
 
 
 def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
-    """A two-cube policy on the same episodes under :data:`PROBES`, through the evaluation routine, one row
+    """A two-cube policy on the episodes of :data:`PROBES`, through the evaluation routine, one row
     each: success at 0.5 cm, cube 1 on its target (< 0.5 cm) and held at the last step, cube 2's median final
     distance and share moved. Tells whether a policy that leaves cube 1 off its target on A2 goals has lost
     the skill (it fails on A1 goals too) or withholds it when cube 2 has to move, and whether it withholds it
     when cube 2's target is in the air (T goals). A diagnostic, never a score."""
-    from functools import partial
-
     import pandas as pd
 
-    from envs import NOMINAL_DELTA, make_env
+    from envs import NOMINAL_DELTA
     from envs.seeds import REFERENCE_EVAL
     from envs.two_cube import MOVED, OBS_CUBE1_REL_POS, OBS_GRIPPER_STATE
     from protocols.evaluation import Evaluator
 
     rows = []
     for name, task, placed in PROBES:
-        factory = partial(_placed_env, placed) if placed else make_env
-        evaluator = Evaluator(task, factory=factory)
+        evaluator = Evaluator(task, factory=lambda task, placed=placed: _probe_env(task, placed))
         try:
             records = evaluator.episodes(policy, n, REFERENCE_EVAL if seed is None else seed)
         finally:
@@ -447,9 +464,10 @@ def _arm_builder(protocol: Path, arm: str) -> Any:
     return lambda: method.build(trial.task, budget, trial.seed, None)[0]
 
 
-def state_policy(protocol: Path, arm: str, source: Path) -> Any:
+def state_policy(protocol: Path, arm: str, source: Path) -> tuple[Any, int]:
     """The policy saved in the training state ``source`` (a stage snapshot or a run's ``state/``) of a run of
-    ``arm`` of ``protocol``, with the normaliser it was trained with: a stage's policy to probe.
+    ``arm`` of ``protocol``, with the normaliser it was trained with, and the state's step: a stage's policy
+    to probe.
 
     :raises FileNotFoundError: when ``protocol`` or the state does not exist.
     :raises ValueError: when the protocol is bad, has no ``arm``, or the state does not fit its networks.
@@ -458,8 +476,8 @@ def state_policy(protocol: Path, arm: str, source: Path) -> Any:
     from methods.policy import SB3Policy
 
     model = _arm_builder(protocol, arm)()
-    state.load_policy(model, source)
-    return SB3Policy(model.policy)
+    step = state.load_policy(model, source)
+    return SB3Policy(model.policy), step
 
 
 def rewarded(
@@ -535,6 +553,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--protocol", type=Path, default=None, help="the protocol whose runs saved the states")
     p.add_argument("--arm", default=None, help="the protocol's method whose runs saved the states")
     p.add_argument("--out", type=Path, default=None, help="one CSV for all sources (default: probe.csv in each)")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per condition")
     p.set_defaults(func=cmd_cubes)
     p = kinds.add_parser("goals", help="how T's air targets normalise under saved states' goal statistics")
     p.add_argument("states", type=Path, nargs="+", help="saved training states (state/ or the folder holding one)")
@@ -597,6 +616,9 @@ def cmd_cubes(args: argparse.Namespace) -> int:
     from methods.policy import SB3Policy
 
     states = [f for f in args.folders if not _is_trial(f)]
+    if args.episodes < 1:
+        print("tatd probe cubes: --episodes must be >= 1", file=sys.stderr)
+        return 2
     if states and (args.protocol is None or args.arm is None or args.out is None):
         print(
             f"tatd probe cubes: {states[0]} is no trial folder; a saved state needs --protocol, --arm and --out",
@@ -605,22 +627,22 @@ def cmd_cubes(args: argparse.Namespace) -> int:
         return 2
     try:  # every policy loaded first: a bad source, protocol or arm runs nothing and writes nothing
         policies = [
-            (f, SB3Policy.load(_policy_file(f)), _episode_seed(f, args.seed))
+            (f, SB3Policy.load(_policy_file(f)), None, _episode_seed(f, args.seed))
             if _is_trial(f)
-            else (f, state_policy(args.protocol, args.arm, f), EVAL_SEED if args.seed is None else args.seed)
+            else (f, *state_policy(args.protocol, args.arm, f), EVAL_SEED if args.seed is None else args.seed)
             for f in args.folders
         ]
     except (FileNotFoundError, ValueError) as error:
         print(f"tatd probe cubes: {error}", file=sys.stderr)
         return 2
     tables = []
-    for folder, policy, seed in policies:
-        table = cubes(policy, seed=seed)
+    for folder, policy, step, seed in policies:
+        table = cubes(policy, n=args.episodes, seed=seed)
         print(f"{folder}:\n{table.round(3).to_string(index=False)}")
         if args.out is None:
             store.atomic_write_text(folder / CUBES_FILE, table.to_csv(index=False))
             print(f"stored in {folder / CUBES_FILE}")
-        tables.append(table.assign(source=str(folder), seed=seed))
+        tables.append(table.assign(source=str(folder), step=step, seed=seed))
     if args.out is not None:
         store.atomic_write_text(args.out, pd.concat(tables).to_csv(index=False))
         print(f"stored in {args.out}")

@@ -125,6 +125,27 @@ def test_probe_tells_the_five_conditions_apart() -> None:
     assert table.loc["T goals", "dist_cube2"] > table.loc["A2 goals", "dist_cube2"]  # the same layout, lifted
 
 
+def test_probe_s_t_goals_are_its_a2_episodes_with_cube_2_s_target_lifted() -> None:
+    """A "T goals" episode differs from its "A2 goals" twin (same seed) in cube 2's target height alone, by a
+    height T draws; a T reset of the same seed would give other cubes in about half the episodes."""
+    from envs import make_env
+    from envs.two_cube import AIR_HEIGHT
+    from protocols.probes import _probe_env
+
+    a2, t, t_own = _probe_env("A2", 0.0), _probe_env("T", 0.0), make_env("T")
+    other = 0
+    for seed in range(20):
+        twin, lifted = a2.reset(seed=seed)[0], t.reset(seed=seed)[0]
+        np.testing.assert_array_equal(twin["achieved_goal"], lifted["achieved_goal"])
+        np.testing.assert_array_equal(twin["desired_goal"][:5], lifted["desired_goal"][:5])
+        assert AIR_HEIGHT[0] <= lifted["desired_goal"][5] - twin["desired_goal"][5] <= AIR_HEIGHT[1]
+        assert lifted["desired_goal"][5] == t.unwrapped.goal[5]  # the env scores the lifted target
+        other += not np.array_equal(t_own.reset(seed=seed)[0]["achieved_goal"], twin["achieved_goal"])
+    assert other > 0  # why the probe lifts A2's targets instead of resetting T
+    for env in (a2, t, t_own):
+        env.close()
+
+
 def test_place_probe_follows_each_episode_s_cubes_by_its_seed(tmp_path: Path) -> None:
     """`tatd probe place`: under a still arm every cube stays where the episode's reset put it, so each
     row's distances are that reset's, across two evaluation batches (10 env copies, reused for episodes

@@ -422,13 +422,48 @@ def test_probe_cubes_reads_a_stage_s_policy_from_its_snapshot(tmp_path: Path) ->
     env = make_env("T")
     obs = [env.reset(seed=s)[0] for s in range(5)]
     env.close()
-    ours = np.stack([probes.state_policy(protocol, "arm", snapshot).act(o) for o in obs])
+    policy, step = probes.state_policy(protocol, "arm", snapshot)
+    ours = np.stack([policy.act(o) for o in obs])
     np.testing.assert_allclose(ours, np.stack([trained.act(o) for o in obs]), atol=1e-6)
     untrained = SB3Policy(probes._arm_builder(protocol, "arm")().policy)
     assert not np.allclose(ours, np.stack([untrained.act(o) for o in obs]), atol=1e-3)
+    assert step == state.saved_progress(snapshot)["step"] == 600  # type: ignore[index]
     out = tmp_path / "cubes.csv"
+    assert (
+        cli.main(
+            [
+                "probe",
+                "cubes",
+                str(snapshot),
+                "--protocol",
+                str(protocol),
+                "--arm",
+                "arm",
+                "--out",
+                str(out),
+                "--episodes",
+                "2",
+            ]
+        )
+        == 0
+    )
+    table = pd.read_csv(out)
+    assert table["probe"].tolist() == [name for name, _, _ in probes.PROBES]
+    assert (table["step"] == 600).all() and (table["source"] == str(snapshot)).all()
+    folder = tmp_path / "trial"  # a trial folder, no --out: its probe.csv beside its policy
+    trained.save(folder / "policy.pt")
+    assert cli.main(["probe", "cubes", str(folder), "--episodes", "2"]) == 0
+    assert len(pd.read_csv(folder / probes.CUBES_FILE)) == len(probes.PROBES)
+    out.unlink()
     assert cli.main(["probe", "cubes", str(snapshot), "--out", str(out)]) == 2
     assert (
         cli.main(["probe", "cubes", str(snapshot), "--protocol", str(protocol), "--arm", "no", "--out", str(out)]) == 2
+    )
+    (tmp_path / "empty").mkdir()
+    assert (
+        cli.main(
+            ["probe", "cubes", str(tmp_path / "empty"), "--protocol", str(protocol), "--arm", "arm", "--out", str(out)]
+        )
+        == 2
     )
     assert not out.exists()
