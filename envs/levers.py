@@ -8,7 +8,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from envs.two_cube import GRASPED_START_TASKS, PLACED_START_TASKS, TwoCubeEnv
+from envs.two_cube import AIR_HEIGHT, AIR_TARGET_TASKS, GRASPED_START_TASKS, PLACED_START_TASKS, TwoCubeEnv
 
 PLACED_CUBES = ("cube1", "either")
 """Which cube a placed start places (:class:`PlacedStart`'s ``cube``)."""
@@ -78,4 +78,19 @@ class GraspedStart(StartLever):
 
     def apply(self, base: TwoCubeEnv) -> bool:
         base.grasp(1)
+        return True
+
+
+class AirTarget(StartLever):
+    """With ``probability``, an ``A2`` episode has cube 2's target lifted into the air by a height drawn as
+    ``T`` draws one (uniform over ``AIR_HEIGHT``), over the same layout: T's goal inside A2, as
+    FetchPickAndPlace puts half its targets in the air. Without it the networks meet an air target first
+    when T begins, and it turns the A2 policy's cube 1 skill off (``tatd probe cubes``'s "T goals", which
+    are A2 episodes under this wrapper at probability 1). Over a placed start of cube 2 (``placed_cube =
+    "either"``) the target is lifted above the placed cube. Other tasks reset as they do."""
+
+    setting, tasks = "air_target", AIR_TARGET_TASKS
+
+    def apply(self, base: TwoCubeEnv) -> bool:
+        base.goal[5] += base.np_random.uniform(*AIR_HEIGHT)
         return True

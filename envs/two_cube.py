@@ -110,6 +110,8 @@ PLACED_START_TASKS = ("A2", "T")
 """Tasks where a placed start (``envs.levers.PlacedStart``) applies: those with a second cube to place."""
 GRASPED_START_TASKS = ("T",)
 """Tasks where a grasped start (``envs.levers.GraspedStart``) applies: those with a target in the air."""
+AIR_TARGET_TASKS = ("A2",)
+"""Tasks where an air target (``envs.levers.AirTarget``) applies: those with cube 2's target on the table."""
 
 MOVED = 0.01
 """A cube counts as moved (``info["moved_cube*"]``, metres from its start) beyond this: 1 cm."""

@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import envs
 from envs import seeds
-from envs.levers import GraspedStart, PlacedStart
+from envs.levers import AirTarget, GraspedStart, PlacedStart
 from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted, without_temp_logs
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
@@ -71,6 +71,7 @@ TWO_CUBE_LEVERS = (
     "placed_start",
     "placed_cube",
     "grasped_start",
+    "air_target",
     "goal_norm",
     "relabel",
     "swap_cubes",
@@ -79,14 +80,16 @@ TWO_CUBE_LEVERS = (
 
 
 def start_wrappers(cfg: LeverSettings) -> Callable[[gym.Env], gym.Env] | None:
-    """The training envs' reset levers, innermost first: a placed start, then a grasped start (none when
-    both are off, so the envs are as the paper's)."""
-    if cfg.placed_start <= 0.0 and cfg.grasped_start <= 0.0:
+    """The training envs' reset levers, innermost first: a placed start, an air target, then a grasped start
+    (none when all are off, so the envs are as the paper's)."""
+    if cfg.placed_start <= 0.0 and cfg.grasped_start <= 0.0 and cfg.air_target <= 0.0:
         return None
 
     def wrap(env: gym.Env) -> gym.Env:
         if cfg.placed_start > 0.0:
             env = PlacedStart(env, probability=cfg.placed_start, cube=cfg.placed_cube)
+        if cfg.air_target > 0.0:
+            env = AirTarget(env, probability=cfg.air_target)
         if cfg.grasped_start > 0.0:
             env = GraspedStart(env, probability=cfg.grasped_start)
         return env

@@ -200,6 +200,12 @@ class LeverSettings:
     closed gripper (after HER's pick-and-place, whose training episodes started half from a grasped state;
     the wrapper ``envs.levers.GraspedStart``), so lifting to the air target is seen from the first step.
     Evaluation always uses the standard reset. 0: off."""
+    air_target: float = 0.0
+    """A lever (not the paper's): probability that a training episode of A2 has cube 2's target lifted into
+    the air as T draws one, over the same layout (the wrapper ``envs.levers.AirTarget``; FetchPickAndPlace
+    lifts half its targets). Seed 1's A2 policy places cube 1 in 92% of A2 episodes and in 14% of the same
+    episodes with cube 2's target lifted (``tatd probe cubes``), so T begins by relearning cube 1. The
+    stage's evaluation and converge rule keep A2's standard reset. 0: off."""
     placed_cube: str = "cube1"
     """Which cube a placed start places: "cube1", or "either", a lever after Lanier et al.'s resets with
     blocks placed: on A2 cube 1 or cube 2 at random (on T cube 1: an air target holds no cube)."""
@@ -264,6 +270,7 @@ class LeverSettings:
         """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
         checks.within(self, "placed_start", 0.0, 1.0)
         checks.within(self, "grasped_start", 0.0, 1.0)
+        checks.within(self, "air_target", 0.0, 1.0)
         checks.one_of(self, "placed_cube", PLACED_CUBES)
         checks.one_of(self, "reward", tuple(envs.REWARDS))
         checks.one_of(self, "relabel", ("joint", "per_cube"))

@@ -27,7 +27,6 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from protocols import store
@@ -189,7 +188,7 @@ PROBES = (
 )
 """The probe's conditions: (name, task, placed_start). The A2 and T episodes share cube layouts and both
 targets' table positions: a T episode is its A2 twin with cube 2's target lifted into the air
-(:class:`LiftedTarget`), so A2 against T goals tells whether an air target for cube 2 alone changes what the
+(``envs.levers.AirTarget``), so A2 against T goals tells whether an air target for cube 2 alone changes what the
 policy does with cube 1 (the A2 -> T switch). A1's episodes are A1's own resets: cube 2's target is its start,
 and in about half of them the cubes and cube 1's target differ from A2's (A1 keeps three points 8 cm apart,
 not four, so it accepts layouts A2 redraws)."""
@@ -198,27 +197,14 @@ HELD = 0.03
 """Cube 1 counts as held at the end when it is within 3 cm of the grip point with the fingers closed on it."""
 
 
-class LiftedTarget(gym.Wrapper):
-    """An ``A2`` episode with cube 2's target lifted by a height drawn as ``T`` draws one (uniform over
-    ``AIR_HEIGHT``, from the reset's seed): T's goal on A2's layout. T's own reset cannot give that pairing:
-    its 8 cm rejection rule measures the lifted target, so it accepts layouts A2 redraws and the same seed
-    gives other cubes in about half the episodes. A probe's construction, never a training env."""
-
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        from envs.two_cube import AIR_HEIGHT
-
-        _, info = self.env.reset(**kwargs)
-        base: Any = self.env.unwrapped
-        base.goal[5] += np.random.default_rng(kwargs.get("seed")).uniform(*AIR_HEIGHT)
-        return base._get_obs(), info
-
-
 def _probe_env(task: str, placed: float) -> Any:
-    """The env of a :data:`PROBES` condition (``task`` ``"T"``: an A2 env under :class:`LiftedTarget`)."""
+    """The env of a :data:`PROBES` condition (``task`` ``"T"``: an A2 env whose every episode has cube 2's
+    target lifted, ``envs.levers.AirTarget``; T's own reset measures its 8 cm rule on the lifted target, so it
+    accepts layouts A2 redraws and the same seed gives other cubes in about half the episodes)."""
     from envs import make_env
-    from envs.levers import PlacedStart
+    from envs.levers import AirTarget, PlacedStart
 
-    env = LiftedTarget(make_env("A2")) if task == "T" else make_env(task)
+    env = AirTarget(make_env("A2"), 1.0) if task == "T" else make_env(task)
     return PlacedStart(env, placed) if placed else env
 
 

@@ -13,8 +13,8 @@ from tiny import TINY_HER, Still
 
 import envs
 import methods
-from envs.levers import GraspedStart, PlacedStart
-from envs.two_cube import MIN_SEPARATION, OBS_CUBE2_REL_POS, OBS_GRIPPER_STATE, Layout, TwoCubeEnv
+from envs.levers import AirTarget, GraspedStart, PlacedStart, StartLever
+from envs.two_cube import AIR_HEIGHT, MIN_SEPARATION, OBS_CUBE2_REL_POS, OBS_GRIPPER_STATE, Layout, TwoCubeEnv
 from methods.base import Budget
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel
 from methods.callbacks import TrainingCallbacks
@@ -189,6 +189,17 @@ def test_placed_start_wraps_the_training_envs_only_and_only_when_set() -> None:
             assert env.unwrapped.task == "T"
 
 
+def start_levers(task: str, settings: dict[str, Any]) -> tuple[type, ...]:
+    """The reset-lever wrappers of a TATD-HER training env on ``task`` under ``settings``, outermost first."""
+    method = methods.make_method("tatd_her", {**TINY_HER, "stages": [task], **settings})
+    model, _ = method.build(task, Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
+    env, found = model.get_env().envs[0], []
+    while isinstance(env, StartLever):
+        found.append(type(env))
+        env = env.env
+    return tuple(found)
+
+
 def test_grasped_start_holds_cube_2_in_the_gripper_on_t_only_and_keeps_the_layouts() -> None:
     grasped, plain = GraspedStart(TwoCubeEnv(task="T"), 1.0), TwoCubeEnv(task="T")
     for seed in range(5):
@@ -220,15 +231,33 @@ def test_grasped_start_holds_cube_2_in_the_gripper_on_t_only_and_keeps_the_layou
         ({"grasped_start": 0.5}, (GraspedStart,)),
         ({"grasped_start": 0.5, "placed_start": 0.5}, (GraspedStart, PlacedStart)),
     ):
-        method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["T"], **settings})
-        model, _ = method.build("T", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
-        env, found = model.get_env().envs[0], []
-        while isinstance(env, (GraspedStart, PlacedStart)):
-            found.append(type(env))
-            env = env.env
-        assert tuple(found) == kinds
+        assert start_levers("T", settings) == kinds
     with pytest.raises(ValueError, match="grasped_start applies to the two-cube tasks only"):
         methods.make_method("her", {"grasped_start": 0.5}).train("FetchPush-v4", Budget(300, 150), 0)
+
+
+def test_air_target_lifts_a_share_of_a2_s_cube_2_targets_over_the_same_layouts() -> None:
+    """`air_target`: on A2 cube 2's target rises by a height T draws, cubes and cube 1's target as without it,
+    and the env scores the lifted target; A1 and T reset as they do; the training envs get it when set."""
+    lifted, plain = AirTarget(TwoCubeEnv(task="A2"), 1.0), TwoCubeEnv(task="A2")
+    for seed in range(5):
+        obs, ref = lifted.reset(seed=seed)[0], plain.reset(seed=seed)[0]
+        np.testing.assert_array_equal(obs["achieved_goal"], ref["achieved_goal"])
+        np.testing.assert_array_equal(obs["desired_goal"][:5], ref["desired_goal"][:5])
+        assert AIR_HEIGHT[0] <= obs["desired_goal"][5] - ref["desired_goal"][5] <= AIR_HEIGHT[1]
+        _, reward, *_ = lifted.step(np.zeros(4))
+        assert reward == -1.0  # cube 2 rests on the table, under its target: not placed
+    share = AirTarget(TwoCubeEnv(task="A2"), 0.3)
+    heights = np.array([share.reset(seed=s)[0]["desired_goal"][5] for s in range(200)])
+    assert 0.2 < np.mean(heights > plain.unwrapped.height_offset + 0.01) < 0.4
+    for task in ("A1", "T"):
+        obs, ref = AirTarget(TwoCubeEnv(task=task), 1.0).reset(seed=0)[0], TwoCubeEnv(task=task).reset(seed=0)[0]
+        np.testing.assert_array_equal(obs["desired_goal"], ref["desired_goal"])
+    with pytest.raises(ValueError, match="air_target must be a probability"):
+        AirTarget(TwoCubeEnv(), 1.5)
+    for settings, kinds in (({}, ()), ({"air_target": 0.5, "placed_start": 0.5}, (AirTarget, PlacedStart))):
+        assert start_levers("A2", settings) == kinds
+    assert "air_target" not in resolved_config("tatd_her", {})
 
 
 def test_levers_unset_leave_trial_ids_alone_and_set_change_them() -> None:
@@ -244,6 +273,7 @@ SET_ONLY_DEFAULTS = {
     "placed_start": 0.0,
     "placed_cube": "cube1",
     "grasped_start": 0.0,
+    "air_target": 0.0,
     "reward": "sparse",
     "relabel": "joint",
     "layout": "separated",
