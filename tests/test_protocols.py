@@ -63,6 +63,17 @@ def test_shipped_protocols_have_every_method_in_paper_order(name: str) -> None:
     assert len(protocol.seeds) == (5 if name.startswith("paper") else 1)
 
 
+@pytest.mark.parametrize(
+    "path", sorted(Path(__file__).parents[1].joinpath("protocols").rglob("*.toml")), ids=lambda p: p.stem
+)
+def test_every_shipped_protocol_loads_and_expands_into_trials(path: Path) -> None:
+    """A typo in a shipped protocol (a setting, a value out of range, a stage budget) stops it here, not at the
+    start of a run that a researcher set going for hours."""
+    protocol = load_protocol(path)
+    trials = expand(protocol)
+    assert trials and {t.method for t in trials} == {m.name for m in protocol.methods}
+
+
 def test_a_shipped_protocol_is_found_by_name_in_protocols_or_a_folder_of_it(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
