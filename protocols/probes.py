@@ -474,25 +474,33 @@ def rewarded(
     batches: int = 20,
     batch_size: int = 2048,
     seed: int = 0,
+    task: str | None = None,
 ) -> Any:
     """What the training sampler of ``arm`` (a method of ``protocol``, built as its first seed's trial)
     rewards on the replay buffer of each saved state in ``sources``: ``batches`` batches drawn as training
-    draws them (relabelling, swaps), the rewards recomputed at each of ``deltas``. One row per (state, delta):
+    draws them (relabelling, swaps) on ``task`` (default: the protocol's), the rewards recomputed at each of
+    ``deltas``. The task is set, not left at the fresh model's first stage: a curriculum arm starts on A1,
+    whose sampler relabels and rewards cube 1 alone. One row per (state, delta):
     the share of samples whose goal puts a cube in the air (a slice ``AIR`` above the table), the share of
     those rewarded, of the table-only ones rewarded, and the air goals' share of all rewarded samples. A
     diagnostic of the sampler, never a score."""
     import pandas as pd
     import torch as th
 
+    from envs.two_cube import check_task
     from methods import state
+    from protocols.spec import load_protocol
 
     build = _arm_builder(protocol, arm)
+    task = check_task(task or load_protocol(protocol).task)
     rows = []
     for source in sources:
         model = build()
         state.warm_start(model, source)
         envs_ = [e.unwrapped for e in model.env.envs]
         table = float(envs_[0].height_offset)
+        for env in envs_:
+            env.set_task(task)
         for delta in deltas:
             for env in envs_:
                 env.set_difficulty(delta)
@@ -509,6 +517,7 @@ def rewarded(
             rows.append(
                 {
                     "state": str(source),
+                    "task": task,
                     "delta": delta,
                     "samples": air_n + table_n,
                     "air_goal_share": air_n / max(air_n + table_n, 1),
@@ -558,6 +567,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("states", type=Path, nargs="+", help="saved training states (state/ or the folder holding one)")
     p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per state and delta)")
     p.add_argument("--batches", type=int, default=20)
+    p.add_argument("--task", default=None, help="the task the sampler draws for (default: the protocol's)")
     p.set_defaults(func=cmd_rewards)
     p = kinds.add_parser("place", help="how a two-cube policy's T evaluation episodes bring each cube to its target")
     p.add_argument("folder", type=Path, help="a finished trial folder (its policy)")
@@ -660,7 +670,7 @@ def cmd_rewards(args: argparse.Namespace) -> int:
         print("tatd probe rewards: --batches must be >= 1", file=sys.stderr)
         return 2
     try:
-        table = rewarded(args.protocol, args.arm, args.states, batches=args.batches)
+        table = rewarded(args.protocol, args.arm, args.states, batches=args.batches, task=args.task)
     except (FileNotFoundError, ValueError) as error:  # a ProtocolError is a ValueError
         print(f"tatd probe rewards: {error}", file=sys.stderr)
         return 2

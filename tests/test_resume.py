@@ -405,8 +405,17 @@ def test_probe_rewards_recomputes_an_arm_s_sampled_rewards_at_each_delta_on_a_sa
     loose, tight = table.iloc[0], table.iloc[1]
     assert loose["air_goal_share"] > 0.2 and loose["air_goals_rewarded"] == loose["table_goals_rewarded"] == 1.0
     assert tight["air_goals_rewarded"] < 1.0 and tight["samples"] == 128
+    # the sampler draws for the protocol's task, not a curriculum arm's first stage (A1: cube 1 alone counts)
+    staged = tmp_path / "staged.toml"
+    staged.write_text(protocol.read_text().replace('stages = ["T"]', 'stages = ["A1", "T"]'))
+    again = probes.rewarded(staged, "arm", [state_dir], deltas=(1.0, 0.005), batches=2, batch_size=64)
+    pd.testing.assert_frame_equal(again, table)
+    on_a1 = probes.rewarded(staged, "arm", [state_dir], deltas=(0.005,), batches=2, batch_size=64, task="A1")
+    assert on_a1["task"].tolist() == ["A1"] and table["task"].tolist() == ["T", "T"]
+    assert on_a1.iloc[0]["table_goals_rewarded"] != tight["table_goals_rewarded"]
     out = tmp_path / "rewards.csv"
     assert cli.main(["probe", "rewards", str(protocol), "nope", str(state_dir), "--out", str(out)]) == 2
+    assert cli.main(["probe", "rewards", str(protocol), "arm", str(state_dir), "--out", str(out), "--task", "B"]) == 2
     assert not out.exists()
 
 
