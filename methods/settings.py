@@ -203,8 +203,9 @@ class LeverSettings:
     air_target: float = 0.0
     """A lever (not the paper's): probability that a training episode of A2 has cube 2's target lifted into
     the air as T draws one, over the same layout (the wrapper ``envs.levers.AirTarget``; FetchPickAndPlace
-    lifts half its targets). Seed 1's A2 policy places cube 1 in 92% of A2 episodes and in 14% of the same
-    episodes with cube 2's target lifted (``tatd probe cubes``), so T begins by relearning cube 1. The
+    lifts half its targets). The recipe's A2 policies place cube 1 in 92% / 90% of A2 episodes and in 8% / 24%
+    of the same episodes with cube 2's target lifted (seeds 1 / 0, ``tatd probe cubes``), so T begins by
+    relearning cube 1. The
     stage's evaluation and converge rule keep A2's standard reset. 0: off."""
     placed_cube: str = "cube1"
     """Which cube a placed start places: "cube1", or "either", a lever after Lanier et al.'s resets with
