@@ -4,8 +4,8 @@ so that the report only reads (``tatd probe ...``).
 - ``tatd probe film STORE``: frames of the best finished TATD-HER trial's policy on its evaluation task,
   stored as ``filmstrip.npz`` in its trial folder; the report shows them (cf. Fig. 1(b)).
 - ``tatd probe episodes ENV FOLDER``: one row per evaluation episode of a Fetch policy (``episodes.csv``).
-- ``tatd probe cubes FOLDER...``: a two-cube policy on A1, A2 and T goals and placed starts (``probe.csv``);
-  saved states (stage snapshots) with ``--protocol P --arm A --out CSV``.
+- ``tatd probe cubes FOLDER...``: a two-cube policy on A1, A2 and T goals, placed starts and a held cube 2
+  (``probe.csv``); saved states (stage snapshots) with ``--protocol P --arm A --out CSV``.
 - ``tatd probe goals STATE... --out CSV``: how T's air targets normalise under saved states' goal statistics.
 - ``tatd probe hold --out CSV``: how long a cube held in the air survives the core's exploration noise.
 - ``tatd probe rewards PROTOCOL ARM STATE... --out CSV``: which replayed samples the training sampler rewards,
@@ -180,40 +180,54 @@ def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = Non
 
 
 PROBES = (
-    ("A1 goals", "A1", 0.0),
-    ("A2 goals", "A2", 0.0),
-    ("A2, cube 1 placed", "A2", 1.0),
-    ("T goals", "T", 0.0),
-    ("T, cube 1 placed", "T", 1.0),
+    ("A1 goals", "A1", ""),
+    ("A2 goals", "A2", ""),
+    ("A2, cube 1 placed", "A2", "placed"),
+    ("T goals", "T", ""),
+    ("T, cube 1 placed", "T", "placed"),
+    ("T, cube 2 held", "T", "held"),
+    ("T, cube 1 placed, cube 2 held", "T", "placed, held"),
 )
-"""The probe's conditions: (name, task, placed_start). The A2 and T episodes share cube layouts and both
-targets' table positions: a T episode is its A2 twin with cube 2's target lifted into the air
+"""The probe's conditions: (name, task, start), the start "" (the standard reset), "placed" (cube 1 on its target,
+``envs.levers.PlacedStart``), "held" (cube 2 in the closed gripper at the gripper's start, ``TwoCubeEnv.grasp``, as
+``envs.levers.GraspedStart`` starts T) or both, as T's training draws them. The A2 and T episodes share cube layouts
+and both targets' table positions: a T episode is its A2 twin with cube 2's target lifted into the air
 (``envs.levers.AirTarget``), so A2 against T goals tells whether an air target for cube 2 alone changes what the
-policy does with cube 1 (the A2 -> T switch). A1's episodes are A1's own resets: cube 2's target is its start,
-and in about half of them the cubes and cube 1's target differ from A2's (A1 keeps three points 8 cm apart,
-not four, so it accepts layouts A2 redraws)."""
+policy does with cube 1 (the A2 -> T switch), and the held starts whether the policy can carry a cube it holds to
+the air, where T goals ask it to pick the cube up first (with cube 1 placed: all that is left to do). A1's episodes
+are A1's own resets: cube 2's target is its start, and in about half of them the cubes and cube 1's target differ
+from A2's (A1 keeps three points 8 cm apart, not four, so it accepts layouts A2 redraws)."""
 
 HELD = 0.03
 """Cube 1 counts as held at the end when it is within 3 cm of the grip point with the fingers closed on it."""
+NEAR = 0.05
+"""Cube 2 counts as near its target at the end within 5 cm (the first delta of the curriculum)."""
 
 
-def _probe_env(task: str, placed: float) -> Any:
+def _probe_env(task: str, start: str) -> Any:
     """The env of a :data:`PROBES` condition (``task`` ``"T"``: an A2 env whose every episode has cube 2's
     target lifted, ``envs.levers.AirTarget``; T's own reset measures its 8 cm rule on the lifted target, so it
     accepts layouts A2 redraws and the same seed gives other cubes in about half the episodes)."""
     from envs import make_env
-    from envs.levers import AirTarget, PlacedStart
+    from envs.levers import AirTarget, GraspedStart, PlacedStart
+
+    class HeldStart(GraspedStart):
+        """T training's grasped start, on the probe's T (an A2 env under ``AirTarget``)."""
+
+        tasks = ("A2",)
 
     env = AirTarget(make_env("A2"), 1.0) if task == "T" else make_env(task)
-    return PlacedStart(env, placed) if placed else env
+    env = PlacedStart(env, 1.0) if "placed" in start else env
+    return HeldStart(env, 1.0) if "held" in start else env
 
 
 def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
     """A two-cube policy on the episodes of :data:`PROBES`, through the evaluation routine, one row
     each: success at 0.5 cm, cube 1 on its target (< 0.5 cm) and held at the last step, cube 2's median final
-    distance and share moved. Tells whether a policy that leaves cube 1 off its target on A2 goals has lost
-    the skill (it fails on A1 goals too) or withholds it when cube 2 has to move, and whether it withholds it
-    when cube 2's target is in the air (T goals). A diagnostic, never a score."""
+    distance, share within 5 cm of its target and share moved. Tells whether a policy that leaves cube 1 off
+    its target on A2 goals has lost the skill (it fails on A1 goals too) or withholds it when cube 2 has to
+    move, whether it withholds it when cube 2's target is in the air (T goals), and whether it can carry cube 2
+    to the air once it holds it. A diagnostic, never a score."""
     import pandas as pd
 
     from envs import NOMINAL_DELTA
@@ -222,8 +236,8 @@ def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
     from protocols.evaluation import Evaluator
 
     rows = []
-    for name, task, placed in PROBES:
-        evaluator = Evaluator(task, factory=lambda task, placed=placed: _probe_env(task, placed))
+    for name, task, start in PROBES:
+        evaluator = Evaluator(task, factory=lambda task, start=start: _probe_env(task, start))
         try:
             records = evaluator.episodes(policy, n, REFERENCE_EVAL if seed is None else seed)
         finally:
@@ -239,6 +253,7 @@ def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
                 "cube1_placed": float(np.mean([i["dist_cube1"] < NOMINAL_DELTA for i in info])),
                 "cube1_held": float(held.mean()),
                 "dist_cube2": float(np.median([i["dist_cube2"] for i in info])),
+                "cube2_near": float(np.mean([i["dist_cube2"] < NEAR for i in info])),
                 "moved_cube2": float(np.mean([i["moved_cube2"] > MOVED for i in info])),
             }
         )
@@ -542,7 +557,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("folder", type=Path, help="a trial folder (or an old tatd train run folder)")
     p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
     p.set_defaults(func=cmd_episodes)
-    p = kinds.add_parser("cubes", help="two-cube policies on A1, A2 and T goals and placed starts (probe.csv)")
+    p = kinds.add_parser(
+        "cubes", help="two-cube policies on A1, A2 and T goals, placed starts and a held cube 2 (probe.csv)"
+    )
     p.add_argument("folders", type=Path, nargs="+", help="trial folders, or saved states (with --protocol, --arm)")
     p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
     p.add_argument("--protocol", type=Path, default=None, help="the protocol whose runs saved the states")

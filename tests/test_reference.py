@@ -110,19 +110,44 @@ def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path
     assert pd.read_csv(trial / EPISODES_FILE)["final_distance"].tolist() != stored["final_distance"].tolist()
 
 
-def test_probe_tells_the_five_conditions_apart() -> None:
+def test_probe_tells_the_seven_conditions_apart() -> None:
     from protocols.probes import PROBES, cubes
 
     table = cubes(Still(), n=12).set_index("probe")
     assert table.index.tolist() == [name for name, _, _ in PROBES]
     assert (table["success"] == 0.0).all() and (table["cube1_held"] == 0.0).all()
-    assert (table["moved_cube2"] == 0.0).all()  # a still arm touches nothing
-    for placed in ("A2, cube 1 placed", "T, cube 1 placed"):
+    held = ["T, cube 2 held", "T, cube 1 placed, cube 2 held"]
+    assert (table.drop(index=held)["moved_cube2"] == 0.0).all()  # a still arm touches nothing
+    assert (table.loc[held, "moved_cube2"] == 1.0).all()  # fingers not squeezing: the held cube drops
+    for placed in ("A2, cube 1 placed", "T, cube 1 placed", "T, cube 1 placed, cube 2 held"):
         assert table.loc[placed, "cube1_placed"] == 1.0  # placed, and left there
-    for unplaced in ("A1 goals", "A2 goals", "T goals"):
+    for unplaced in ("A1 goals", "A2 goals", "T goals", "T, cube 2 held"):
         assert table.loc[unplaced, "cube1_placed"] == 0.0  # 8 cm away
     assert table.loc["A1 goals", "dist_cube2"] < 1e-6 and table.loc["A2 goals", "dist_cube2"] > 0.08
     assert table.loc["T goals", "dist_cube2"] > table.loc["A2 goals", "dist_cube2"]  # the same layout, lifted
+    assert (table.drop(index="A1 goals")["cube2_near"] == 0.0).all()
+
+
+class Carry:
+    """Fingers closed, the grip point driven to cube 2's target: carries a held cube, picks up none."""
+
+    def act(self, obs: dict[str, np.ndarray], deterministic: bool = True) -> np.ndarray:
+        from envs.two_cube import OBS_GRIP_POS
+
+        move = np.clip(10.0 * (obs["desired_goal"][:, 3:6] - obs["observation"][:, OBS_GRIP_POS]), -1.0, 1.0)
+        return np.concatenate([move, -np.ones((len(move), 1))], axis=1).astype(np.float32)
+
+
+def test_probe_s_held_start_gives_cube_2_to_the_gripper_on_t_goals() -> None:
+    """The "T, cube 2 held" probe starts the "T goals" episodes with cube 2 in the closed gripper: a policy that only
+    carries brings it to the air target there and nowhere else."""
+    from protocols.probes import cubes
+
+    table = cubes(Carry(), n=8).set_index("probe")
+    for held in ("T, cube 2 held", "T, cube 1 placed, cube 2 held"):
+        assert table.loc[held, "cube2_near"] == 1.0 and table.loc[held, "dist_cube2"] < 0.02
+    assert table.loc["T, cube 1 placed, cube 2 held", "cube1_placed"] == 1.0  # carried over it, not into it
+    assert table.loc["T goals", "cube2_near"] == 0.0 and table.loc["T goals", "moved_cube2"] == 0.0
 
 
 def test_probe_s_t_goals_are_its_a2_episodes_with_cube_2_s_target_lifted() -> None:
@@ -132,7 +157,7 @@ def test_probe_s_t_goals_are_its_a2_episodes_with_cube_2_s_target_lifted() -> No
     from envs.two_cube import AIR_HEIGHT
     from protocols.probes import _probe_env
 
-    a2, t, t_own = _probe_env("A2", 0.0), _probe_env("T", 0.0), make_env("T")
+    a2, t, t_own = _probe_env("A2", ""), _probe_env("T", ""), make_env("T")
     other = 0
     for seed in range(20):
         twin, lifted = a2.reset(seed=seed)[0], t.reset(seed=seed)[0]
