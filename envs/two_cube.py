@@ -7,6 +7,7 @@ The reward is the paper's sparse eq. (5) for ``A1`` and eq. (6) for ``A2`` and `
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -115,6 +116,31 @@ AIR_TARGET_TASKS = ("A2",)
 
 MOVED = 0.01
 """A cube counts as moved (``info["moved_cube*"]``, metres from its start) beyond this: 1 cm."""
+HELD = 0.03
+"""A cube counts as held within this distance of the grip point with the fingers closed on it (m)."""
+HELD_WIDTH = (0.02, 0.06)
+"""Finger opening (m, both fingers) of a grip closed on a cube: ~5 cm on the 5 cm cube, ~10 cm open, ~0 shut."""
+AIR = 0.02
+"""A target this far above the table (its cube's height at rest) is in the air (m)."""
+
+
+def held_cubes(observation: np.ndarray) -> np.ndarray:
+    """Which cube each observation's gripper holds, ``(n, 2)`` bool over ``(n, OBS_DIM)``: the cube within
+    :data:`HELD` of the grip point with the fingers :data:`HELD_WIDTH` apart."""
+    obs = np.asarray(observation)
+    width = obs[:, OBS_GRIPPER_STATE].sum(axis=1)
+    closed = (width > HELD_WIDTH[0]) & (width < HELD_WIDTH[1])
+    near = [np.linalg.norm(obs[:, rel], axis=1) < HELD for rel in (OBS_CUBE1_REL_POS, OBS_CUBE2_REL_POS)]
+    return np.stack(near, axis=1) & closed[:, None]
+
+
+def held_for_air(obs: Mapping[str, np.ndarray], table: float) -> np.ndarray:
+    """Whether each observation of a batch (a dict of ``(n, ...)`` arrays) has the gripper holding a cube
+    (:func:`held_cubes`) whose target is in the air, more than :data:`AIR` above ``table`` (the env's
+    ``height_offset``): the states where opening the fingers drops a cube that has to stay up."""
+    air = np.asarray(obs["desired_goal"])[:, 2::3] > table + AIR
+    return np.asarray((held_cubes(obs["observation"]) & air).any(axis=1))
+
 
 _ROT_CTRL = np.array([1.0, 0.0, 1.0, 0.0])
 _INITIAL_QPOS = {

@@ -10,6 +10,7 @@ default, take TD3's critic target (Fujimoto et al. 2018) into it: clipped double
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -88,6 +89,8 @@ class HerDDPG(DDPG):
     :param random_eps: probability of a uniformly random action per step and sub-env.
     :param random_keeps_grip: a random action replaces the arm's part only (the first three dimensions);
         the gripper's stays the policy's, noise included.
+    :param keep_hold: a function of a batch of observations picking the rows whose exploration action closes
+        the fingers (the gripper's dimension -1), e.g. ``envs.two_cube.held_for_air``; None: off.
     :param polyak_per_cycle: update the targets once after all gradient steps of a cycle (HER) instead of
         after every gradient step (SB3).
     :param norm_eps: floor of the normaliser's std; ``norm_clip``: clip of normalised inputs.
@@ -116,6 +119,7 @@ class HerDDPG(DDPG):
         clip_target: bool = True,
         random_eps: float = 0.3,
         random_keeps_grip: bool = False,
+        keep_hold: Callable[[Any], np.ndarray] | None = None,
         polyak_per_cycle: bool = True,
         norm_eps: float = 0.01,
         demo_buffer: CurriculumHerBuffer | None = None,
@@ -135,6 +139,7 @@ class HerDDPG(DDPG):
         self.clip_target = clip_target
         self.random_eps = random_eps
         self.random_keeps_grip = random_keeps_grip
+        self.keep_hold = keep_hold
         self.polyak_per_cycle = polyak_per_cycle
         self.norm_eps = norm_eps
         self.demo_buffer = demo_buffer
@@ -169,10 +174,15 @@ class HerDDPG(DDPG):
 
     # -- exploration ----------------------------------------------------------------------------------
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:
-        """SB3's action (policy + Gaussian noise), replaced by a uniform random action w.p. ``random_eps``."""
+        """SB3's action (policy + Gaussian noise), replaced by a uniform random action w.p. ``random_eps``;
+        then, with ``keep_hold``, the fingers closed in every row whose observation it picks."""
         action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
         if self.random_eps > 0:
             buffer_action = random_actions(buffer_action, self.random_eps, self.random_keeps_grip)
+        if self.keep_hold is not None:
+            buffer_action = buffer_action.copy()
+            buffer_action[self.keep_hold(self._last_obs), GRIP] = -1.0
+        if self.random_eps > 0 or self.keep_hold is not None:
             action = self.policy.unscale_action(buffer_action)
         return action, buffer_action
 

@@ -6,6 +6,7 @@ buffer), so a fix to the core reaches all of them.
 from __future__ import annotations
 
 import contextlib
+import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 import envs
 from envs import seeds
 from envs.levers import AirTarget, GraspedStart, PlacedStart
+from envs.two_cube import held_for_air
 from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted, without_temp_logs
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
@@ -72,6 +74,7 @@ TWO_CUBE_LEVERS = (
     "placed_cube",
     "grasped_start",
     "air_target",
+    "hold_air",
     "goal_norm",
     "relabel",
     "swap_cubes",
@@ -216,6 +219,7 @@ class HerFamilyMethod(Method):
             clip_target=cfg.clip_target,
             random_eps=cfg.random_eps,
             random_keeps_grip=cfg.random_keeps_grip,
+            keep_hold=functools.partial(held_for_air, table=reward_env.height_offset) if cfg.hold_air else None,
             polyak_per_cycle=cfg.polyak_per_cycle,
             norm_eps=cfg.norm_eps,
             demo_buffer=demo_buffer,

@@ -198,8 +198,6 @@ the air, where T goals ask it to pick the cube up first (with cube 1 placed: all
 are A1's own resets: cube 2's target is its start, and in about half of them the cubes and cube 1's target differ
 from A2's (A1 keeps three points 8 cm apart, not four, so it accepts layouts A2 redraws)."""
 
-HELD = 0.03
-"""Cube 1 counts as held at the end when it is within 3 cm of the grip point with the fingers closed on it."""
 NEAR = 0.05
 """Cube 2 counts as near its target at the end within 5 cm (the first delta of the curriculum)."""
 
@@ -232,7 +230,7 @@ def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
 
     from envs import NOMINAL_DELTA
     from envs.seeds import REFERENCE_EVAL
-    from envs.two_cube import MOVED, OBS_CUBE1_REL_POS, OBS_GRIPPER_STATE
+    from envs.two_cube import MOVED, held_cubes
     from protocols.evaluation import Evaluator
 
     rows = []
@@ -242,9 +240,7 @@ def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
             records = evaluator.episodes(policy, n, REFERENCE_EVAL if seed is None else seed)
         finally:
             evaluator.close()
-        obs = np.stack([e.last_obs["observation"] for e in records])
-        width = obs[:, OBS_GRIPPER_STATE].sum(axis=1)  # ~5 cm when closed on a 5 cm cube, ~10 cm open
-        held = (np.linalg.norm(obs[:, OBS_CUBE1_REL_POS], axis=1) < HELD) & (width > 0.02) & (width < 0.06)
+        held = held_cubes(np.stack([e.last_obs["observation"] for e in records]))[:, 0]
         info = [e.last_info for e in records]
         rows.append(
             {

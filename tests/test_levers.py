@@ -14,7 +14,15 @@ from tiny import TINY_HER, Still
 import envs
 import methods
 from envs.levers import AirTarget, GraspedStart, PlacedStart, StartLever
-from envs.two_cube import AIR_HEIGHT, MIN_SEPARATION, OBS_CUBE2_REL_POS, OBS_GRIPPER_STATE, Layout, TwoCubeEnv
+from envs.two_cube import (
+    AIR_HEIGHT,
+    MIN_SEPARATION,
+    OBS_CUBE2_REL_POS,
+    OBS_GRIPPER_STATE,
+    Layout,
+    TwoCubeEnv,
+    held_for_air,
+)
 from methods.base import Budget
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel
 from methods.callbacks import TrainingCallbacks
@@ -284,6 +292,7 @@ SET_ONLY_DEFAULTS = {
     "target_noise_clip": 0.5,
     "explore_delta": False,
     "random_keeps_grip": False,
+    "hold_air": False,
     "smooth_delta": False,
     "delta_rule": "linear",
     "delta_level": 0.3,
@@ -659,6 +668,46 @@ def test_random_keeps_grip_replaces_the_arm_s_part_of_a_random_action_only(keeps
         grip.append(buffer_action[0, 3])
     assert np.abs(np.array(arm)).max() > 0.5  # the arm's part is random either way
     assert np.allclose(grip, policy_grip) == keeps_grip
+
+
+def _batch(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {k: np.asarray(v)[None] for k, v in obs.items()}
+
+
+def test_held_for_air_picks_a_held_cube_whose_target_is_in_the_air_only() -> None:
+    for task, air in (("T", True), ("A2", False)):  # cube 2 held: bound for the air on T, for the table on A2
+        env = TwoCubeEnv(task=task)
+        obs, _ = env.reset(seed=3)
+        table = env.height_offset
+        assert not held_for_air(_batch(obs), table)  # nothing held at a reset
+        env.grasp(1)
+        obs = env._get_obs()
+        assert held_for_air(_batch(obs), table) == air
+        for _ in range(10):  # fingers open: dropped, and no longer held
+            obs, *_ = env.step(np.array([0.0, 0.0, 0.0, 1.0]))
+        assert not held_for_air(_batch(obs), table)
+        env.close()
+
+
+@pytest.mark.parametrize("hold_air", [False, True])
+def test_hold_air_closes_the_exploration_s_fingers_on_a_cube_bound_for_the_air(hold_air: bool) -> None:
+    """Every T episode starts with cube 2 held (grasped_start 1), every action random with its gripper's part
+    uniform (random_eps 1): with ``hold_air`` the gripper's command is "closed" while the cube is held, so the
+    cube stays in the gripper; without it the random commands open the fingers and drop it."""
+    settings = {**TINY_HER, "random_eps": 1.0, "grasped_start": 1.0, "hold_air": hold_air}
+    model: Any = methods.make_method("her", settings).build("T", Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
+    model._last_obs = model.env.reset()
+    table = model.env.envs[0].unwrapped.height_offset
+    grips, held = [], []
+    for _ in range(20):
+        held.append(held_for_air(model._last_obs, table))
+        action, buffer_action = model._sample_action(0, model.action_noise, model.n_envs)
+        grips.append(buffer_action[:, 3])
+        model._last_obs = model.env.step(action)[0]
+    held_rows, grips_arr = np.array(held), np.array(grips)
+    assert held_rows[0].all()  # the grasped starts
+    assert np.all(grips_arr[held_rows] == -1.0) == hold_air
+    assert held_rows[-1].all() == hold_air  # kept all 20 steps, or dropped
 
 
 def test_a_protocol_run_with_explore_delta_stores_the_exploration_in_its_evals(tmp_path: Path) -> None:
