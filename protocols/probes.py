@@ -10,6 +10,8 @@ so that the report only reads (``tatd probe ...``).
 - ``tatd probe hold --out CSV``: how long a cube held in the air survives the core's exploration noise.
 - ``tatd probe rewards PROTOCOL ARM STATE... --out CSV``: which replayed samples the training sampler rewards,
   at several deltas, on saved states' buffers.
+- ``tatd probe carry PROTOCOL ARM STATE... --out CSV``: how saved states' critics value a scripted carry of a
+  held cube to the air against the policy's own actions, and what each earns.
 
 Rendering runs in its own process (``python -m protocols.probes``) so that the renderer is chosen before
 MuJoCo is imported (``MUJOCO_GL=egl``, ``PYOPENGL_PLATFORM=egl`` unless set) and so that a renderer that
@@ -434,19 +436,16 @@ def placement(policy: Any, n: int = 50, seed: int = EVAL_SEED) -> Any:
 
 REWARD_DELTAS = (0.05, 0.01, 0.005)
 """Thresholds ``tatd probe rewards`` recomputes the sampled rewards at (m)."""
-AIR = 0.02
-"""A goal slice this far above the table is an air goal (m)."""
 
 
-def _arm_builder(protocol: Path, arm: str) -> Any:
-    """A function building a fresh model of ``arm`` (a method of ``protocol``, as its first seed's trial,
-    without its warm start), for probes of saved states that arm's runs wrote.
+def _arm(protocol: Path, arm: str) -> tuple[Any, Any]:
+    """The method of ``arm`` (a method of ``protocol``, with its settings but without its warm start) and
+    its first seed's trial.
 
     :raises FileNotFoundError: when ``protocol`` does not exist.
     :raises ValueError: when the protocol is bad or has no method ``arm``.
     """
     import methods
-    from methods.base import Budget
     from protocols.spec import load_protocol
     from protocols.trials import expand
 
@@ -456,7 +455,15 @@ def _arm_builder(protocol: Path, arm: str) -> Any:
         raise ValueError(f"{protocol} has no method {arm!r}")
     trial = trials[0]
     overrides = {k: v for k, v in trial.overrides.items() if k != "init_from"}
-    method: Any = methods.make_method(trial.registry_name, overrides)
+    return methods.make_method(trial.registry_name, overrides), trial
+
+
+def _arm_builder(protocol: Path, arm: str) -> Any:
+    """A function building a fresh model of ``arm`` (:func:`_arm`), for probes of saved states that arm's
+    runs wrote (raises as :func:`_arm`)."""
+    from methods.base import Budget
+
+    method, trial = _arm(protocol, arm)
     budget = Budget(trial.total_steps, trial.eval_interval, dict(trial.stage_steps))
     return lambda: method.build(trial.task, budget, trial.seed, None)[0]
 
@@ -492,13 +499,13 @@ def rewarded(
     draws them (relabelling, swaps) on ``task`` (default: the protocol's), the rewards recomputed at each of
     ``deltas``. The task is set, not left at the fresh model's first stage: a curriculum arm starts on A1,
     whose sampler relabels and rewards cube 1 alone. One row per (state, delta):
-    the share of samples whose goal puts a cube in the air (a slice ``AIR`` above the table), the share of
+    the share of samples whose goal puts a cube in the air (a slice ``envs.two_cube.AIR`` above the table), the share of
     those rewarded, of the table-only ones rewarded, and the air goals' share of all rewarded samples. A
     diagnostic of the sampler, never a score."""
     import pandas as pd
     import torch as th
 
-    from envs.two_cube import check_task
+    from envs.two_cube import AIR, check_task
     from methods import state
     from protocols.spec import load_protocol
 
@@ -540,8 +547,99 @@ def rewarded(
     return pd.DataFrame(rows)
 
 
+CARRY_CONDITION = "T, cube 1 placed, cube 2 held"
+"""The :data:`PROBES` condition the carry probe starts from: all that is left of T is to carry cube 2 up."""
+CARRY_GAIN = 10.0
+"""The scripted carry's step towards cube 2's target: gain on the grip point's offset, clipped to [-1, 1]."""
+CARRY_LOOKS = 10
+"""Every this many steps of the scripted carry, the critic compares its action with the policy's."""
+
+
+def carry_action(obs: dict[str, np.ndarray]) -> np.ndarray:
+    """The scripted carry: fingers closed, the grip point driven to cube 2's target (one observation)."""
+    from envs.two_cube import OBS_GRIP_POS
+
+    move = np.clip(CARRY_GAIN * (obs["desired_goal"][3:6] - obs["observation"][OBS_GRIP_POS]), -1.0, 1.0)
+    return np.concatenate([move, [-1.0]]).astype(np.float32)
+
+
+def _rollout(env: Any, seed: int, act: Any, look: Any, reward: Any, gamma: float, steps: int) -> tuple[float, ...]:
+    """One episode of ``act`` from ``env.reset(seed=seed)``: its discounted return under ``reward`` on T at
+    :data:`NEAR`, whether T is met there at the end, and the mean of ``look(t, obs, action)`` where not None."""
+    obs, _ = env.reset(seed=seed)
+    ret, discount, looks = 0.0, 1.0, []
+    for t in range(steps):
+        action = act(obs)
+        if (seen := look(t, obs, action)) is not None:
+            looks.append(seen)
+        obs, *_ = env.step(action)
+        ret += discount * float(reward(obs["achieved_goal"], obs["desired_goal"], "T", NEAR))
+        discount *= gamma
+    met = float(reward(obs["achieved_goal"], obs["desired_goal"], "T", NEAR) == 0.0)
+    return ret, met, float(np.mean(looks))
+
+
+def carry(protocol: Path, arm: str, sources: list[Path], n: int = 12, seed: int = EVAL_SEED) -> Any:
+    """How the critic of each saved state (of a run of ``arm`` of ``protocol``) values carrying a held cube
+    to the air, against what carrying earns. From the episodes of :data:`CARRY_CONDITION` (seeds ``seed + i``),
+    the state's greedy policy and :func:`carry_action` each act for the episode; one row per state: the first
+    critic's Q of each one's first action, the discounted return each earns under the arm's training reward on
+    T at :data:`NEAR` (T's first delta), the share of episodes each ends with T met there, the policy's mean
+    gripper command over its first :data:`CARRY_LOOKS` steps (-1: closed), and along the carry's path the mean
+    of Q(carry's action) - Q(policy's action). A critic that has learnt the carry rates it above the policy's
+    drop; one that has not rates them alike. A diagnostic of values, never a score."""
+    import pandas as pd
+    import torch as th
+
+    from envs import REWARDS, episode_steps
+    from methods import state
+
+    build = _arm_builder(protocol, arm)
+    reward = REWARDS[_arm(protocol, arm)[0].config.reward]
+    task, start = next((t, st) for name, t, st in PROBES if name == CARRY_CONDITION)
+    rows = []
+    for source in sources:
+        model = build()
+        step = state.load_policy(model, source)
+        policy = model.policy
+
+        def q(obs: dict[str, np.ndarray], action: np.ndarray, policy: Any = policy) -> float:
+            batch = {k: th.as_tensor(np.asarray(v)[None], dtype=th.float32) for k, v in obs.items()}
+            with th.no_grad():
+                return float(policy.critic(batch, th.as_tensor(action[None]))[0])
+
+        def greedy(obs: dict[str, np.ndarray], policy: Any = policy) -> np.ndarray:
+            return np.clip(policy.predict(obs, deterministic=True)[0], -1.0, 1.0).astype(np.float32)
+
+        def grip(t: int, obs: Any, action: np.ndarray) -> float | None:
+            return float(action[3]) if t < CARRY_LOOKS else None
+
+        def advantage(t: int, obs: Any, action: np.ndarray) -> float | None:
+            return q(obs, action) - q(obs, greedy(obs)) if t % CARRY_LOOKS == 0 else None
+
+        env = _probe_env(task, start)
+        found: dict[str, list[float]] = {}
+        try:
+            for i in range(n):
+                first = env.reset(seed=seed + i)[0]
+                found.setdefault("q_policy", []).append(q(first, greedy(first)))
+                found.setdefault("q_carry", []).append(q(first, carry_action(first)))
+                run = (env, seed + i)
+                for actor, act, look, name in (
+                    ("policy", greedy, grip, "policy_grip"),
+                    ("carry", carry_action, advantage, "carry_advantage"),
+                ):
+                    ret, met, seen = _rollout(*run, act, look, reward, float(model.gamma), episode_steps(task))
+                    for key, value in ((f"return_{actor}", ret), (f"success_{actor}", met), (name, seen)):
+                        found.setdefault(key, []).append(value)
+        finally:
+            env.close()
+        rows.append({"state": str(source), "step": step, **{k: float(np.mean(v)) for k, v in found.items()}})
+    return pd.DataFrame(rows)
+
+
 def add_parsers(sub: argparse._SubParsersAction) -> None:
-    """Add ``tatd probe {film,episodes,cubes,goals,hold,rewards,place}``."""
+    """Add ``tatd probe {film,episodes,cubes,goals,hold,rewards,carry,place}``."""
     probe = sub.add_parser("probe", help="run a stored policy and store what it did beside it (the report reads it)")
     kinds = probe.add_subparsers(dest="probe", required=True)
     p = kinds.add_parser("film", help=f"frames of the best finished {FILMED} trial of a store, for its report")
@@ -582,6 +680,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batches", type=int, default=20)
     p.add_argument("--task", default=None, help="the task the sampler draws for (default: the protocol's)")
     p.set_defaults(func=cmd_rewards)
+    p = kinds.add_parser("carry", help="how saved states' critics value carrying a held cube to the air")
+    p.add_argument("protocol", type=Path)
+    p.add_argument("arm", help="the protocol's method whose runs saved the states")
+    p.add_argument("states", type=Path, nargs="+", help="saved training states (state/ or a stage snapshot)")
+    p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per state)")
+    p.add_argument("--episodes", type=int, default=12)
+    p.set_defaults(func=cmd_carry)
     p = kinds.add_parser("place", help="how a two-cube policy's T evaluation episodes bring each cube to its target")
     p.add_argument("folder", type=Path, help="a finished trial folder (its policy)")
     p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per episode)")
@@ -686,6 +791,18 @@ def cmd_rewards(args: argparse.Namespace) -> int:
         table = rewarded(args.protocol, args.arm, args.states, batches=args.batches, task=args.task)
     except (FileNotFoundError, ValueError) as error:  # a ProtocolError is a ValueError
         print(f"tatd probe rewards: {error}", file=sys.stderr)
+        return 2
+    return _store_table(table, args.out, table.drop(columns="state").round(3))
+
+
+def cmd_carry(args: argparse.Namespace) -> int:
+    if args.episodes < 1:
+        print("tatd probe carry: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        table = carry(args.protocol, args.arm, args.states, n=args.episodes)
+    except (FileNotFoundError, ValueError) as error:  # a ProtocolError is a ValueError
+        print(f"tatd probe carry: {error}", file=sys.stderr)
         return 2
     return _store_table(table, args.out, table.drop(columns="state").round(3))
 

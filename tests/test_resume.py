@@ -419,6 +419,34 @@ def test_probe_rewards_recomputes_an_arm_s_sampled_rewards_at_each_delta_on_a_sa
     assert not out.exists()
 
 
+def test_probe_carry_rates_a_scripted_carry_with_the_saved_critic(tmp_path: Path) -> None:
+    """`tatd probe carry`: the scripted carry takes the held cube to its air target in every episode; the Q
+    values are the saved critic's (a fresh critic gives others); bad input writes nothing."""
+    import torch as th
+
+    from protocols import probes
+
+    protocol, snapshot, _ = _t_arm_snapshot(tmp_path)
+    row = probes.carry(protocol, "arm", [snapshot], n=1).iloc[0]
+    assert row["step"] == 600 and row["success_carry"] == 1.0 and row["return_carry"] > -10.0
+    env = probes._probe_env("T", "placed, held")
+    first = env.reset(seed=probes.EVAL_SEED)[0]
+    env.close()
+    batch = {k: th.as_tensor(v[None], dtype=th.float32) for k, v in first.items()}
+    action = th.as_tensor(probes.carry_action(first)[None])
+    saved, fresh = probes._arm_builder(protocol, "arm")(), probes._arm_builder(protocol, "arm")()
+    state.load_policy(saved, snapshot)
+    with th.no_grad():
+        assert float(saved.policy.critic(batch, action)[0]) == pytest.approx(row["q_carry"], abs=1e-5)
+        assert float(fresh.policy.critic(batch, action)[0]) != pytest.approx(row["q_carry"], abs=1e-3)
+    out = tmp_path / "carry.csv"
+    assert cli.main(["probe", "carry", str(protocol), "no", str(snapshot), "--out", str(out)]) == 2
+    assert cli.main(["probe", "carry", str(protocol), "arm", str(snapshot), "--out", str(out), "--episodes", "0"]) == 2
+    assert not out.exists()
+    assert cli.main(["probe", "carry", str(protocol), "arm", str(snapshot), "--out", str(out), "--episodes", "1"]) == 0
+    assert pd.read_csv(out)["q_carry"].tolist() == pytest.approx([row["q_carry"]])
+
+
 def test_probe_cubes_reads_a_stage_s_policy_from_its_snapshot(tmp_path: Path) -> None:
     """`tatd probe cubes --protocol P --arm A STATE`: a stage snapshot's policy, networks and normaliser, acts
     as the run's policy at that point (the run ends where the snapshot is taken), not as a fresh model; a
