@@ -91,6 +91,8 @@ class HerDDPG(DDPG):
         the gripper's stays the policy's, noise included.
     :param keep_hold: a function of a batch of observations picking the rows whose exploration action closes
         the fingers (the gripper's dimension -1), e.g. ``envs.two_cube.held_for_air``; None: off.
+    :param hold_share: with ``keep_hold``, the probability that a sub-env's episode is one where it acts
+        (drawn at each episode start): the others show the critic what the policy's own grip does there.
     :param polyak_per_cycle: update the targets once after all gradient steps of a cycle (HER) instead of
         after every gradient step (SB3).
     :param norm_eps: floor of the normaliser's std; ``norm_clip``: clip of normalised inputs.
@@ -120,6 +122,7 @@ class HerDDPG(DDPG):
         random_eps: float = 0.3,
         random_keeps_grip: bool = False,
         keep_hold: Callable[[Any], np.ndarray] | None = None,
+        hold_share: float = 1.0,
         polyak_per_cycle: bool = True,
         norm_eps: float = 0.01,
         demo_buffer: CurriculumHerBuffer | None = None,
@@ -140,6 +143,8 @@ class HerDDPG(DDPG):
         self.random_eps = random_eps
         self.random_keeps_grip = random_keeps_grip
         self.keep_hold = keep_hold
+        self.hold_share = hold_share
+        self._hold_episodes: np.ndarray | None = None  # per sub-env: does keep_hold act in its episode
         self.polyak_per_cycle = polyak_per_cycle
         self.norm_eps = norm_eps
         self.demo_buffer = demo_buffer
@@ -180,11 +185,28 @@ class HerDDPG(DDPG):
         if self.random_eps > 0:
             buffer_action = random_actions(buffer_action, self.random_eps, self.random_keeps_grip)
         if self.keep_hold is not None:
+            if self._hold_episodes is None:
+                self._hold_episodes = np.random.uniform(size=n_envs) < self.hold_share
             buffer_action = buffer_action.copy()
-            buffer_action[self.keep_hold(self._last_obs), GRIP] = -1.0
+            buffer_action[self.keep_hold(self._last_obs) & self._hold_episodes, GRIP] = -1.0
         if self.random_eps > 0 or self.keep_hold is not None:
             action = self.policy.unscale_action(buffer_action)
         return action, buffer_action
+
+    def _store_transition(
+        self,
+        replay_buffer: Any,
+        buffer_action: np.ndarray,
+        new_obs: Any,
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """SB3's, then a fresh draw of ``hold_share`` for each sub-env whose episode ended."""
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        if self._hold_episodes is not None and np.any(dones):
+            redraw = np.random.uniform(size=len(dones)) < self.hold_share
+            self._hold_episodes = np.where(dones, redraw, self._hold_episodes)
 
     # -- normaliser -----------------------------------------------------------------------------------
     def update_normalizer(self) -> None:

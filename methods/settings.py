@@ -261,12 +261,14 @@ class LeverSettings:
     the fingers on a held cube. ``tatd probe hold`` (results/t_precision/hold.csv): under HER's exploration
     a cube lifted in the closed gripper leaves it within 50 steps in 20 of 20 episodes (median 6 steps);
     with random actions that keep the grip, and the same noise, it stays in all 20."""
-    hold_air: bool = False
-    """A lever (not the paper's): exploration never opens the fingers on a cube bound for the air. While the
-    gripper holds a cube whose target is above the table (``envs.two_cube.held_for_air``), every training
-    action's gripper command is "closed", so a held cube is carried wherever the arm's exploration takes it
-    and its air positions become relabelled goals; the policy's own command, and evaluation, are left alone.
-    On A1 and A2 (table targets) it does nothing. After ``tatd probe cubes`` and the critic's values
+    hold_air: float = 0.0
+    """A lever (not the paper's): in a share P of the training episodes (drawn per sub-env at each episode
+    start), exploration never opens the fingers on a cube bound for the air. While the gripper holds a cube
+    whose target is above the table (``envs.two_cube.held_for_air``), every action's gripper command is
+    "closed", so a held cube is carried wherever the arm's exploration takes it and its air positions become
+    relabelled goals; in the other episodes the policy's own grip acts (and drops it), so the critic sees what
+    the grip does. The policy's command, and evaluation, are left alone. On A1 and A2 (table targets) it does
+    nothing. 0: off. After ``tatd probe cubes`` and the critic's values
     (results/t_switch): started with cube 1 placed and cube 2 in the closed gripper, a scripted carry ends
     within 5 cm in 12 of 12 episodes (return -1.1), but the policy's gripper command is -0.1 to -0.15, so its
     exploration noise opens the fingers and the cube drops (return -35.6), and the critic rates the carry's
@@ -282,13 +284,14 @@ class LeverSettings:
         checks.within(self, "placed_start", 0.0, 1.0)
         checks.within(self, "grasped_start", 0.0, 1.0)
         checks.within(self, "air_target", 0.0, 1.0)
+        checks.within(self, "hold_air", 0.0, 1.0)
         checks.one_of(self, "placed_cube", PLACED_CUBES)
         checks.one_of(self, "reward", tuple(envs.REWARDS))
         checks.one_of(self, "relabel", ("joint", "per_cube"))
         checks.one_of(self, "layout", envs.LAYOUTS)
         checks.within(self, "swap_cubes", 0.0, 1.0)
         checks.one_of(self, "goal_norm", ("running", "workspace"))
-        checks.flags(self, "twin_critics", "explore_delta", "random_keeps_grip", "hold_air", "smooth_delta")
+        checks.flags(self, "twin_critics", "explore_delta", "random_keeps_grip", "smooth_delta")
         checks.non_negative(self, "target_noise")
         checks.positive(self, "target_noise_clip")
         if self.smooth_delta and not self.target_noise:

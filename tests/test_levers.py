@@ -292,7 +292,7 @@ SET_ONLY_DEFAULTS = {
     "target_noise_clip": 0.5,
     "explore_delta": False,
     "random_keeps_grip": False,
-    "hold_air": False,
+    "hold_air": 0.0,
     "smooth_delta": False,
     "delta_rule": "linear",
     "delta_level": 0.3,
@@ -689,25 +689,55 @@ def test_held_for_air_picks_a_held_cube_whose_target_is_in_the_air_only() -> Non
         env.close()
 
 
-@pytest.mark.parametrize("hold_air", [False, True])
-def test_hold_air_closes_the_exploration_s_fingers_on_a_cube_bound_for_the_air(hold_air: bool) -> None:
+@pytest.mark.parametrize("hold_air", [0.0, 1.0])
+def test_hold_air_closes_the_exploration_s_fingers_on_a_cube_bound_for_the_air(hold_air: float) -> None:
     """Every T episode starts with cube 2 held (grasped_start 1), every action random with its gripper's part
     uniform (random_eps 1): with ``hold_air`` the gripper's command is "closed" while the cube is held, so the
     cube stays in the gripper; without it the random commands open the fingers and drop it."""
+    model = _grasped_model(hold_air)
+    held, grips, _ = _explore(model, 20)
+    assert held[0].all()  # the grasped starts
+    assert np.all(grips[held] == -1.0) == bool(hold_air)
+    assert held[-1].all() == bool(hold_air)  # kept all 20 steps, or dropped
+
+
+def test_hold_air_acts_in_a_share_of_the_episodes_drawn_at_each_episode_start() -> None:
+    """With ``hold_air`` 0.5 over 8 sub-envs and 4 episodes: in some episodes the held cube's grip is closed at
+    every step, in the others it is the random command; which, is fixed within an episode and drawn anew at
+    the next."""
+    model = _grasped_model(0.5)
+    steps = envs.episode_steps("T")
+    held, grips, starts = _explore(model, 4 * steps)
+    closed = np.where(held, grips == -1.0, True)
+    kept = closed.reshape(4, steps, -1).all(axis=1)  # (episode, sub-env): closed at every held step
+    assert 0 < kept.sum() < kept.size
+    assert (held.reshape(4, steps, -1)[:, 0] & ~kept).any()  # an episode held at its start whose grip is random
+    assert not np.array_equal(kept[0], kept[1]) or not np.array_equal(kept[1], kept[2])  # redrawn
+    assert starts == [0, steps, 2 * steps, 3 * steps]
+
+
+def _grasped_model(hold_air: float) -> Any:
     settings = {**TINY_HER, "random_eps": 1.0, "grasped_start": 1.0, "hold_air": hold_air}
     model: Any = methods.make_method("her", settings).build("T", Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
+    return model
+
+
+def _explore(model: Any, steps: int) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """``steps`` exploration steps as training takes them (the transition stored, so episodes that end are
+    redrawn): per step and sub-env whether a cube bound for the air is held, and the gripper command; and
+    the steps where episodes began."""
     model._last_obs = model.env.reset()
     table = model.env.envs[0].unwrapped.height_offset
-    grips, held = [], []
-    for _ in range(20):
+    held, grips, starts = [], [], [0]
+    for t in range(steps):
         held.append(held_for_air(model._last_obs, table))
         action, buffer_action = model._sample_action(0, model.action_noise, model.n_envs)
         grips.append(buffer_action[:, 3])
-        model._last_obs = model.env.step(action)[0]
-    held_rows, grips_arr = np.array(held), np.array(grips)
-    assert held_rows[0].all()  # the grasped starts
-    assert np.all(grips_arr[held_rows] == -1.0) == hold_air
-    assert held_rows[-1].all() == hold_air  # kept all 20 steps, or dropped
+        new_obs, rewards, dones, infos = model.env.step(action)
+        model._store_transition(model.replay_buffer, buffer_action, new_obs, rewards, dones, infos)  # sets _last_obs
+        if dones.all() and t + 1 < steps:
+            starts.append(t + 1)
+    return np.array(held), np.array(grips), starts
 
 
 def test_a_protocol_run_with_explore_delta_stores_the_exploration_in_its_evals(tmp_path: Path) -> None:
