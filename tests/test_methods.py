@@ -268,6 +268,7 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "target_noise_clip": [0.0, -0.5],
         "explore_delta": [1],
         "random_keeps_grip": ["yes"],
+        "hold_air": [-0.1, 1.5],
         "smooth_delta": [1, True],  # True: without target_noise
         "init_from": [" runs/a1/state", 3],
         "stage_snapshots": ["true"],
