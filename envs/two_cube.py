@@ -134,12 +134,17 @@ def held_cubes(observation: np.ndarray) -> np.ndarray:
     return np.stack(near, axis=1) & closed[:, None]
 
 
+def in_air(goal: np.ndarray, table: float) -> np.ndarray:
+    """Which cube's target each goal ``(n, 6)`` puts in the air, ``(n, 2)`` bool: more than :data:`AIR` above
+    ``table`` (the env's ``height_offset``)."""
+    return np.asarray(goal)[:, 2::3] > table + AIR
+
+
 def held_for_air(obs: Mapping[str, np.ndarray], table: float) -> np.ndarray:
     """Whether each observation of a batch (a dict of ``(n, ...)`` arrays) has the gripper holding a cube
-    (:func:`held_cubes`) whose target is in the air, more than :data:`AIR` above ``table`` (the env's
-    ``height_offset``): the states where opening the fingers drops a cube that has to stay up."""
-    air = np.asarray(obs["desired_goal"])[:, 2::3] > table + AIR
-    return np.asarray((held_cubes(obs["observation"]) & air).any(axis=1))
+    (:func:`held_cubes`) whose target is in the air (:func:`in_air`): the states where opening the fingers
+    drops a cube that has to stay up."""
+    return np.asarray((held_cubes(obs["observation"]) & in_air(obs["desired_goal"], table)).any(axis=1))
 
 
 _ROT_CTRL = np.array([1.0, 0.0, 1.0, 0.0])

@@ -220,7 +220,7 @@ class HerFamilyMethod(Method):
             random_eps=cfg.random_eps,
             random_keeps_grip=cfg.random_keeps_grip,
             keep_hold=functools.partial(held_for_air, table=reward_env.height_offset) if cfg.hold_air else None,
-            hold_share=cfg.hold_air or 1.0,
+            hold_share=cfg.hold_air,
             polyak_per_cycle=cfg.polyak_per_cycle,
             norm_eps=cfg.norm_eps,
             demo_buffer=demo_buffer,

@@ -499,13 +499,13 @@ def rewarded(
     draws them (relabelling, swaps) on ``task`` (default: the protocol's), the rewards recomputed at each of
     ``deltas``. The task is set, not left at the fresh model's first stage: a curriculum arm starts on A1,
     whose sampler relabels and rewards cube 1 alone. One row per (state, delta):
-    the share of samples whose goal puts a cube in the air (a slice ``envs.two_cube.AIR`` above the table), the share of
+    the share of samples whose goal puts a cube in the air (``envs.two_cube.in_air``), the share of
     those rewarded, of the table-only ones rewarded, and the air goals' share of all rewarded samples. A
     diagnostic of the sampler, never a score."""
     import pandas as pd
     import torch as th
 
-    from envs.two_cube import AIR, check_task
+    from envs.two_cube import check_task, in_air
     from methods import state
     from protocols.spec import load_protocol
 
@@ -529,7 +529,7 @@ def rewarded(
                 batch = model.replay_buffer.sample(batch_size)
                 goal = batch.observations["desired_goal"].numpy()
                 met = batch.rewards.numpy().ravel() == 0
-                air = (goal[:, 2::3] > table + AIR).any(axis=1)
+                air = in_air(goal, table).any(axis=1)
                 air_n, table_n = air_n + int(air.sum()), table_n + int((~air).sum())
                 air_r, table_r = air_r + int((met & air).sum()), table_r + int((met & ~air).sum())
             rows.append(
@@ -638,6 +638,19 @@ def carry(protocol: Path, arm: str, sources: list[Path], n: int = 12, seed: int 
     return pd.DataFrame(rows)
 
 
+def _arm_states(p: argparse.ArgumentParser, arm_help: str, rows: str) -> None:
+    """The arguments of a probe of saved states of a protocol's arm: PROTOCOL ARM STATE... --out CSV."""
+    p.add_argument("protocol", type=Path)
+    p.add_argument("arm", help=arm_help)
+    p.add_argument(
+        "states",
+        type=Path,
+        nargs="+",
+        help="saved training states (state/, the folder holding one, or a stage snapshot)",
+    )
+    p.add_argument("--out", type=Path, required=True, help=f"the CSV to write ({rows})")
+
+
 def add_parsers(sub: argparse._SubParsersAction) -> None:
     """Add ``tatd probe {film,episodes,cubes,goals,hold,rewards,carry,place}``."""
     probe = sub.add_parser("probe", help="run a stored policy and store what it did beside it (the report reads it)")
@@ -673,18 +686,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=50, help="steps the hold is timed over")
     p.set_defaults(func=cmd_hold)
     p = kinds.add_parser("rewards", help="which replayed samples an arm's training sampler rewards, at several deltas")
-    p.add_argument("protocol", type=Path)
-    p.add_argument("arm", help="the protocol's method whose sampler draws (its first seed's trial)")
-    p.add_argument("states", type=Path, nargs="+", help="saved training states (state/ or the folder holding one)")
-    p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per state and delta)")
+    _arm_states(p, "the protocol's method whose sampler draws (its first seed's trial)", "one row per state and delta")
     p.add_argument("--batches", type=int, default=20)
     p.add_argument("--task", default=None, help="the task the sampler draws for (default: the protocol's)")
     p.set_defaults(func=cmd_rewards)
     p = kinds.add_parser("carry", help="how saved states' critics value carrying a held cube to the air")
-    p.add_argument("protocol", type=Path)
-    p.add_argument("arm", help="the protocol's method whose runs saved the states")
-    p.add_argument("states", type=Path, nargs="+", help="saved training states (state/ or a stage snapshot)")
-    p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per state)")
+    _arm_states(p, "the protocol's method whose runs saved the states", "one row per state")
     p.add_argument("--episodes", type=int, default=12)
     p.set_defaults(func=cmd_carry)
     p = kinds.add_parser("place", help="how a two-cube policy's T evaluation episodes bring each cube to its target")

@@ -129,13 +129,12 @@ def test_probe_tells_the_seven_conditions_apart() -> None:
 
 
 class Carry:
-    """Fingers closed, the grip point driven to cube 2's target: carries a held cube, picks up none."""
+    """``tatd probe carry``'s script on every row: carries a held cube, picks up none."""
 
     def act(self, obs: dict[str, np.ndarray], deterministic: bool = True) -> np.ndarray:
-        from envs.two_cube import OBS_GRIP_POS
+        from protocols.probes import carry_action
 
-        move = np.clip(10.0 * (obs["desired_goal"][:, 3:6] - obs["observation"][:, OBS_GRIP_POS]), -1.0, 1.0)
-        return np.concatenate([move, -np.ones((len(move), 1))], axis=1).astype(np.float32)
+        return np.stack([carry_action({k: v[i] for k, v in obs.items()}) for i in range(len(obs["observation"]))])
 
 
 def test_probe_s_held_start_gives_cube_2_to_the_gripper_on_t_goals() -> None:
