@@ -310,7 +310,8 @@ class RunSettings:
     its networks, optimisers, normaliser and replay buffer, e.g. stage A2 from an A1-trained run. Step
     counts, curriculum, checkpoints and random state start fresh, and goal statistics this run fixes itself
     (``goal_norm = "workspace"``) replace the loaded running ones. A relative path is from the working
-    directory of the trial (the runner's). Empty: from scratch."""
+    directory of the trial (the runner's); ``{seed}`` in it stands for the trial's seed (e.g.
+    ``runs/a2_s{seed}``: each seed from its own state). Empty: from scratch."""
     stage_snapshots: bool = False
     """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's
     end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).

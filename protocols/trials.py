@@ -159,8 +159,8 @@ def expand(
                     method=name,
                     base=spec.base,
                     seed=seed,
-                    config=config,
-                    overrides=_jsonable(spec.overrides),
+                    config=for_seed(config, seed),
+                    overrides=for_seed(_jsonable(spec.overrides), seed),
                     task=protocol.task,
                     total_steps=protocol.budget.total_steps,
                     stage_steps=dict(protocol.budget.stage_steps),
@@ -174,6 +174,19 @@ def expand(
                 )
             )
     return trials
+
+
+SEED_FIELD = "{seed}"
+"""In ``init_from``, replaced by each trial's seed: one arm warm-starts every seed from its own state."""
+
+
+def for_seed(config: Mapping[str, Any], seed: int) -> dict[str, Any]:
+    """``config`` with :data:`SEED_FIELD` in its ``init_from`` replaced by ``seed`` (a path without it, and
+    so every earlier trial's id, unchanged)."""
+    source = config.get("init_from")
+    if not isinstance(source, str) or SEED_FIELD not in source:
+        return dict(config)
+    return {**config, "init_from": source.replace(SEED_FIELD, str(seed))}
 
 
 def _jsonable(value: Any) -> Any:

@@ -286,3 +286,28 @@ def test_the_committed_quick_results_are_the_quick_protocol_s_trials() -> None:
         for r in (json.loads(p.read_text()) for p in (root / "results/quick").glob("*/seed-*/trial.json"))
     }
     assert len(committed) == len(trials) and committed == {(t.method, t.seed): t.id for t in trials}
+
+
+def test_seed_in_init_from_gives_each_seed_its_own_start_and_leaves_other_paths_alone(tmp_path: Path) -> None:
+    path = write(
+        tmp_path,
+        """
+name = "w"
+task = "T"
+seeds = [0, 1]
+[budget]
+total_steps = 1000
+[methods.per_seed]
+method = "tatd_her"
+init_from = "runs/a2_s{seed}"
+[methods.one_state]
+method = "tatd_her"
+init_from = "runs/a2_s1"
+""",
+    )
+    trials = {(t.method, t.seed): t for t in expand(load_protocol(path))}
+    for seed in (0, 1):
+        per_seed = trials["per_seed", seed]
+        assert per_seed.config["init_from"] == per_seed.overrides["init_from"] == f"runs/a2_s{seed}"
+        assert trials["one_state", seed].config["init_from"] == "runs/a2_s1"
+    assert trials["per_seed", 1].config == trials["one_state", 1].config  # the same state: the same settings
