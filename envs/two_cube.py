@@ -140,6 +140,12 @@ def in_air(goal: np.ndarray, table: float) -> np.ndarray:
     return np.asarray(goal)[:, 2::3] > table + AIR
 
 
+def air_goals(obs: Mapping[str, np.ndarray], table: float) -> np.ndarray:
+    """Whether each observation of a batch has a target in the air (:func:`in_air`): the episodes where
+    :func:`held_for_air` can hold."""
+    return np.asarray(in_air(obs["desired_goal"], table).any(axis=1))
+
+
 def held_for_air(obs: Mapping[str, np.ndarray], table: float) -> np.ndarray:
     """Whether each observation of a batch (a dict of ``(n, ...)`` arrays) has the gripper holding a cube
     (:func:`held_cubes`) whose target is in the air (:func:`in_air`): the states where opening the fingers

@@ -93,6 +93,10 @@ class HerDDPG(DDPG):
         the fingers (the gripper's dimension -1), e.g. ``envs.two_cube.held_for_air``; None: off.
     :param hold_share: with ``keep_hold``, the probability that a sub-env's episode is one where it acts
         (drawn at each episode start): the others show the critic what the policy's own grip does there.
+    :param hold_needed: with ``keep_hold``, a function of a batch of observations picking the episodes
+        where it can act (e.g. those with a target in the air); only those draw ``hold_share`` at their
+        start, so a stage where it never acts takes the same random numbers as without it. None: every
+        episode draws.
     :param polyak_per_cycle: update the targets once after all gradient steps of a cycle (HER) instead of
         after every gradient step (SB3).
     :param norm_eps: floor of the normaliser's std; ``norm_clip``: clip of normalised inputs.
@@ -123,6 +127,7 @@ class HerDDPG(DDPG):
         random_keeps_grip: bool = False,
         keep_hold: Callable[[Any], np.ndarray] | None = None,
         hold_share: float = 1.0,
+        hold_needed: Callable[[Any], np.ndarray] | None = None,
         polyak_per_cycle: bool = True,
         norm_eps: float = 0.01,
         demo_buffer: CurriculumHerBuffer | None = None,
@@ -144,6 +149,7 @@ class HerDDPG(DDPG):
         self.random_keeps_grip = random_keeps_grip
         self.keep_hold = keep_hold
         self.hold_share = hold_share
+        self.hold_needed = hold_needed
         self._hold_episodes: np.ndarray | None = None  # per sub-env: does keep_hold act in its episode
         self.polyak_per_cycle = polyak_per_cycle
         self.norm_eps = norm_eps
@@ -186,7 +192,8 @@ class HerDDPG(DDPG):
             buffer_action = random_actions(buffer_action, self.random_eps, self.random_keeps_grip)
         if self.keep_hold is not None:
             if self._hold_episodes is None:
-                self._hold_episodes = np.random.uniform(size=n_envs) < self.hold_share
+                self._hold_episodes = np.zeros(n_envs, dtype=bool)
+                self._draw_holds(self._last_obs, np.ones(n_envs, dtype=bool))
             buffer_action = buffer_action.copy()
             buffer_action[self.keep_hold(self._last_obs) & self._hold_episodes, GRIP] = -1.0
         if self.random_eps > 0 or self.keep_hold is not None:
@@ -204,9 +211,18 @@ class HerDDPG(DDPG):
     ) -> None:
         """SB3's, then a fresh draw of ``hold_share`` for each sub-env whose episode ended."""
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
-        if self._hold_episodes is not None and np.any(dones):
-            redraw = np.random.uniform(size=len(dones)) < self.hold_share
-            self._hold_episodes = np.where(dones, redraw, self._hold_episodes)
+        if self._hold_episodes is not None:
+            self._draw_holds(new_obs, np.asarray(dones, dtype=bool))  # new_obs: the new episodes' first
+
+    def _draw_holds(self, obs: Any, starting: np.ndarray) -> None:
+        """Draw ``hold_share`` for the sub-envs ``starting`` an episode at ``obs`` that ``hold_needed`` picks
+        (one draw per sub-env, taken only if any is picked)."""
+        if self.hold_needed is not None:
+            starting = starting & self.hold_needed(obs)
+        if starting.any():
+            draw = np.random.uniform(size=len(starting)) < self.hold_share
+            before = self._hold_episodes if self._hold_episodes is not None else np.zeros_like(draw)
+            self._hold_episodes = np.where(starting, draw, before)
 
     # -- normaliser -----------------------------------------------------------------------------------
     def update_normalizer(self) -> None:

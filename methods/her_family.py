@@ -21,7 +21,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 import envs
 from envs import seeds
 from envs.levers import AirTarget, GraspedStart, PlacedStart
-from envs.two_cube import held_for_air
+from envs.two_cube import air_goals, held_for_air
 from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted, without_temp_logs
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
@@ -221,6 +221,7 @@ class HerFamilyMethod(Method):
             random_keeps_grip=cfg.random_keeps_grip,
             keep_hold=functools.partial(held_for_air, table=reward_env.height_offset) if cfg.hold_air else None,
             hold_share=cfg.hold_air,
+            hold_needed=functools.partial(air_goals, table=reward_env.height_offset),
             polyak_per_cycle=cfg.polyak_per_cycle,
             norm_eps=cfg.norm_eps,
             demo_buffer=demo_buffer,

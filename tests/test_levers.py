@@ -761,3 +761,22 @@ def test_a_protocol_run_with_explore_delta_stores_the_exploration_in_its_evals(t
     assert [float(r["noise_eps"]) for r in on] == pytest.approx([0.2, 0.15, 0.1, 0.1])
     assert [float(r["random_eps"]) for r in on] == pytest.approx([0.3, 0.225, 0.15, 0.15])
     assert {r["noise_eps"] for r in store.read_evals(out / "off/seed-0/evals.csv")} == {""}
+
+
+def test_hold_air_draws_nothing_where_no_target_is_in_the_air() -> None:
+    """On A1 and A2 (table targets) ``hold_air`` never acts, and it takes no random numbers either: a seed's
+    exploration there is the same with it as without it, so a curriculum's stages before T are unchanged.
+    On T (air targets) it draws, so the stream moves on."""
+
+    def explore(task: str, hold_air: float) -> tuple[np.ndarray, Any]:
+        settings = {**TINY_HER, "random_eps": 0.5, "hold_air": hold_air}
+        model: Any = methods.make_method("her", settings).build(task, Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
+        np.random.seed(0)
+        _, grips, _ = _explore(model, 2 * envs.episode_steps(task))
+        _, keys, position, *_ = np.random.get_state()
+        return grips, (keys.tolist(), position)
+
+    for task in ("A1", "A2"):
+        (grips_on, rng_on), (grips_off, rng_off) = explore(task, 0.5), explore(task, 0.0)
+        assert np.array_equal(grips_on, grips_off) and rng_on == rng_off
+    assert explore("T", 0.5)[1] != explore("T", 0.0)[1]
