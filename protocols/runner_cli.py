@@ -104,6 +104,13 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
         action="store_true",
         help="TensorBoard logs of every trial in OUT/METHOD/seed-S/tensorboard (the tensorboard extra; local backend)",
     )
+    run.add_argument(
+        "--reuse",
+        type=Path,
+        metavar="STORE",
+        help="start each curriculum trial from STORE's trial of the same method and seed, at its last stage "
+        "snapshot before the stages where their settings differ (protocols.reuse; local backend)",
+    )
     run.add_argument("--dry-run", action="store_true", help="validate, list trials and cost, run nothing")
     run.add_argument(
         "--yes",
@@ -178,7 +185,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, module: str, ray: str) -> int:
     """Run validated ``trials`` of ``protocol`` as ``args`` say (``out``, ``threads``, ``workers``, ``backend``,
-    ``address``, ``tensorboard``, ``dry_run``, ``yes``): print the estimate (and ``ray``, the command that
+    ``address``, ``tensorboard``, ``reuse``, ``dry_run``, ``yes``): print the estimate (and ``ray``, the command that
     runs them on a cluster; empty: none), refuse a long local run without ``yes``, then run and print the summary.
     ``tatd run`` and ``tatd train`` (a one-trial protocol) both come here."""
     from protocols import cost, runner
@@ -187,6 +194,7 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
     cores = os.cpu_count() or 1
     out: Path = args.out or LOCAL_RESULTS / protocol.name
     todo, done = runner.pending(trials, out)
+    reused(todo, out, args, write=False)  # every plan checked before anything is written
     from methods.core import native_bf16
 
     here = native_bf16() if args.backend == "local" else None  # Ray: the cluster's CPUs, not this one's
@@ -215,6 +223,8 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
             f"{LOCAL_LIMIT_HOURS:g} h a local run starts without asking: add --yes (make: YES=1) to start it "
             "here anyway, or run it on Ray as printed above"
         )
+    for line in reused(todo, out, args, write=not args.dry_run):
+        print(line)
     if args.dry_run:
         for trial in trials:
             print(f"  {trial.id}  {trial.method:<18} seed {trial.seed}  {trial.total_steps} steps")
@@ -245,6 +255,18 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
         print(line)
     print(f"status: tatd status {out}    report: tatd report {out}")
     return 0 if summary.ok else 1
+
+
+def reused(todo: Sequence[Trial], out: Path, args: argparse.Namespace, write: bool) -> list[str]:
+    """``--reuse STORE`` (``protocols.reuse``): the trials' plans, applied with ``write``; one line each."""
+    source: Path | None = getattr(args, "reuse", None)  # `tatd train` has no --reuse
+    if source is None:
+        return []
+    if args.backend != "local":
+        raise ValueError("--reuse: local backend only (a Ray trial starts in a scratch folder on its node)")
+    from protocols import reuse, runner
+
+    return reuse.reuse_all(todo, out, source, runner.identity, write=write)
 
 
 def _checked_workers(trials: Sequence[Trial], args: argparse.Namespace) -> int:

@@ -187,11 +187,14 @@ def run_trial(job: Job) -> str:
         "resumed_at_step": saved["step"] if saved else None,
         **dict(job.provenance),
     }
+    last = store.last_attempt(previous_record)  # the runner's queued record keeps it under "previous"
+    if saved and last.get("reused"):  # begun from another trial's stage snapshot (protocols.reuse)
+        record["reused"] = last["reused"]
     if trial.config.get("init_from"):  # a warm start: the states it descends from, with their commands
         from methods import state
 
-        if saved and previous_record.get("warm_start"):  # a resume: its first start's, whatever is left now
-            record["warm_start"] = previous_record["warm_start"]
+        if saved and last.get("warm_start"):  # a resume: its first start's, whatever is left now
+            record["warm_start"] = last["warm_start"]
         else:
             with contextlib.suppress(FileNotFoundError, ValueError, OSError):  # training says what is wrong
                 record["warm_start"] = state.lineage(str(trial.config["init_from"]))

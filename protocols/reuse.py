@@ -1,0 +1,152 @@
+"""Start a curriculum trial from another trial's stage snapshot, where the two cannot differ before it
+(``tatd run --reuse STORE``).
+
+Two trials of one method and seed whose settings differ only in levers that act on later stages alone
+(:data:`STAGE_BOUND`: a reset lever of T, a hold for air targets) train the same up to the end of the last
+stage before those: the same networks, buffer and random stream, since those levers draw no random numbers
+where they cannot act. So the new trial can go on from the old one's snapshot of that stage (``stage_snapshots``)
+as from a saved state of its own: the snapshot is linked into its ``work/state``, its evaluation rows up to
+the snapshot's step are copied, and its ``trial.json`` says where they came from (``reused``). The runner
+then resumes it like any stopped trial (fresh episodes from the saved random state, as every resume).
+Written by hand: no library keys a training state by the settings that act up to a stage.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from envs.two_cube import AIR_TARGET_TASKS, GRASPED_START_TASKS
+from protocols import store
+from protocols.trials import Trial
+
+STAGE_BOUND: dict[str, Callable[[Mapping[str, Any]], tuple[str, ...]]] = {
+    "grasped_start": lambda config: GRASPED_START_TASKS,
+    "hold_air": lambda config: ("T", *(AIR_TARGET_TASKS if config.get("air_target") else ())),
+}
+"""Settings that act on some tasks only, each with the tasks it acts on under a trial's config (``hold_air``
+acts where a target is in the air: T, and A2 with ``air_target``). Every other setting counts as acting on
+every stage."""
+
+WORK_STATE = Path("work") / "state"
+"""Where a trial's saved state lives in its folder (``protocols.worker.WORK``, ``methods.state.STATE``)."""
+
+
+def differing(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """The names in which two trials' ``settings`` differ: a config field by its name, anything else (seed,
+    budget, evaluation, method) by its key."""
+    names = [k for k in sorted(set(old) | set(new)) if k != "config" and old.get(k) != new.get(k)]
+    old_config, new_config = old.get("config", {}), new.get("config", {})
+    names += [k for k in sorted(set(old_config) | set(new_config)) if old_config.get(k) != new_config.get(k)]
+    return names
+
+
+def shared_stages(old: Mapping[str, Any], new: Mapping[str, Any]) -> tuple[list[str], list[str]]:
+    """The stages (in order) that two trials' ``settings`` train alike, and the names they differ in: the
+    stages before the first one that a differing setting acts on, under either trial's config. Empty when
+    any difference acts on every stage, or the stages themselves differ."""
+    names = differing(old, new)
+    configs = (old.get("config", {}), new.get("config", {}))
+    if any(name not in STAGE_BOUND for name in names):
+        return [], names
+    acting = {task for name in names for config in configs for task in STAGE_BOUND[name](config)}
+    stages = list(configs[1].get("stages") or ())
+    first = next((i for i, stage in enumerate(stages) if stage in acting), len(stages))
+    return stages[:first], names
+
+
+def plan(trial: Trial, source: Path) -> dict[str, Any]:
+    """What :func:`apply` would reuse for ``trial`` from the trial folder ``source`` (``STORE/METHOD/seed-S``):
+    its ``reused`` record (the source's folder, id, commit, stage, step, and the settings they differ in).
+
+    :raises ValueError: (one line) when ``source`` holds no trial, or one whose snapshots this trial cannot
+        go on from.
+    """
+    record = store.read_json(source / store.TRIAL_FILE)
+    if not record or "settings" not in record:
+        raise ValueError(f"--reuse: {source} holds no trial record")
+    stages, names = shared_stages(record["settings"], trial.settings)
+    if not stages:
+        acting = [n for n in names if n not in STAGE_BOUND] or names
+        raise ValueError(
+            f"--reuse: {trial.method} seed {trial.seed}: {source} differs in {', '.join(acting)}, which acts from "
+            "the first stage on: no stage of it trains as this trial's"
+        )
+    kept = [s for s in stages if (source / "work" / "stages" / s / "state" / "progress.pkl").exists()]
+    if not kept:
+        raise ValueError(
+            f"--reuse: {trial.method} seed {trial.seed}: {source} kept no snapshot of {', '.join(stages)} "
+            "(stage_snapshots)"
+        )
+    from methods import state
+
+    snapshot = source / "work" / "stages" / kept[-1]
+    progress = state.saved_progress(snapshot)
+    assert progress is not None  # its progress.pkl exists
+    return {
+        "store": str(source.resolve()),
+        "id": record.get("id"),
+        "commit": store.last_attempt(record).get("git_commit"),
+        "stage": kept[-1],
+        "step": progress["step"],
+        "differs_in": names,
+    }
+
+
+def apply(trial: Trial, folder: Path, reused: Mapping[str, Any], identity: Mapping[str, Any]) -> None:
+    """Give the empty trial ``folder`` the snapshot that :func:`plan` found, as its saved state (hard links
+    where the file system allows: a state is never written in place), with the source's evaluation rows up
+    to its step and a ``trial.json`` (``identity``, status ``interrupted``, ``reused``) that a run resumes."""
+    source = Path(reused["store"])
+    rows = [r for r in store.read_evals(source / store.EVALS_FILE) if int(float(r["step"])) <= reused["step"]]
+    folder.mkdir(parents=True, exist_ok=True)
+    target = folder / WORK_STATE
+    shutil.copytree(source / "work" / "stages" / reused["stage"] / "state", target, copy_function=_link_or_copy)
+    store.atomic_write_text(folder / store.EVALS_FILE, store.evals_csv([store.parse_row(r) for r in rows]))
+    store.atomic_write_json(
+        folder / store.TRIAL_FILE, {**identity, "status": "interrupted", "attempt": 0, "reused": dict(reused)}
+    )
+
+
+def _link_or_copy(src: str, dst: str) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def reuse_all(
+    trials: Sequence[Trial],
+    out: Path,
+    reuse: Path,
+    identity: Callable[[Trial], Mapping[str, Any]],
+    write: bool,
+) -> list[str]:
+    """For each of ``trials`` (those to run) whose folder in ``out`` is empty, :func:`plan` from
+    ``reuse/METHOD/seed-S``, all checked before any is written; with ``write``, :func:`apply` each. A trial
+    that has begun in ``out`` (its own id there) goes on from its own state. Returns one line per trial.
+
+    :raises ValueError: when ``reuse`` is no folder, a trial's folder holds another trial, or a plan fails.
+    """
+    if not reuse.is_dir():
+        raise ValueError(f"--reuse: {reuse}: no such results folder")
+    plans, lines = [], []
+    for trial in trials:
+        record = store.read_json(out / trial.relpath / store.TRIAL_FILE)
+        if record is not None:
+            if trial.id not in (record.get("id"), store.last_attempt(record).get("id")):
+                raise ValueError(f"--reuse: {out / trial.relpath} holds another trial: reuse starts empty folders")
+            lines.append(f"reuse: {trial.method} seed {trial.seed} has begun here and goes on from its own state")
+            continue
+        plans.append((trial, plan(trial, reuse / trial.relpath)))
+    for trial, reused in plans:
+        if write:
+            apply(trial, out / trial.relpath, reused, identity(trial))
+        lines.append(
+            f"reuse: {trial.method} seed {trial.seed} goes on from {reused['store']}'s {reused['stage']} snapshot "
+            f"at {reused['step']:,} steps (differs in {', '.join(reused['differs_in']) or 'nothing'})"
+        )
+    return lines

@@ -1,0 +1,80 @@
+"""``tatd run --reuse STORE``: a curriculum trial goes on from another trial's stage snapshot where their
+settings cannot differ (``protocols.reuse``), and only there."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from protocols import cli, store
+from protocols.reuse import shared_stages
+
+TINY = {"n_envs": 2, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 16, "buffer_size": 2_000}
+"""Two sub-envs, one 150-step episode each per 300-step cycle (as tests/test_resume.py)."""
+
+
+def protocol(tmp_path: Path, name: str, extra: str = "") -> Path:
+    """A three-stage TATD-HER protocol of 1200 steps (A1 600, A2 300, T 300) keeping its stage snapshots."""
+    tiny = "\n".join(f"{k} = {v}" for k, v in TINY.items())
+    path = tmp_path / f"{name}.toml"
+    path.write_text(
+        f'name = "{name}"\ntask = "T"\nseeds = [0]\n[budget]\ntotal_steps = 1200\n'
+        "stage_steps = { A1 = 600, A2 = 300, T = 300 }\n[eval]\ninterval = 300\nepisodes = 1\n"
+        f'[methods.tatd_her]\n{tiny}\nstages = ["A1", "A2", "T"]\nstage_snapshots = true\n{extra}'
+    )
+    return path
+
+
+def rows(folder: Path) -> list[dict[str, str]]:
+    """A trial's evaluation rows without the columns of wall time."""
+    return [{k: v for k, v in r.items() if "time" not in k} for r in store.read_evals(folder / store.EVALS_FILE)]
+
+
+T_ONLY = "grasped_start = 0.5\nhold_air = 0.5\n"
+
+
+def test_a_trial_that_differs_in_t_levers_goes_on_from_the_a2_snapshot_it_would_have_reached(tmp_path: Path) -> None:
+    old, new = tmp_path / "old", tmp_path / "new"
+    assert cli.main(["run", str(protocol(tmp_path, "p")), "--out", str(old), "--workers", "1", "--yes"]) == 0
+    levers = protocol(tmp_path, "p", T_ONLY)
+    assert cli.main(["run", str(levers), "--out", str(tmp_path / "scratch"), "--workers", "1", "--yes"]) == 0
+    scratch = rows(tmp_path / "scratch/tatd_her/seed-0")
+    before = [r for r in scratch if int(r["step"]) <= 900]
+    assert before == [r for r in rows(old / "tatd_her/seed-0") if int(r["step"]) <= 900]  # what makes reuse sound
+    assert len(before) == 3 and scratch != rows(old / "tatd_her/seed-0")  # T's own rows differ
+
+    assert cli.main(["run", str(levers), "--out", str(new), "--workers", "1", "--yes", "--reuse", str(old)]) == 0
+    record = store.read_json(new / "tatd_her/seed-0" / store.TRIAL_FILE) or {}
+    assert record["status"] == "done" and record["resumed_at_step"] == 900
+    reused = record["reused"]
+    assert (reused["stage"], reused["step"], reused["differs_in"]) == ("A2", 900, ["grasped_start", "hold_air"])
+    assert reused["id"] == (store.read_json(old / "tatd_her/seed-0" / store.TRIAL_FILE) or {})["id"] != record["id"]
+    got = rows(new / "tatd_her/seed-0")
+    assert got[:3] == before and [int(r["step"]) for r in got[3:]] == [1200] and got[3]["stage"] == "T"
+    # the rerun of the same command leaves the finished trial alone
+    assert cli.main(["run", str(levers), "--out", str(new), "--workers", "1", "--yes", "--reuse", str(old)]) == 0
+
+
+def test_reuse_is_refused_in_one_line_with_nothing_written_where_a_difference_acts_early(tmp_path: Path) -> None:
+    old = tmp_path / "old"
+    assert cli.main(["run", str(protocol(tmp_path, "p")), "--out", str(old), "--workers", "1", "--yes"]) == 0
+    for extra, out in (('reward = "per_cube"\n', "reward"), ("hold_air = 0.5\nair_target = 0.5\n", "air_a2")):
+        path = protocol(tmp_path, "p", extra)
+        assert cli.main(["run", str(path), "--out", str(tmp_path / out), "--yes", "--reuse", str(old)]) == 2
+        assert not (tmp_path / out).exists()
+    path = protocol(tmp_path, "p", T_ONLY)
+    assert cli.main(["run", str(path), "--out", str(tmp_path / "x"), "--yes", "--reuse", str(tmp_path / "none")]) == 2
+    assert cli.main(["run", str(path), "--out", str(tmp_path / "x"), "--reuse", str(old), "--backend", "ray"]) == 2
+    assert not (tmp_path / "x").exists()
+
+
+def test_shared_stages_end_where_a_differing_setting_first_acts() -> None:
+    base = {"seed": 0, "config": {"stages": ["A1", "A2", "T"], "air_target": 0.0}}
+    grasped = {**base, "config": {**base["config"], "grasped_start": 0.5}}
+    assert shared_stages(base, grasped) == (["A1", "A2"], ["grasped_start"])
+    held_a2 = {**base, "config": {**base["config"], "air_target": 0.5, "hold_air": 0.5}}
+    assert shared_stages(grasped, held_a2)[0] == []  # air_target acts on A2, and is no stage lever
+    air = {**base, "config": {**base["config"], "air_target": 0.5}}
+    assert shared_stages(air, {**air, "config": {**air["config"], "hold_air": 0.5}})[0] == ["A1"]  # A2 lifts too
+    held = {**base, "config": {**base["config"], "hold_air": 0.5}}
+    assert shared_stages(base, {**held, "seed": 1}) == ([], ["seed", "hold_air"])
+    assert shared_stages(base, base) == (["A1", "A2", "T"], [])
