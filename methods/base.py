@@ -117,6 +117,11 @@ class Method(abc.ABC):
     tensorboard_log: str | None = None
     """Folder for SB3's TensorBoard logs (needs the ``tensorboard`` package); ``None``: no logs."""
 
+    save_every: int = 0
+    """A :attr:`resumable` method with a ``workdir`` also saves its training state at the first cycle start
+    after every this many steps (0: only when stopped), so a kill without a signal loses at most that much,
+    and probes can read a run in flight. Saving draws no random numbers: the run is the same either way."""
+
     def __init__(self, config: Any | None = None) -> None:
         self.config = config if config is not None else self.Config(**getattr(self, "defaults", {}))
 

@@ -4,7 +4,8 @@
 - :class:`CurriculumCallback`: TATD's task and delta (:class:`methods.curriculum.Curriculum`) at cycle ends;
 - :class:`ExplorationFollowsDelta`: a lever, exploration noise scaled with delta (``explore_delta``);
 - :class:`TrainingDiagnostics`: what the training episodes did (success, cube 2 moved, the last update's losses);
-- :class:`Checkpoints`: the policy handed to the runner every ``eval_interval`` steps, and the history.
+- :class:`Checkpoints`: the policy handed to the runner every ``eval_interval`` steps, and the history;
+- :class:`SaveEvery`: the training state saved every N steps (``Method.save_every``), at a cycle start.
 
 :func:`training_callbacks` builds the list every method trains with. Each callback names the attributes
 that make up its part of a saved training state (``STATE``; :mod:`methods.state` saves and loads them).
@@ -261,6 +262,32 @@ class Checkpoints(BaseCallback):
         stopped = self.stop is not None and self.stop.stopped
         if not stopped and self.last_eval_step != self.num_timesteps:
             self.checkpoint()
+
+
+class SaveEvery(BaseCallback):
+    """Calls ``save`` at the first cycle start at or past each multiple of ``every`` steps: after the last
+    cycle's updates, before the next cycle's first step, where a saved state is whole (as a signal's stop).
+    Its schedule follows the step count, so a resumed run keeps it without a saved part."""
+
+    STATE: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self, every: int, save: Callable[[], Any]) -> None:
+        super().__init__()
+        if every <= 0:
+            raise ValueError(f"save_every must be a positive number of steps, got {every!r}")
+        self.every, self.save = every, save
+        self._next: int | None = None
+
+    def _on_rollout_start(self) -> None:
+        step = self.model.num_timesteps
+        if self._next is None:  # the first cycle, or the first after a resume: the next multiple from here
+            self._next = (step // self.every + 1) * self.every
+        elif step >= self._next:
+            self.save()
+            self._next = (step // self.every + 1) * self.every
+
+    def _on_step(self) -> bool:
+        return True
 
 
 class TrainingCallbacks(CallbackList):

@@ -25,7 +25,7 @@ from envs.two_cube import air_goals, held_for_air
 from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted, without_temp_logs
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
-from methods.callbacks import ExplorationFollowsDelta, TrainingCallbacks
+from methods.callbacks import ExplorationFollowsDelta, SaveEvery, TrainingCallbacks
 from methods.core import HerDDPG, native_bf16
 from methods.curriculum import Curriculum
 from methods.network import FixedMeanStd, policy_kwargs
@@ -319,6 +319,8 @@ class HerFamilyMethod(Method):
         elapsed = state.clock(before + setup())
         if work is not None and self.config.stage_snapshots:
             callback.schedule.on_stage_end = lambda stage: state.snapshot(model, callback, work, stage, elapsed())
+        if work is not None and self.save_every:
+            callback.callbacks.append(SaveEvery(self.save_every, lambda: state.save(model, callback, work, elapsed())))
         remaining = budget.total_steps - model.num_timesteps
         with state.stop_on_signals() if work is not None else contextlib.nullcontext() as stop:
             callback.stop.request = stop

@@ -47,6 +47,8 @@ class RunOptions:
     """Module with ``REGISTRY`` and ``make_method``."""
     tensorboard: bool = False
     """Ask methods for TensorBoard logs."""
+    save_every: int = 0
+    """Resumable trials also save their state every this many steps (0: only when stopped)."""
     provenance: Mapping[str, Any] = field(default_factory=dict)
     """Recorded in every ``trial.json``: protocol file, command, git commit."""
 
@@ -171,6 +173,7 @@ def make_job(trial: Trial, folder: Path, options: RunOptions) -> Job:
         threads=options.threads,
         methods_module=options.methods_module,
         tensorboard=options.tensorboard,
+        save_every=options.save_every,
         provenance=options.provenance,
     )
 

@@ -105,6 +105,14 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
         help="TensorBoard logs of every trial in OUT/METHOD/seed-S/tensorboard (the tensorboard extra; local backend)",
     )
     run.add_argument(
+        "--save-every",
+        type=int,
+        default=0,
+        metavar="STEPS",
+        help="DDPG+HER trials also save their training state every STEPS steps (a kill without a signal loses "
+        "at most that; probes can read it); default 0: only when stopped",
+    )
+    run.add_argument(
         "--reuse",
         type=Path,
         metavar="STORE",
@@ -244,6 +252,7 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
         address=args.address,
         methods_module=module,
         tensorboard=args.tensorboard,
+        save_every=getattr(args, "save_every", 0),
         provenance=provenance,
     )
     try:
@@ -273,6 +282,8 @@ def _checked_workers(trials: Sequence[Trial], args: argparse.Namespace) -> int:
     """The number of workers ``args`` ask for, once the threads, warm starts and TensorBoard check out."""
     if args.threads <= 0:
         raise ValueError(f"--threads: must be positive, got {args.threads}")
+    if getattr(args, "save_every", 0) < 0:
+        raise ValueError(f"--save-every: must be a number of steps, 0 or more, got {args.save_every}")
     if args.backend == "local" and not args.dry_run:  # a dry run only estimates
         check_warm_starts(trials)
     if args.tensorboard:

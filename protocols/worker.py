@@ -57,6 +57,9 @@ class Job:
     tensorboard: bool = False
     """TensorBoard logs in ``FOLDER/tensorboard`` (:data:`TENSORBOARD`): the method's own, from SB3's logger
     (``Method.tensorboard_log``), and the runner's evaluations in its ``runner`` run."""
+    save_every: int = 0
+    """Save a resumable trial's training state every this many steps as well (``Method.save_every``; the
+    runner's ``--save-every``); 0: only when a signal stops it."""
     provenance: Mapping[str, Any] = field(default_factory=dict)
     """What the launching side knows: protocol file, command, git commit."""
 
@@ -68,6 +71,7 @@ class Job:
             "threads": self.threads,
             "methods_module": self.methods_module,
             "tensorboard": self.tensorboard,
+            "save_every": self.save_every,
             "provenance": dict(self.provenance),
         }
 
@@ -80,6 +84,7 @@ class Job:
             threads=int(data.get("threads", 1)),
             methods_module=data.get("methods_module", "methods"),
             tensorboard=bool(data.get("tensorboard", False)),
+            save_every=int(data.get("save_every", 0)),
             provenance=data.get("provenance", {}),
         )
 
@@ -274,6 +279,7 @@ def _train(job: Job, folder: Path, rows: list[dict[str, Any]], started: float) -
     trial = job.trial
     module = importlib.import_module(job.methods_module)
     method = module.make_method(trial.registry_name, dict(trial.overrides))
+    method.save_every = job.save_every
     board = None
     if job.tensorboard:
         from stable_baselines3.common.logger import configure

@@ -504,3 +504,45 @@ def test_probe_cubes_reads_a_stage_s_policy_from_its_snapshot(tmp_path: Path) ->
         == 2
     )
     assert not out.exists()
+
+
+def test_save_every_keeps_a_state_during_training_that_a_fresh_run_resumes_and_changes_nothing(
+    tmp_path: Path,
+) -> None:
+    """With ``save_every`` the state is on disk while the run goes on (what a kill without a signal leaves):
+    at the checkpoint of step s it holds the last cycle start at or past a multiple of 300. Saving changes
+    nothing the run learns, and a fresh run resumes from a copy of such a state to the budget's end."""
+    work, kept, seen = tmp_path / "work", tmp_path / "kept", []
+
+    def on_checkpoint(step: int, policy: Any, extras: Any) -> None:
+        saved = state.saved_progress(work)
+        seen.append((step, saved and saved["step"]))
+        if saved and not kept.exists():
+            shutil.copytree(work, kept)
+
+    saving = methods.make_method("tatd_her", TINY)
+    saving.save_every = 300
+    saving.train("T", BUDGET, 0, on_checkpoint=on_checkpoint, workdir=work)
+    assert seen == [(300, None), (600, 300), (900, 600), (1200, 900)]  # saved at each cycle start from 300
+    assert state.saved_progress(work) is None  # gone at the budget's end, as always
+    plain = methods.make_method("tatd_her", TINY)
+    plain.train("T", BUDGET, 0, workdir=tmp_path / "plain")
+    with_saves, without = params(saving.model), params(plain.model)
+    assert all(np.array_equal(with_saves[k], without[k]) for k in without) and with_saves.keys() == without.keys()
+
+    resumed, calls = methods.make_method("tatd_her", TINY), []
+    resumed.train("T", BUDGET, 0, on_checkpoint=lambda step, *_: calls.append(step), workdir=kept)
+    assert calls == [600, 900, 1200] and resumed.model.num_timesteps == 1200
+
+
+def test_tatd_run_refuses_a_negative_save_every_and_hands_its_value_to_the_trial_process(tmp_path: Path) -> None:
+    from protocols.runner import RunOptions, make_job
+    from protocols.spec import load_protocol
+    from protocols.trials import expand
+    from protocols.worker import Job
+
+    trial = expand(load_protocol("smoke"), ["her"])[0]
+    job = make_job(trial, tmp_path, RunOptions(out=tmp_path, save_every=250_000))
+    assert Job.from_json(json.loads(json.dumps(job.to_json()))).save_every == 250_000  # as the worker reads it
+    assert cli.main(["run", "smoke", "--out", str(tmp_path / "x"), "--save-every", "-1"]) == 2
+    assert not (tmp_path / "x").exists()
