@@ -221,7 +221,7 @@ class HerFamilyMethod(Method):
             random_keeps_grip=cfg.random_keeps_grip,
             keep_hold=functools.partial(held_for_air, table=reward_env.height_offset) if cfg.hold_air else None,
             hold_share=cfg.hold_air,
-            hold_needed=functools.partial(air_goals, table=reward_env.height_offset),
+            hold_needed=functools.partial(air_goals, table=reward_env.height_offset) if cfg.hold_air else None,
             polyak_per_cycle=cfg.polyak_per_cycle,
             norm_eps=cfg.norm_eps,
             demo_buffer=demo_buffer,
