@@ -203,6 +203,10 @@ from A2's (A1 keeps three points 8 cm apart, not four, so it accepts layouts A2 
 NEAR = 0.05
 """Cube 2 counts as near its target at the end within 5 cm (the first delta of the curriculum)."""
 
+AIR_SPLIT = 0.175
+"""Height above the table (the middle of T's ``AIR_HEIGHT``, 5-30 cm) that splits cube 2's air targets into the
+low and high halves of :func:`cubes`' ``near_low`` and ``near_high``."""
+
 
 def _probe_env(task: str, start: str) -> Any:
     """The env of a :data:`PROBES` condition (``task`` ``"T"``: an A2 env whose every episode has cube 2's
@@ -222,12 +226,13 @@ def _probe_env(task: str, start: str) -> Any:
 
 
 def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
-    """A two-cube policy on the episodes of :data:`PROBES`, through the evaluation routine, one row
-    each: success at 0.5 cm, cube 1 on its target (< 0.5 cm) and held at the last step, cube 2's median final
-    distance, share within 5 cm of its target and share moved. Tells whether a policy that leaves cube 1 off
-    its target on A2 goals has lost the skill (it fails on A1 goals too) or withholds it when cube 2 has to
-    move, whether it withholds it when cube 2's target is in the air (T goals), and whether it can carry cube 2
-    to the air once it holds it. A diagnostic, never a score."""
+    """A two-cube policy on the episodes of :data:`PROBES`, through the evaluation routine, one row each:
+    success at 0.5 cm, cube 1 on its target (< 0.5 cm) and held at the last step, cube 2's median final
+    distance, share within 5 cm of its target (also among low and high air targets) and share moved. Tells
+    whether a policy that leaves cube 1 off its target on A2 goals has lost the skill (it fails on A1 goals
+    too) or withholds it when cube 2 has to move, whether it withholds it when cube 2's target is in the air
+    (T goals), whether it can carry cube 2 to the air once it holds it, and to what height it picks cube 2.
+    A diagnostic, never a score."""
     import pandas as pd
 
     from envs import NOMINAL_DELTA
@@ -235,6 +240,9 @@ def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
     from envs.two_cube import MOVED, held_cubes
     from protocols.evaluation import Evaluator
 
+    probe_env = _probe_env("T", "")
+    table = float(probe_env.unwrapped.height_offset)
+    probe_env.close()
     rows = []
     for name, task, start in PROBES:
         evaluator = Evaluator(task, factory=lambda task, start=start: _probe_env(task, start))
@@ -253,9 +261,22 @@ def cubes(policy: Any, n: int = 50, seed: int | None = None) -> Any:
                 "dist_cube2": float(np.median([i["dist_cube2"] for i in info])),
                 "cube2_near": float(np.mean([i["dist_cube2"] < NEAR for i in info])),
                 "moved_cube2": float(np.mean([i["moved_cube2"] > MOVED for i in info])),
+                **_near_by_height(records, table),
             }
         )
     return pd.DataFrame(rows)
+
+
+def _near_by_height(records: Any, table: float) -> dict[str, float]:
+    """Cube 2's share within :data:`NEAR` of its target among the episodes whose air target lies below / at or
+    above :data:`AIR_SPLIT` over ``table`` (NaN where a condition has none there, e.g. table targets)."""
+    from envs.two_cube import AIR
+
+    height = np.array([e.last_obs["desired_goal"][5] for e in records]) - table
+    near = np.array([e.last_info["dist_cube2"] < NEAR for e in records])
+    air = height > AIR
+    bands = {"near_low": air & (height < AIR_SPLIT), "near_high": air & (height >= AIR_SPLIT)}
+    return {name: float(near[band].mean()) if band.any() else float("nan") for name, band in bands.items()}
 
 
 def goal_inputs(sources: list[Path], n: int = 50, seed: int = EVAL_SEED, clip: float = 5.0) -> Any:

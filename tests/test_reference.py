@@ -145,6 +145,8 @@ def test_probe_s_held_start_gives_cube_2_to_the_gripper_on_t_goals() -> None:
     table = cubes(Carry(), n=8).set_index("probe")
     for held in ("T, cube 2 held", "T, cube 1 placed, cube 2 held"):
         assert table.loc[held, "cube2_near"] == 1.0 and table.loc[held, "dist_cube2"] < 0.02
+        assert table.loc[held, "near_low"] == table.loc[held, "near_high"] == 1.0  # both halves of the heights
+    assert table.loc[["A1 goals", "A2 goals"], ["near_low", "near_high"]].isna().all().all()  # table targets
     assert table.loc["T, cube 1 placed, cube 2 held", "cube1_placed"] == 1.0  # carried over it, not into it
     assert table.loc["T goals", "cube2_near"] == 0.0 and table.loc["T goals", "moved_cube2"] == 0.0
 
