@@ -272,6 +272,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         self.layout = layout if isinstance(layout, Layout) else LAYOUTS[layout]
         self.task = check_task(task)
         self.delta = check_delta(delta)
+        self.air_cap = AIR_HEIGHT[1]  # T's air targets at most this high above the table (set_air_cap)
         MujocoFetchEnv.__init__(
             self,
             model_path=str(MODEL_XML),
@@ -306,6 +307,13 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         """Switch the task: the reward changes at once, the way targets are drawn from the next reset."""
         self.task = check_task(name)
         self.target_in_the_air = name == "T"
+
+    def set_air_cap(self, cap: float) -> None:
+        """Draw T's air targets at most ``cap`` metres above the table (within :data:`AIR_HEIGHT`) from the
+        next reset: a training lever's schedule (``air_ramp``); at the default, T's own 5-30 cm."""
+        if not AIR_HEIGHT[0] <= cap <= AIR_HEIGHT[1]:
+            raise ValueError(f"air cap must lie within {AIR_HEIGHT} m above the table, got {cap!r}")
+        self.air_cap = float(cap)
 
     def set_difficulty(self, delta: float) -> None:
         """Set the success threshold ``delta`` (metres) used by the reward and ``info["is_success"]``."""
@@ -423,7 +431,7 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
         centre = self.initial_gripper_xpos[:2]
         while True:
             xy = centre + self.np_random.uniform(-OBJ_RANGE, OBJ_RANGE, size=(4, 2))
-            air = self.np_random.uniform(*AIR_HEIGHT)
+            air = self.np_random.uniform(AIR_HEIGHT[0], self.air_cap)
             points = np.column_stack([xy, np.full(4, self.height_offset)])
             cube1, cube2, target1, target2 = points
             if self.task == "T":

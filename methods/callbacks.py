@@ -3,6 +3,7 @@
 - :class:`StopOnRequest`: a signal's stop, taken at a cycle boundary, where a saved state is whole;
 - :class:`CurriculumCallback`: TATD's task and delta (:class:`methods.curriculum.Curriculum`) at cycle ends;
 - :class:`ExplorationFollowsDelta`: a lever, exploration noise scaled with delta (``explore_delta``);
+- :class:`AirRamp`: a lever, T's air targets capped by a schedule (``air_ramp``);
 - :class:`TrainingDiagnostics`: what the training episodes did (success, cube 2 moved, the last update's losses);
 - :class:`Checkpoints`: the policy handed to the runner every ``eval_interval`` steps, and the history;
 - :class:`SaveEvery`: the training state saved every N steps (``Method.save_every``), at a cycle start.
@@ -21,6 +22,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 import envs
+from envs.two_cube import AIR_HEIGHT
 from methods.base import CheckpointFn
 from methods.curriculum import Curriculum
 from methods.policy import SB3Policy
@@ -183,6 +185,36 @@ class ExplorationFollowsDelta(BaseCallback):
         return out
 
 
+class AirRamp(BaseCallback):
+    """A lever (``air_ramp``, not the paper's): at each cycle start of T, the training envs draw cube 2's air
+    targets at most a cap above the table (``TwoCubeEnv.set_air_cap``) that rises linearly from ``start``
+    to T's highest over the first ``steps`` steps of T (counted from T's start under a curriculum, from the
+    run's start without one), then stays there. Its extra is the cap in use (NaN before T)."""
+
+    STATE: ClassVar[tuple[str, ...]] = ()  # a function of the step and the curriculum's stage start, both saved
+
+    def __init__(self, steps: int, start: float, curriculum: Curriculum | None, task: str) -> None:
+        super().__init__()
+        self.steps, self.start = steps, start
+        self.curriculum, self.task = curriculum, task
+        self.cap = float("nan")
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        cur = self.curriculum
+        task = cur.stage.task if cur is not None else self.task
+        if task != "T":
+            return
+        into = self.model.num_timesteps - (cur.stage_start if cur is not None else 0)
+        self.cap = self.start + (AIR_HEIGHT[1] - self.start) * min(1.0, into / self.steps)
+        self.training_env.env_method("set_air_cap", self.cap)
+
+    def extras(self) -> dict[str, Any]:
+        return {"air_cap": self.cap}
+
+
 class TrainingDiagnostics(BaseCallback):
     """What the training episodes did, for the checkpoint rows: success at the training delta (SB3's
     ``ep_success_buffer``), the share of the last 100 that moved cube 2 (envs whose infos report it), and
@@ -293,7 +325,8 @@ class SaveEvery(BaseCallback):
 class TrainingCallbacks(CallbackList):
     """The callbacks a method trains with, in their order (stop, curriculum, exploration, diagnostics,
     checkpoints), with the members named; :meth:`state` and :meth:`load_state` are their parts of a saved
-    training state. ``exploration`` (the ``explore_delta`` lever) follows the curriculum's step."""
+    training state. ``exploration`` (the ``explore_delta`` lever) follows the curriculum's step, and so do
+    ``levers``, further callbacks whose extras go into the checkpoints (``AirRamp``)."""
 
     def __init__(
         self,
@@ -303,11 +336,12 @@ class TrainingCallbacks(CallbackList):
         task: str = "T",
         before: Sequence[BaseCallback] = (),
         exploration: ExplorationFollowsDelta | None = None,
+        levers: Sequence[BaseCallback] = (),
     ) -> None:
         self.stop = StopOnRequest()
         self.schedule = CurriculumCallback(curriculum, task)
         self.diagnostics = TrainingDiagnostics()
-        after = [exploration] if exploration is not None else []
+        after: list[Any] = [*([exploration] if exploration is not None else []), *levers]  # each an ExtrasSource
         self.checkpoints = Checkpoints(
             eval_interval,
             on_checkpoint,

@@ -25,7 +25,7 @@ from envs.two_cube import air_goals, held_for_air
 from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted, without_temp_logs
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
-from methods.callbacks import ExplorationFollowsDelta, SaveEvery, TrainingCallbacks
+from methods.callbacks import AirRamp, ExplorationFollowsDelta, SaveEvery, TrainingCallbacks
 from methods.core import HerDDPG, native_bf16
 from methods.curriculum import Curriculum
 from methods.network import FixedMeanStd, policy_kwargs
@@ -75,6 +75,7 @@ TWO_CUBE_LEVERS = (
     "grasped_start",
     "air_target",
     "hold_air",
+    "air_ramp",
     "goal_norm",
     "relabel",
     "swap_cubes",
@@ -310,7 +311,14 @@ class HerFamilyMethod(Method):
         setup = state.clock()  # the run's clock counts its setup too, as the caller's (`tatd train`'s) does
         model, curriculum = self.build(task, budget, seed, work)
         callback = TrainingCallbacks(
-            budget.eval_interval, on_checkpoint, curriculum, task=task, exploration=self.exploration(curriculum)
+            budget.eval_interval,
+            on_checkpoint,
+            curriculum,
+            task=task,
+            exploration=self.exploration(curriculum),
+            levers=[AirRamp(self.config.air_ramp, self.config.air_ramp_start, curriculum, task)]
+            if self.config.air_ramp
+            else [],
         )
         resumed = work is not None and state.saved_progress(work) is not None
         if not resumed and self.config.init_from:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import envs
 from envs.levers import PLACED_CUBES
+from envs.two_cube import AIR_HEIGHT
 from methods import checks
 
 
@@ -273,6 +274,16 @@ class LeverSettings:
     within 5 cm in 12 of 12 episodes (return -1.1), but the policy's gripper command is -0.1 to -0.15, so its
     exploration noise opens the fingers and the cube drops (return -35.6), and the critic rates the carry's
     first action no higher than the policy's (Q -23.2 against -23.2) after 1.36M T steps of grasped starts."""
+    air_ramp: int = 0
+    """A lever (not the paper's): a schedule of T's air targets, as eq. (1) is one of its threshold. Over the
+    first ``air_ramp`` steps of T, cube 2's training targets are drawn at most a cap above the table that rises
+    linearly from ``air_ramp_start`` to T's highest (30 cm), then over T's whole 5-30 cm (``TwoCubeEnv.
+    set_air_cap``, set at each cycle start by ``methods.callbacks.AirRamp``). After ``tatd probe cubes`` on
+    t_switch's ends (results/t_switch): policies from an A2 state picked cube 2 for air targets below 17.5 cm
+    (0.44-0.69 within 5 cm) and for none above, while they carried a cube handed to them that high. Evaluation
+    keeps T's reset. 0: off."""
+    air_ramp_start: float = 0.10
+    """The air targets' cap at T's start under ``air_ramp``, metres above the table (5-30 cm)."""
     smooth_delta: bool = False
     """A lever (not the paper's): TD3's target smoothing at the scale of the threshold: at each cycle start
     its std is ``target_noise`` times delta / delta_start (``methods.callbacks.ExplorationFollowsDelta``).
@@ -285,6 +296,8 @@ class LeverSettings:
         checks.within(self, "grasped_start", 0.0, 1.0)
         checks.within(self, "air_target", 0.0, 1.0)
         checks.within(self, "hold_air", 0.0, 1.0)
+        checks.integers(self, 0, "air_ramp")
+        checks.within(self, "air_ramp_start", *AIR_HEIGHT)
         checks.one_of(self, "placed_cube", PLACED_CUBES)
         checks.one_of(self, "reward", tuple(envs.REWARDS))
         checks.one_of(self, "relabel", ("joint", "per_cube"))

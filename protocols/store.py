@@ -63,6 +63,7 @@ TRAINING_COLUMNS = (
     "noise_eps",
     "random_eps",
     "target_noise",
+    "air_cap",
 )
 """Columns of an ``evals.csv`` row that the training side reports (``train/...`` in TensorBoard; the rest of
 the row is the runner's evaluation, ``eval/...``)."""

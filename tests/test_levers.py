@@ -293,6 +293,8 @@ SET_ONLY_DEFAULTS = {
     "explore_delta": False,
     "random_keeps_grip": False,
     "hold_air": 0.0,
+    "air_ramp": 0,
+    "air_ramp_start": 0.10,
     "smooth_delta": False,
     "delta_rule": "linear",
     "delta_level": 0.3,
@@ -780,3 +782,31 @@ def test_hold_air_draws_nothing_where_no_target_is_in_the_air() -> None:
         (grips_on, rng_on), (grips_off, rng_off) = explore(task, 0.5), explore(task, 0.0)
         assert np.array_equal(grips_on, grips_off) and rng_on == rng_off
     assert explore("T", 0.5)[1] != explore("T", 0.0)[1]
+
+
+def test_an_air_cap_bounds_t_s_air_targets_and_at_its_default_t_draws_as_before() -> None:
+    capped, plain, own = TwoCubeEnv(task="T"), TwoCubeEnv(task="T"), TwoCubeEnv(task="T")
+    capped.set_air_cap(0.08)
+    own.set_air_cap(own.air_cap)  # the default cap, set: the same draws
+    heights, before = [], []
+    for seed in range(20):
+        heights.append(capped.reset(seed=seed)[0]["desired_goal"][5] - capped.height_offset)
+        before.append(plain.reset(seed=seed)[0]["desired_goal"][5])
+        assert own.reset(seed=seed)[0]["desired_goal"][5] == before[-1]
+    assert 0.05 <= min(heights) and max(heights) <= 0.08 and max(before) - plain.height_offset > 0.08
+    with pytest.raises(ValueError, match="air cap must lie within"):
+        capped.set_air_cap(0.02)
+
+
+def test_air_ramp_raises_the_cap_of_t_s_training_targets_linearly_then_holds_it() -> None:
+    """HER on T (no curriculum: the ramp counts from the run's start), one 150-step episode a cycle: the cap set
+    at each cycle start rises from 5 cm to 30 cm over 600 steps; each checkpoint reports the last one set, and the
+    training env draws its targets under it."""
+    from methods.base import Budget
+
+    caps: list[float] = []
+    method = methods.make_method("her", {**TINY_HER, "air_ramp": 600, "air_ramp_start": 0.05})
+    method.train("T", Budget(900, 300), 0, on_checkpoint=lambda step, policy, extras: caps.append(extras["air_cap"]))
+    assert caps == pytest.approx([0.05 + 0.25 * 150 / 600, 0.05 + 0.25 * 450 / 600, 0.30])
+    model: Any = method.model  # type: ignore[attr-defined]
+    assert model.env.get_attr("air_cap") == [pytest.approx(0.30)]

@@ -269,6 +269,8 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "explore_delta": [1],
         "random_keeps_grip": ["yes"],
         "hold_air": [-0.1, 1.5],
+        "air_ramp": [-1, 0.5],
+        "air_ramp_start": [0.01, 0.5],
         "smooth_delta": [1, True],  # True: without target_noise
         "init_from": [" runs/a1/state", 3],
         "stage_snapshots": ["true"],

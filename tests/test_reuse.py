@@ -71,6 +71,8 @@ def test_shared_stages_end_where_a_differing_setting_first_acts() -> None:
     base = {"seed": 0, "config": {"stages": ["A1", "A2", "T"], "air_target": 0.0}}
     grasped = {**base, "config": {**base["config"], "grasped_start": 0.5}}
     assert shared_stages(base, grasped) == (["A1", "A2"], ["grasped_start"])
+    ramp = {**base, "config": {**base["config"], "air_ramp": 1000, "air_ramp_start": 0.2}}
+    assert shared_stages(base, ramp) == (["A1", "A2"], ["air_ramp", "air_ramp_start"])
     held_a2 = {**base, "config": {**base["config"], "air_target": 0.5, "hold_air": 0.5}}
     assert shared_stages(grasped, held_a2)[0] == []  # air_target acts on A2, and is no stage lever
     air = {**base, "config": {**base["config"], "air_target": 0.5}}
