@@ -25,13 +25,14 @@ from protocols.trials import Trial
 
 STAGE_BOUND: dict[str, Callable[[Mapping[str, Any]], tuple[str, ...]]] = {
     "grasped_start": lambda config: GRASPED_START_TASKS,
+    "air_target": lambda config: AIR_TARGET_TASKS,
     "hold_air": lambda config: ("T", *(AIR_TARGET_TASKS if config.get("air_target") else ())),
     "air_ramp": lambda config: ("T",),
     "air_ramp_start": lambda config: ("T",),
 }
-"""Settings that act on some tasks only, each with the tasks it acts on under a trial's config (``hold_air``
-acts where a target is in the air: T, and A2 with ``air_target``). Every other setting counts as acting on
-every stage."""
+"""Settings that act on some tasks only, each with the tasks it acts on under a trial's config (the reset levers
+draw only on their own tasks' resets; ``hold_air`` acts where a target is in the air: T, and A2 with
+``air_target``). Every other setting counts as acting on every stage."""
 
 WORK_STATE = Path("work") / "state"
 """Where a trial's saved state lives in its folder (``protocols.worker.WORK``, ``methods.state.STATE``)."""

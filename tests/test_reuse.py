@@ -57,7 +57,7 @@ def test_a_trial_that_differs_in_t_levers_goes_on_from_the_a2_snapshot_it_would_
 def test_reuse_is_refused_in_one_line_with_nothing_written_where_a_difference_acts_early(tmp_path: Path) -> None:
     old = tmp_path / "old"
     assert cli.main(["run", str(protocol(tmp_path, "p")), "--out", str(old), "--workers", "1", "--yes"]) == 0
-    for extra, out in (('reward = "per_cube"\n', "reward"), ("hold_air = 0.5\nair_target = 0.5\n", "air_a2")):
+    for extra, out in (('reward = "per_cube"\n', "reward"), ("actor_lr = 5e-4\n", "lr")):
         path = protocol(tmp_path, "p", extra)
         assert cli.main(["run", str(path), "--out", str(tmp_path / out), "--yes", "--reuse", str(old)]) == 2
         assert not (tmp_path / out).exists()
@@ -74,7 +74,8 @@ def test_shared_stages_end_where_a_differing_setting_first_acts() -> None:
     ramp = {**base, "config": {**base["config"], "air_ramp": 1000, "air_ramp_start": 0.2}}
     assert shared_stages(base, ramp) == (["A1", "A2"], ["air_ramp", "air_ramp_start"])
     held_a2 = {**base, "config": {**base["config"], "air_target": 0.5, "hold_air": 0.5}}
-    assert shared_stages(grasped, held_a2)[0] == []  # air_target acts on A2, and is no stage lever
+    assert shared_stages(grasped, held_a2)[0] == ["A1"]  # air_target acts on A2, and hold_air with it
+    assert shared_stages(base, {**base, "config": {**base["config"], "relabel": "per_cube"}})[0] == []
     air = {**base, "config": {**base["config"], "air_target": 0.5}}
     assert shared_stages(air, {**air, "config": {**air["config"], "hold_air": 0.5}})[0] == ["A1"]  # A2 lifts too
     held = {**base, "config": {**base["config"], "hold_air": 0.5}}
