@@ -117,6 +117,8 @@ class CurriculumCallback(BaseCallback):
                 # the next episodes again, so the new stage's first episodes are the new task's
                 model: Any = self.model
                 model._last_obs = self.training_env.reset()
+                if hasattr(model, "episodes_restarted"):  # e.g. the core's per-episode hold_air draws
+                    model.episodes_restarted()
         self._collected = False
 
     def _on_rollout_end(self) -> None:
@@ -189,7 +191,8 @@ class AirRamp(BaseCallback):
     """A lever (``air_ramp``, not the paper's): at each cycle start of T, the training envs draw cube 2's air
     targets at most a cap above the table (``TwoCubeEnv.set_air_cap``) that rises linearly from ``start``
     to T's highest over the first ``steps`` steps of T (counted from T's start under a curriculum, from the
-    run's start without one), then stays there. Its extra is the cap in use (NaN before T)."""
+    run's start without one), then stays there. The vec env draws each cycle's episodes at the previous
+    cycle's last step, so a cap applies from the next cycle on. Its extra is the cap in use (NaN before T)."""
 
     STATE: ClassVar[tuple[str, ...]] = ()  # a function of the step and the curriculum's stage start, both saved
 
@@ -203,13 +206,18 @@ class AirRamp(BaseCallback):
         return True
 
     def _on_rollout_start(self) -> None:
+        self.apply(self.model)
+
+    def apply(self, model: Any) -> None:
+        """Set the cap for ``model``'s step on its training envs: also before T (the start's, so that T's first
+        episodes, drawn at the switch, are capped; earlier tasks take the same random numbers whatever the
+        cap), and by ``train`` before SB3's first reset of a run, start or resume."""
         cur = self.curriculum
         task = cur.stage.task if cur is not None else self.task
-        if task != "T":
-            return
-        into = self.model.num_timesteps - (cur.stage_start if cur is not None else 0)
-        self.cap = self.start + (AIR_HEIGHT[1] - self.start) * min(1.0, into / self.steps)
-        self.training_env.env_method("set_air_cap", self.cap)
+        into = model.num_timesteps - (cur.stage_start if cur is not None else 0)
+        cap = self.start + (AIR_HEIGHT[1] - self.start) * min(1.0, into / self.steps) if task == "T" else self.start
+        self.cap = cap if task == "T" else float("nan")
+        model.env.env_method("set_air_cap", cap)
 
     def extras(self) -> dict[str, Any]:
         return {"air_cap": self.cap}

@@ -214,6 +214,11 @@ class HerDDPG(DDPG):
         if self._hold_episodes is not None:
             self._draw_holds(new_obs, np.asarray(dones, dtype=bool))  # new_obs: the new episodes' first
 
+    def episodes_restarted(self) -> None:
+        """The envs were reset outside SB3's loop (a curriculum's switch): every sub-env begins an episode,
+        and the next action draws ``hold_share`` for them."""
+        self._hold_episodes = None
+
     def _draw_holds(self, obs: Any, starting: np.ndarray) -> None:
         """Draw ``hold_share`` for the sub-envs ``starting`` an episode at ``obs`` that ``hold_needed`` picks
         (one draw per sub-env, taken only if any is picked)."""

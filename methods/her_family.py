@@ -310,15 +310,15 @@ class HerFamilyMethod(Method):
             )
         setup = state.clock()  # the run's clock counts its setup too, as the caller's (`tatd train`'s) does
         model, curriculum = self.build(task, budget, seed, work)
+        cfg = self.config
+        ramp = AirRamp(cfg.air_ramp, cfg.air_ramp_start, curriculum, task) if cfg.air_ramp else None
         callback = TrainingCallbacks(
             budget.eval_interval,
             on_checkpoint,
             curriculum,
             task=task,
             exploration=self.exploration(curriculum),
-            levers=[AirRamp(self.config.air_ramp, self.config.air_ramp_start, curriculum, task)]
-            if self.config.air_ramp
-            else [],
+            levers=[ramp] if ramp is not None else [],
         )
         resumed = work is not None and state.saved_progress(work) is not None
         if not resumed and self.config.init_from:
@@ -329,6 +329,8 @@ class HerFamilyMethod(Method):
             callback.schedule.on_stage_end = lambda stage: state.snapshot(model, callback, work, stage, elapsed())
         if work is not None and self.save_every:
             callback.callbacks.append(SaveEvery(self.save_every, lambda: state.save(model, callback, work, elapsed())))
+        if ramp is not None:
+            ramp.apply(model)  # before SB3's first reset of this run draws its first episodes
         remaining = budget.total_steps - model.num_timesteps
         with state.stop_on_signals() if work is not None else contextlib.nullcontext() as stop:
             callback.stop.request = stop

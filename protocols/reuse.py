@@ -93,6 +93,7 @@ def plan(trial: Trial, source: Path) -> dict[str, Any]:
         "store": str(source.resolve()),
         "id": record.get("id"),
         "commit": store.last_attempt(record).get("git_commit"),
+        "stages": kept,
         "stage": kept[-1],
         "step": progress["step"],
         "differs_in": names,
@@ -100,14 +101,18 @@ def plan(trial: Trial, source: Path) -> dict[str, Any]:
 
 
 def apply(trial: Trial, folder: Path, reused: Mapping[str, Any], identity: Mapping[str, Any]) -> None:
-    """Give the empty trial ``folder`` the snapshot that :func:`plan` found, as its saved state (hard links
-    where the file system allows: a state is never written in place), with the source's evaluation rows up
-    to its step and a ``trial.json`` (``identity``, status ``interrupted``, ``reused``) that a run resumes."""
+    """Give the trial ``folder`` the snapshot that :func:`plan` found, as its saved state (hard links where the
+    file system allows: a state is never written in place), with the snapshots before it, the source's
+    evaluation rows up to its step and, written last, a ``trial.json`` (``identity``, status ``interrupted``,
+    ``reused``) that a run resumes."""
     source = Path(reused["store"])
     rows = [r for r in store.read_evals(source / store.EVALS_FILE) if int(float(r["step"])) <= reused["step"]]
     folder.mkdir(parents=True, exist_ok=True)
-    target = folder / WORK_STATE
-    shutil.copytree(source / "work" / "stages" / reused["stage"] / "state", target, copy_function=_link_or_copy)
+    shutil.rmtree(folder / "work", ignore_errors=True)  # what an apply cut before its record may have left
+    snapshots = source / "work" / "stages"
+    shutil.copytree(snapshots / reused["stage"] / "state", folder / WORK_STATE, copy_function=_link_or_copy)
+    for stage in reused["stages"]:  # the snapshots up to it, for probes and later reuses of this trial
+        shutil.copytree(snapshots / stage, folder / "work" / "stages" / stage, copy_function=_link_or_copy)
     store.atomic_write_text(folder / store.EVALS_FILE, store.evals_csv([store.parse_row(r) for r in rows]))
     store.atomic_write_json(
         folder / store.TRIAL_FILE, {**identity, "status": "interrupted", "attempt": 0, "reused": dict(reused)}
@@ -128,9 +133,9 @@ def reuse_all(
     identity: Callable[[Trial], Mapping[str, Any]],
     write: bool,
 ) -> list[str]:
-    """For each of ``trials`` (those to run) whose folder in ``out`` is empty, :func:`plan` from
-    ``reuse/METHOD/seed-S``, all checked before any is written; with ``write``, :func:`apply` each. A trial
-    that has begun in ``out`` (its own id there) goes on from its own state. Returns one line per trial.
+    """For each of ``trials`` (those to run) whose folder in ``out`` holds no saved state of its own,
+    :func:`plan` from ``reuse/METHOD/seed-S``, all checked before any is written; with ``write``, :func:`apply`
+    each. A trial that has begun in ``out`` and saved a state goes on from it. Returns one line per trial.
 
     :raises ValueError: when ``reuse`` is no folder, a trial's folder holds another trial, or a plan fails.
     """
@@ -138,12 +143,16 @@ def reuse_all(
         raise ValueError(f"--reuse: {reuse}: no such results folder")
     plans, lines = [], []
     for trial in trials:
-        record = store.read_json(out / trial.relpath / store.TRIAL_FILE)
+        from methods import state
+
+        folder = out / trial.relpath
+        record = store.read_json(folder / store.TRIAL_FILE)
         if record is not None:
             if trial.id not in (record.get("id"), store.last_attempt(record).get("id")):
-                raise ValueError(f"--reuse: {out / trial.relpath} holds another trial: reuse starts empty folders")
-            lines.append(f"reuse: {trial.method} seed {trial.seed} has begun here and goes on from its own state")
-            continue
+                raise ValueError(f"--reuse: {folder} holds another trial: reuse starts empty folders")
+            if state.saved_progress(folder / "work") is not None:
+                lines.append(f"reuse: {trial.method} seed {trial.seed} has begun here and goes on from its own state")
+                continue
         plans.append((trial, plan(trial, reuse / trial.relpath)))
     for trial, reused in plans:
         if write:

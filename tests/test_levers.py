@@ -810,3 +810,19 @@ def test_air_ramp_raises_the_cap_of_t_s_training_targets_linearly_then_holds_it(
     assert caps == pytest.approx([0.05 + 0.25 * 150 / 600, 0.05 + 0.25 * 450 / 600, 0.30])
     model: Any = method.model  # type: ignore[attr-defined]
     assert model.env.get_attr("air_cap") == [pytest.approx(0.30)]
+    table = model.env.envs[0].unwrapped.height_offset
+    heights = model.replay_buffer.observations["desired_goal"][::150, 0, 5] - table  # each episode's target
+    # the first two episodes are drawn under the start's cap (the run's first reset, then cycle 1's), the third
+    # under the cap set at cycle 2's start (step 150), and so on: a cap applies from the next cycle on
+    assert heights[:2] == pytest.approx([0.05, 0.05]) and heights[2] <= 0.05 + 0.25 * 150 / 600 + 1e-9
+
+
+def test_a_curriculum_s_switch_draws_the_hold_share_again_for_the_new_episodes() -> None:
+    """At a stage switch the curriculum resets the envs outside SB3's loop (``episodes_restarted``): the next
+    action draws ``hold_air``'s share for every sub-env from the new episodes' first observation."""
+    model = _grasped_model(1.0)
+    model._last_obs = model.env.reset()
+    model._hold_episodes = np.zeros(model.n_envs, dtype=bool)  # drawn for A2 episodes: never held
+    model.episodes_restarted()
+    model._sample_action(0, model.action_noise, model.n_envs)
+    assert model._hold_episodes.all()  # share 1, T targets: held in every sub-env's episode

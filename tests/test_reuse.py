@@ -42,7 +42,10 @@ def test_a_trial_that_differs_in_t_levers_goes_on_from_the_a2_snapshot_it_would_
     assert before == [r for r in rows(old / "tatd_her/seed-0") if int(r["step"]) <= 900]  # what makes reuse sound
     assert len(before) == 3 and scratch != rows(old / "tatd_her/seed-0")  # T's own rows differ
 
+    (new / "tatd_her/seed-0/work/state").mkdir(parents=True)  # what a reuse cut before its record leaves
+    (new / "tatd_her/seed-0/work/state/params.pt").write_text("cut")
     assert cli.main(["run", str(levers), "--out", str(new), "--workers", "1", "--yes", "--reuse", str(old)]) == 0
+    assert sorted(p.name for p in (new / "tatd_her/seed-0/work/stages").iterdir()) == ["A1", "A2", "T"]
     record = store.read_json(new / "tatd_her/seed-0" / store.TRIAL_FILE) or {}
     assert record["status"] == "done" and record["resumed_at_step"] == 900
     reused = record["reused"]
