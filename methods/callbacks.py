@@ -192,7 +192,7 @@ class AirRamp(BaseCallback):
     targets at most a cap above the table (``TwoCubeEnv.set_air_cap``) that rises linearly from ``start``
     to T's highest over the first ``steps`` steps of T (counted from T's start under a curriculum, from the
     run's start without one), then stays there. The vec env draws each cycle's episodes at the previous
-    cycle's last step, so a cap applies from the next cycle on. Its extra is the cap in use (NaN before T)."""
+    cycle's last step, so a cap applies from the next cycle on. Its extra is the cap in use (none before T)."""
 
     STATE: ClassVar[tuple[str, ...]] = ()  # a function of the step and the curriculum's stage start, both saved
 
@@ -220,7 +220,7 @@ class AirRamp(BaseCallback):
         model.env.env_method("set_air_cap", cap)
 
     def extras(self) -> dict[str, Any]:
-        return {"air_cap": self.cap}
+        return {} if np.isnan(self.cap) else {"air_cap": self.cap}  # before T: no cap in use
 
 
 class TrainingDiagnostics(BaseCallback):
