@@ -215,9 +215,9 @@ class AirRamp(BaseCallback):
         cur = self.curriculum
         task = cur.stage.task if cur is not None else self.task
         into = model.num_timesteps - (cur.stage_start if cur is not None else 0)
-        cap = self.start + (AIR_HEIGHT[1] - self.start) * min(1.0, into / self.steps) if task == "T" else self.start
-        self.cap = cap if task == "T" else float("nan")
-        model.env.env_method("set_air_cap", cap)
+        ramped = self.start + (AIR_HEIGHT[1] - self.start) * min(1.0, into / self.steps)
+        self.cap = ramped if task == "T" else float("nan")
+        model.env.env_method("set_air_cap", ramped if task == "T" else self.start)
 
     def extras(self) -> dict[str, Any]:
         return {} if np.isnan(self.cap) else {"air_cap": self.cap}  # before T: no cap in use

@@ -20,8 +20,10 @@ from pathlib import Path
 from typing import Any
 
 from envs.two_cube import AIR_TARGET_TASKS, GRASPED_START_TASKS
+from methods import state
 from protocols import store
 from protocols.trials import Trial
+from protocols.worker import WORK
 
 STAGE_BOUND: dict[str, Callable[[Mapping[str, Any]], tuple[str, ...]]] = {
     "grasped_start": lambda config: GRASPED_START_TASKS,
@@ -33,9 +35,6 @@ STAGE_BOUND: dict[str, Callable[[Mapping[str, Any]], tuple[str, ...]]] = {
 """Settings that act on some tasks only, each with the tasks it acts on under a trial's config (the reset levers
 draw only on their own tasks' resets; ``hold_air`` acts where a target is in the air: T, and A2 with
 ``air_target``). Every other setting counts as acting on every stage."""
-
-WORK_STATE = Path("work") / "state"
-"""Where a trial's saved state lives in its folder (``protocols.worker.WORK``, ``methods.state.STATE``)."""
 
 
 def differing(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
@@ -78,17 +77,15 @@ def plan(trial: Trial, source: Path) -> dict[str, Any]:
             f"--reuse: {trial.method} seed {trial.seed}: {source} differs in {', '.join(acting)}, which acts from "
             "the first stage on: no stage of it trains as this trial's"
         )
-    kept = [s for s in stages if (source / "work" / "stages" / s / "state" / "progress.pkl").exists()]
+    snapshots = source / WORK / state.SNAPSHOTS
+    kept = [s for s in stages if state.saved_progress(snapshots / s) is not None]
     if not kept:
         raise ValueError(
             f"--reuse: {trial.method} seed {trial.seed}: {source} kept no snapshot of {', '.join(stages)} "
             "(stage_snapshots)"
         )
-    from methods import state
-
-    snapshot = source / "work" / "stages" / kept[-1]
-    progress = state.saved_progress(snapshot)
-    assert progress is not None  # its progress.pkl exists
+    progress = state.saved_progress(snapshots / kept[-1])
+    assert progress is not None  # kept: it has one
     return {
         "store": str(source.resolve()),
         "id": record.get("id"),
@@ -108,11 +105,11 @@ def apply(trial: Trial, folder: Path, reused: Mapping[str, Any], identity: Mappi
     source = Path(reused["store"])
     rows = [r for r in store.read_evals(source / store.EVALS_FILE) if int(float(r["step"])) <= reused["step"]]
     folder.mkdir(parents=True, exist_ok=True)
-    shutil.rmtree(folder / "work", ignore_errors=True)  # what an apply cut before its record may have left
-    snapshots = source / "work" / "stages"
-    shutil.copytree(snapshots / reused["stage"] / "state", folder / WORK_STATE, copy_function=_link_or_copy)
+    work, snapshots = folder / WORK, source / WORK / state.SNAPSHOTS
+    shutil.rmtree(work, ignore_errors=True)  # what an apply cut before its record may have left
+    shutil.copytree(snapshots / reused["stage"] / state.STATE, state.state_dir(work), copy_function=_link_or_copy)
     for stage in reused["stages"]:  # the snapshots up to it, for probes and later reuses of this trial
-        shutil.copytree(snapshots / stage, folder / "work" / "stages" / stage, copy_function=_link_or_copy)
+        shutil.copytree(snapshots / stage, work / state.SNAPSHOTS / stage, copy_function=_link_or_copy)
     store.atomic_write_text(folder / store.EVALS_FILE, store.evals_csv([store.parse_row(r) for r in rows]))
     store.atomic_write_json(
         folder / store.TRIAL_FILE, {**identity, "status": "interrupted", "attempt": 0, "reused": dict(reused)}
@@ -143,14 +140,12 @@ def reuse_all(
         raise ValueError(f"--reuse: {reuse}: no such results folder")
     plans, lines = [], []
     for trial in trials:
-        from methods import state
-
         folder = out / trial.relpath
         record = store.read_json(folder / store.TRIAL_FILE)
         if record is not None:
             if trial.id not in (record.get("id"), store.last_attempt(record).get("id")):
                 raise ValueError(f"--reuse: {folder} holds another trial: reuse starts empty folders")
-            if state.saved_progress(folder / "work") is not None:
+            if state.saved_progress(folder / WORK) is not None:
                 lines.append(f"reuse: {trial.method} seed {trial.seed} has begun here and goes on from its own state")
                 continue
         plans.append((trial, plan(trial, reuse / trial.relpath)))
