@@ -93,6 +93,29 @@ class SwapSlots:
                 batch[key][rows] = batch[key][rows][:, self.goal_perm]
 
 
+@dataclass(frozen=True)
+class RedrawColumn:
+    """Goals from the task's own distribution, as RIG relabels with goals drawn from its prior (Nair, Pong et
+    al. 2018): each sampled transition, with ``probability`` and while ``when()`` holds, has ``column`` of its
+    desired goal (the observation's and the next observation's alike) redrawn uniformly within ``bounds()``,
+    read at sample time (e.g. a cube's target height, within a schedule's cap). Draws nothing while ``when()``
+    is false."""
+
+    probability: float
+    column: int
+    bounds: Callable[[], tuple[float, float]]
+    when: Callable[[], bool] = lambda: True
+
+    def __call__(self, obs: dict[str, np.ndarray], next_obs: dict[str, np.ndarray]) -> None:
+        if self.probability <= 0.0 or not self.when():
+            return
+        rows = np.flatnonzero(np.random.random_sample(len(obs["desired_goal"])) < self.probability)
+        low, high = self.bounds()
+        values = np.random.uniform(low, high, size=len(rows))
+        for batch in (obs, next_obs):
+            batch["desired_goal"][rows, self.column] = values
+
+
 class CurriculumHerBuffer(HerReplayBuffer):
     """HER buffer whose sampled rewards always reflect the current task and delta.
 

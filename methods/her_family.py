@@ -21,10 +21,10 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 import envs
 from envs import seeds
 from envs.levers import AirTarget, GraspedStart, PlacedStart
-from envs.two_cube import air_goals, held_for_air
+from envs.two_cube import AIR_HEIGHT, air_goals, held_for_air
 from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted, without_temp_logs
-from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, ShapingFn, SwapSlots
+from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, RedrawColumn, ShapingFn, SwapSlots
 from methods.callbacks import AirRamp, ExplorationFollowsDelta, SaveEvery, TrainingCallbacks
 from methods.core import HerDDPG, native_bf16
 from methods.curriculum import Curriculum
@@ -76,6 +76,7 @@ TWO_CUBE_LEVERS = (
     "air_target",
     "hold_air",
     "air_ramp",
+    "air_relabel",
     "goal_norm",
     "relabel",
     "swap_cubes",
@@ -101,17 +102,29 @@ def start_wrappers(cfg: LeverSettings) -> Callable[[gym.Env], gym.Env] | None:
     return wrap
 
 
+AIR_GOAL_COLUMN = 5
+"""The goal's column that ``air_relabel`` redraws: the height of cube 2's target, the one T puts in the air."""
+
+
 def lever_buffer_kwargs(cfg: LeverSettings, reward_env: Any) -> dict[str, Any]:
     """The replay buffer's sampler strategies for the reward, relabelling and symmetry levers (none when all
     are off): a training reward other than the env's own, under the env's current task and delta; per-cube
-    relabelling and the swap, each only on the tasks whose reward counts both cubes (read at sample time)."""
+    relabelling and the swap, each only on the tasks whose reward counts both cubes, and air relabelling, only on
+    the task with an air target (read at sample time)."""
     kwargs: dict[str, Any] = {}
     if cfg.reward != "sparse":
         reward = envs.REWARDS[cfg.reward]
         kwargs["compute_reward"] = lambda ag, g: reward(ag, g, reward_env.task, reward_env.delta)
     symmetric = lambda: reward_env.task in envs.SYMMETRIC_TASKS  # noqa: E731
+    transforms: list[Any] = []
+    if cfg.air_relabel > 0.0:  # before the swap, which may then move the redrawn target to cube 1's slot
+        table = reward_env.height_offset
+        heights = lambda: (table + AIR_HEIGHT[0], table + reward_env.air_cap)  # noqa: E731
+        transforms.append(RedrawColumn(cfg.air_relabel, AIR_GOAL_COLUMN, heights, lambda: reward_env.target_in_the_air))
     if cfg.swap_cubes > 0.0:
-        kwargs["transforms"] = [SwapSlots(cfg.swap_cubes, envs.CUBE_SWAP_OBS, envs.CUBE_SWAP_GOAL, symmetric)]
+        transforms.append(SwapSlots(cfg.swap_cubes, envs.CUBE_SWAP_OBS, envs.CUBE_SWAP_GOAL, symmetric))
+    if transforms:
+        kwargs["transforms"] = transforms
     if cfg.relabel == "per_cube":
         kwargs["relabel"] = PerSliceRelabel(2, when=symmetric)
     return kwargs

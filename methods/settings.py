@@ -284,6 +284,16 @@ class LeverSettings:
     keeps T's reset. 0: off."""
     air_ramp_start: float = 0.10
     """The air targets' cap at T's start under ``air_ramp``, metres above the table (5-30 cm)."""
+    air_relabel: float = 0.0
+    """A lever (not the paper's): goals from T's own distribution in the sampler, as RIG relabels with goals
+    drawn from its prior (Nair, Pong et al. 2018). On T, a share P of the sampled transitions (relabelled or
+    not) has cube 2's target height redrawn as T's reset draws one (5 cm above the table to the current cap,
+    30 cm but under ``air_ramp``), its x and y kept, before the reward is computed
+    (``methods.buffer.RedrawColumn``). Policies from an A2 state picked cube 2 for air targets below 17.5 cm
+    and for none above (``tatd probe cubes``, results/t_switch): a real target above that is met almost never,
+    and a relabelled one is as high as the cube went, so no sample shows a pick from the table under a high
+    target; redrawn, the picks and lifts made for low targets are valued under high ones too, through the
+    carries the critic knows (``grasped_start``). A1 and A2 draw nothing. 0: off."""
     smooth_delta: bool = False
     """A lever (not the paper's): TD3's target smoothing at the scale of the threshold: at each cycle start
     its std is ``target_noise`` times delta / delta_start (``methods.callbacks.ExplorationFollowsDelta``).
@@ -297,6 +307,7 @@ class LeverSettings:
         checks.within(self, "air_target", 0.0, 1.0)
         checks.within(self, "hold_air", 0.0, 1.0)
         checks.integers(self, 0, "air_ramp")
+        checks.within(self, "air_relabel", 0.0, 1.0)
         checks.within(self, "air_ramp_start", *AIR_HEIGHT)
         checks.one_of(self, "placed_cube", PLACED_CUBES)
         checks.one_of(self, "reward", tuple(envs.REWARDS))

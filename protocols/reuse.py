@@ -31,6 +31,7 @@ STAGE_BOUND: dict[str, Callable[[Mapping[str, Any]], tuple[str, ...]]] = {
     "hold_air": lambda config: ("T", *(AIR_TARGET_TASKS if config.get("air_target") else ())),
     "air_ramp": lambda config: ("T",),
     "air_ramp_start": lambda config: ("T",),
+    "air_relabel": lambda config: ("T",),
 }
 """Settings that act on some tasks only, each with the tasks it acts on under a trial's config (the reset levers
 draw only on their own tasks' resets; ``hold_air`` acts where a target is in the air: T, and A2 with

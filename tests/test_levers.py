@@ -295,6 +295,7 @@ SET_ONLY_DEFAULTS = {
     "hold_air": 0.0,
     "air_ramp": 0,
     "air_ramp_start": 0.10,
+    "air_relabel": 0.0,
     "smooth_delta": False,
     "delta_rule": "linear",
     "delta_level": 0.3,
@@ -826,3 +827,47 @@ def test_a_curriculum_s_switch_draws_the_hold_share_again_for_the_new_episodes()
     model.episodes_restarted()
     model._sample_action(0, model.action_noise, model.n_envs)
     assert model._hold_episodes.all()  # share 1, T targets: held in every sub-env's episode
+
+
+def _placed_batch(task: str, air_relabel: float) -> tuple[Any, float, float]:
+    """A 2000-sample batch of one episode with both cubes on their table targets (every goal met), the
+    training env's air cap at 12 cm; with the table's height and the next draw of NumPy's global state."""
+    method = methods.make_method("tatd_her", {**TINY_HER, "stages": [task], "air_relabel": air_relabel, "her_k": 0})
+    model, _ = method.build(task, Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
+    env = model.env.envs[0].unwrapped
+    env.set_air_cap(0.12)  # the bound is read at sample time (air_ramp's schedule)
+    target = np.array([1.3, 0.7, env.height_offset, 1.2, 0.9, env.height_offset])
+    model.replay_buffer.add_episode(
+        {
+            "obs": np.zeros((H + 1, envs.OBS_DIM)),
+            "achieved_goal": np.repeat(target[None], H + 1, 0),
+            "desired_goal": np.repeat(target[None], H + 1, 0),
+            "actions": np.zeros((H, 4)),
+            "rewards": np.zeros(H),
+        }
+    )
+    np.random.seed(3)
+    batch = model.replay_buffer.sample(2000)
+    return batch, env.height_offset, np.random.random_sample()
+
+
+@pytest.mark.parametrize("task", ["A2", "T"])
+def test_air_relabel_redraws_a_share_of_cube_2_s_target_heights_on_t_only_within_the_cap(task: str) -> None:
+    """On T about half the samples get cube 2's target at a fresh height within the env's current cap (x, y and
+    cube 1's slice kept, the next observation's goal the same), and only those are unmet; A2's batches are the
+    lever's off batches, drawn with the same random numbers."""
+    batch, table, after = _placed_batch(task, 0.5)
+    goal = batch.observations["desired_goal"].numpy()
+    np.testing.assert_array_equal(goal, batch.next_observations["desired_goal"].numpy())
+    np.testing.assert_allclose(goal[:, :5], np.repeat([[1.3, 0.7, table, 1.2, 0.9]], 2000, 0), atol=1e-6)
+    redrawn = goal[:, 5] > table + 1e-6
+    rewards = batch.rewards.numpy()[:, 0]
+    if task == "A2":
+        off, _, after_off = _placed_batch(task, 0.0)
+        np.testing.assert_array_equal(goal, off.observations["desired_goal"].numpy())
+        assert not redrawn.any() and np.all(rewards == 0) and after == after_off
+        return
+    assert 0.45 < redrawn.mean() < 0.55
+    height = goal[redrawn, 5] - table
+    assert height.min() >= AIR_HEIGHT[0] - 1e-6 and height.max() <= 0.12 + 1e-6
+    assert np.all(rewards[redrawn] == -1) and np.all(rewards[~redrawn] == 0)

@@ -29,7 +29,7 @@ def rows(folder: Path) -> list[dict[str, str]]:
     return [{k: v for k, v in r.items() if "time" not in k} for r in store.read_evals(folder / store.EVALS_FILE)]
 
 
-T_ONLY = "grasped_start = 0.5\nhold_air = 0.5\nair_ramp = 600\n"
+T_ONLY = "grasped_start = 0.5\nhold_air = 0.5\nair_ramp = 600\nair_relabel = 0.5\n"
 
 
 def test_a_trial_that_differs_in_t_levers_goes_on_from_the_a2_snapshot_it_would_have_reached(tmp_path: Path) -> None:
@@ -52,7 +52,7 @@ def test_a_trial_that_differs_in_t_levers_goes_on_from_the_a2_snapshot_it_would_
     assert (reused["stage"], reused["step"], reused["differs_in"]) == (
         "A2",
         900,
-        ["air_ramp", "grasped_start", "hold_air"],
+        ["air_ramp", "air_relabel", "grasped_start", "hold_air"],
     )
     assert reused["id"] == (store.read_json(old / "tatd_her/seed-0" / store.TRIAL_FILE) or {})["id"] != record["id"]
     got = rows(new / "tatd_her/seed-0")
