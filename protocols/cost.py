@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from protocols.trials import Trial
@@ -34,6 +35,10 @@ class Cost:
     """The training-throughput assumption used."""
     basis: str = ""
     """Where that assumption was measured, for the line (see :func:`throughput`)."""
+    begun: int = 0
+    """How many of the trials go on from a state (a resume, or ``--reuse``): only their steps left are counted."""
+    total_steps: int = 0
+    """Their budgets' training steps, all trials together (``train_steps`` when none has begun)."""
 
     def wall_hours(self, cores: int) -> float:
         """Wall-clock hours on ``cores`` cores running one single-threaded trial each."""
@@ -46,6 +51,12 @@ class Cost:
             f"(about {self.wall_hours(cores):.2f} h on {cores} cores), assuming {self.steps_per_second:g} "
             f"training env steps/s per trial on one core{self.basis} and {EVAL_STEPS_PER_SECOND:g} evaluation steps/s "
             f"with {EPISODE_STEPS}-step episodes (measure: `tatd bench train`, or time `tatd run PROTOCOL --methods M`)"
+            + (
+                f"; {self.begun} of them go on from a saved state: {self.train_steps:,} of their "
+                f"{self.total_steps:,} training steps left"
+                if self.begun
+                else ""
+            )
         )
 
 
@@ -64,10 +75,16 @@ def throughput(native: float, fp32: float | None, native_bf16: bool | None) -> t
     return native, " (measured with native bf16, which this CPU lacks: expect several times slower)"
 
 
-def estimate(trials: list[Trial], steps_per_second: float, basis: str = "") -> Cost:
+def estimate(
+    trials: list[Trial], steps_per_second: float, basis: str = "", begun: Mapping[str, int] | None = None
+) -> Cost:
     """Cost of ``trials`` when training runs at ``steps_per_second`` per trial per core (measured as ``basis``
-    says)."""
-    train = sum(t.total_steps for t in trials)
-    evals = sum(2 * math.ceil(t.total_steps / t.eval_interval) * t.eval_episodes * EPISODE_STEPS for t in trials)
+    says), counting for each trial id in ``begun`` only the steps after the step it goes on from."""
+    begun = begun or {}
+    left = {t.id: max(0, t.total_steps - begun.get(t.id, 0)) for t in trials}
+    train = sum(left.values())
+    evals = sum(2 * math.ceil(left[t.id] / t.eval_interval) * t.eval_episodes * EPISODE_STEPS for t in trials)
     seconds = train / steps_per_second + evals / EVAL_STEPS_PER_SECOND
-    return Cost(len(trials), train, evals, seconds / 3600.0, steps_per_second, basis)
+    started = sum(1 for t in trials if begun.get(t.id, 0) > 0)
+    total = sum(t.total_steps for t in trials)
+    return Cost(len(trials), train, evals, seconds / 3600.0, steps_per_second, basis, started, total)

@@ -207,7 +207,7 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
 
     here = native_bf16() if args.backend == "local" else None  # Ray: the cluster's CPUs, not this one's
     sps, basis = cost.throughput(protocol.steps_per_second, protocol.steps_per_second_fp32, here)
-    estimate = cost.estimate(todo, sps, basis)
+    estimate = cost.estimate(todo, sps, basis, begun_at(todo, out, args))
     print(
         f"protocol {protocol.name} ({protocol.path}): {len(trials)} trials, {len(done)} already done, "
         f"{len(todo)} to run "
@@ -276,6 +276,30 @@ def reused(todo: Sequence[Trial], out: Path, args: argparse.Namespace, write: bo
     from protocols import reuse, runner
 
     return reuse.reuse_all(todo, out, source, runner.identity, write=write)
+
+
+def begun_at(todo: Sequence[Trial], out: Path, args: argparse.Namespace) -> dict[str, int]:
+    """The step each of ``todo`` goes on from, by trial id: a state its folder in ``out`` saved (a resume), or
+    with ``--reuse`` the snapshot it would take (its plan, already checked); trials that start afresh are left out."""
+    from methods import state
+    from protocols import reuse, store
+    from protocols.worker import WORK
+
+    source: Path | None = getattr(args, "reuse", None)  # `tatd train` has no --reuse
+    steps: dict[str, int] = {}
+    for trial in todo:
+        folder = out / trial.relpath
+        record = store.read_json(folder / store.TRIAL_FILE) or {}
+        saved = (
+            state.saved_progress(folder / WORK)
+            if trial.id in (record.get("id"), store.last_attempt(record).get("id"))
+            else None
+        )
+        if saved is not None:
+            steps[trial.id] = saved["step"]
+        elif source is not None and args.backend == "local":
+            steps[trial.id] = int(reuse.plan(trial, source / trial.relpath)["step"])
+    return steps
 
 
 def _checked_workers(trials: Sequence[Trial], args: argparse.Namespace) -> int:

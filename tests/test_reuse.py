@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from protocols import cli, store
 from protocols.reuse import shared_stages
 
@@ -32,7 +34,9 @@ def rows(folder: Path) -> list[dict[str, str]]:
 T_ONLY = "grasped_start = 0.5\nhold_air = 0.5\nair_ramp = 600\nair_relabel = 0.5\n"
 
 
-def test_a_trial_that_differs_in_t_levers_goes_on_from_the_a2_snapshot_it_would_have_reached(tmp_path: Path) -> None:
+def test_a_trial_that_differs_in_t_levers_goes_on_from_the_a2_snapshot_it_would_have_reached(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     old, new = tmp_path / "old", tmp_path / "new"
     assert cli.main(["run", str(protocol(tmp_path, "p")), "--out", str(old), "--workers", "1", "--yes"]) == 0
     levers = protocol(tmp_path, "p", T_ONLY)
@@ -44,7 +48,9 @@ def test_a_trial_that_differs_in_t_levers_goes_on_from_the_a2_snapshot_it_would_
 
     (new / "tatd_her/seed-0/work/state").mkdir(parents=True)  # what a reuse cut before its record leaves
     (new / "tatd_her/seed-0/work/state/params.pt").write_text("cut")
+    capsys.readouterr()
     assert cli.main(["run", str(levers), "--out", str(new), "--workers", "1", "--yes", "--reuse", str(old)]) == 0
+    assert "1 of them go on from a saved state: 300 of their 1,200 training steps left" in capsys.readouterr().out
     assert sorted(p.name for p in (new / "tatd_her/seed-0/work/stages").iterdir()) == ["A1", "A2", "T"]
     record = store.read_json(new / "tatd_her/seed-0" / store.TRIAL_FILE) or {}
     assert record["status"] == "done" and record["resumed_at_step"] == 900
