@@ -37,12 +37,16 @@ class Cost:
     """Where that assumption was measured, for the line (see :func:`throughput`)."""
     begun: int = 0
     """How many of the trials go on from a state (a resume, or ``--reuse``): only their steps left are counted."""
-    total_steps: int = 0
-    """Their budgets' training steps, all trials together (``train_steps`` when none has begun)."""
+    begun_left: int = 0
+    """Training steps left of those trials, together."""
+    begun_total: int = 0
+    """Their budgets' training steps, together."""
+    longest_hours: float = 0.0
+    """The hours of the longest trial: no number of cores finishes sooner."""
 
     def wall_hours(self, cores: int) -> float:
         """Wall-clock hours on ``cores`` cores running one single-threaded trial each."""
-        return self.cpu_hours / max(1, min(cores, self.trials)) if self.trials else 0.0
+        return max(self.cpu_hours / max(1, min(cores, self.trials)), self.longest_hours) if self.trials else 0.0
 
     def line(self, cores: int) -> str:
         """One line for people."""
@@ -52,8 +56,8 @@ class Cost:
             f"training env steps/s per trial on one core{self.basis} and {EVAL_STEPS_PER_SECOND:g} evaluation steps/s "
             f"with {EPISODE_STEPS}-step episodes (measure: `tatd bench train`, or time `tatd run PROTOCOL --methods M`)"
             + (
-                f"; {self.begun} of them go on from a saved state: {self.train_steps:,} of their "
-                f"{self.total_steps:,} training steps left"
+                f"; {self.begun} of them go on from a saved state, with {self.begun_left:,} of their "
+                f"{self.begun_total:,} training steps left"
                 if self.begun
                 else ""
             )
@@ -82,9 +86,25 @@ def estimate(
     says), counting for each trial id in ``begun`` only the steps after the step it goes on from."""
     begun = begun or {}
     left = {t.id: max(0, t.total_steps - begun.get(t.id, 0)) for t in trials}
-    train = sum(left.values())
+    hours = {
+        t.id: (
+            left[t.id] / steps_per_second
+            + 2 * math.ceil(left[t.id] / t.eval_interval) * t.eval_episodes * EPISODE_STEPS / EVAL_STEPS_PER_SECOND
+        )
+        / 3600.0
+        for t in trials
+    }
     evals = sum(2 * math.ceil(left[t.id] / t.eval_interval) * t.eval_episodes * EPISODE_STEPS for t in trials)
-    seconds = train / steps_per_second + evals / EVAL_STEPS_PER_SECOND
-    started = sum(1 for t in trials if begun.get(t.id, 0) > 0)
-    total = sum(t.total_steps for t in trials)
-    return Cost(len(trials), train, evals, seconds / 3600.0, steps_per_second, basis, started, total)
+    started = [t for t in trials if begun.get(t.id, 0) > 0]
+    return Cost(
+        len(trials),
+        sum(left.values()),
+        evals,
+        sum(hours.values()),
+        steps_per_second,
+        basis,
+        len(started),
+        sum(left[t.id] for t in started),
+        sum(t.total_steps for t in started),
+        max(hours.values(), default=0.0),
+    )

@@ -290,11 +290,8 @@ def begun_at(todo: Sequence[Trial], out: Path, args: argparse.Namespace) -> dict
     for trial in todo:
         folder = out / trial.relpath
         record = store.read_json(folder / store.TRIAL_FILE) or {}
-        saved = (
-            state.saved_progress(folder / WORK)
-            if trial.id in (record.get("id"), store.last_attempt(record).get("id"))
-            else None
-        )
+        own = store.last_attempt(record).get("id") == trial.id  # as the worker decides to resume
+        saved = state.saved_progress(folder / WORK) if own else None
         if saved is not None:
             steps[trial.id] = saved["step"]
         elif source is not None and args.backend == "local":

@@ -829,10 +829,11 @@ def test_a_curriculum_s_switch_draws_the_hold_share_again_for_the_new_episodes()
     assert model._hold_episodes.all()  # share 1, T targets: held in every sub-env's episode
 
 
-def _placed_batch(task: str, air_relabel: float) -> tuple[Any, float, float]:
+def _placed_batch(task: str, air_relabel: float, **levers: Any) -> tuple[Any, float, float]:
     """A 2000-sample batch of one episode with both cubes on their table targets (every goal met), the
     training env's air cap at 12 cm; with the table's height and the next draw of NumPy's global state."""
-    method = methods.make_method("tatd_her", {**TINY_HER, "stages": [task], "air_relabel": air_relabel, "her_k": 0})
+    settings = {**TINY_HER, "stages": [task], "air_relabel": air_relabel, "her_k": 0, **levers}
+    method = methods.make_method("tatd_her", settings)
     model, _ = method.build(task, Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
     env = model.env.envs[0].unwrapped
     env.set_air_cap(0.12)  # the bound is read at sample time (air_ramp's schedule)
@@ -871,3 +872,14 @@ def test_air_relabel_redraws_a_share_of_cube_2_s_target_heights_on_t_only_within
     height = goal[redrawn, 5] - table
     assert height.min() >= AIR_HEIGHT[0] - 1e-6 and height.max() <= 0.12 + 1e-6
     assert np.all(rewards[redrawn] == -1) and np.all(rewards[~redrawn] == 0)
+
+
+def test_air_relabel_redraws_before_the_swap_and_on_relabelled_samples_too() -> None:
+    """Every sample swapped and 80% relabelled (HER's k = 4): the redrawn height is cube 2's, so the swap carries
+    it to cube 1's slot, in about half the samples, relabelled or not."""
+    batch, table, _ = _placed_batch("T", 0.5, swap_cubes=1.0, her_k=4)
+    goal = batch.observations["desired_goal"].numpy()
+    np.testing.assert_allclose(goal[:, [0, 1, 3, 4, 5]], np.repeat([[1.2, 0.9, 1.3, 0.7, table]], 2000, 0), atol=1e-6)
+    redrawn = goal[:, 2] > table + 1e-6
+    assert 0.45 < redrawn[:1600].mean() < 0.55 and 0.4 < redrawn[1600:].mean() < 0.6  # relabelled / real rows
+    assert np.all(batch.rewards.numpy()[redrawn] == -1) and np.all(batch.rewards.numpy()[~redrawn] == 0)

@@ -374,7 +374,7 @@ def test_sigterm_to_the_runner_stops_its_trials_with_their_state_and_the_rerun_r
 
     rerun = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600, check=False)  # the same
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
-    left = f"1 of them go on from a saved state: {6000 - saved['step']:,} of their 6,000 training steps left"
+    left = f"1 of them go on from a saved state, with {6000 - saved['step']:,} of their 6,000 training steps left"
     assert left in rerun.stdout  # the estimate counts what is left of a resumed trial
     record = json.loads((folder / store.TRIAL_FILE).read_text())
     assert record["status"] == "done" and record["resumed_at_step"] == saved["step"] and record["attempt"] == 2

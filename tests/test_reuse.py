@@ -50,7 +50,7 @@ def test_a_trial_that_differs_in_t_levers_goes_on_from_the_a2_snapshot_it_would_
     (new / "tatd_her/seed-0/work/state/params.pt").write_text("cut")
     capsys.readouterr()
     assert cli.main(["run", str(levers), "--out", str(new), "--workers", "1", "--yes", "--reuse", str(old)]) == 0
-    assert "1 of them go on from a saved state: 300 of their 1,200 training steps left" in capsys.readouterr().out
+    assert "1 of them go on from a saved state, with 300 of their 1,200 training steps left" in capsys.readouterr().out
     assert sorted(p.name for p in (new / "tatd_her/seed-0/work/stages").iterdir()) == ["A1", "A2", "T"]
     record = store.read_json(new / "tatd_her/seed-0" / store.TRIAL_FILE) or {}
     assert record["status"] == "done" and record["resumed_at_step"] == 900

@@ -867,3 +867,19 @@ def test_smoke_protocol_end_to_end_with_the_real_methods(tmp_path: Path, monkeyp
     for name in methods.REGISTRY:
         assert f"<td>{name}</td>" in text
     print(f"smoke run and report: {time.time() - started:.0f} s")
+
+
+def test_the_estimate_counts_the_steps_left_of_a_begun_trial_and_no_fewer_hours_than_the_longest() -> None:
+    from protocols import cost
+    from protocols.spec import load_protocol
+    from protocols.trials import expand
+
+    first, second = expand(load_protocol("smoke"))[:2]
+    fresh = cost.estimate([first, second], 0.1)
+    begun = cost.estimate([first, second], 0.1, begun={first.id: first.total_steps - 150})
+    assert (begun.begun, begun.begun_left, begun.begun_total) == (1, 150, first.total_steps)
+    assert begun.train_steps == fresh.train_steps - first.total_steps + 150
+    alone = cost.estimate([second], 0.1)
+    # two cores cannot finish sooner than the fresh trial alone takes, however little the other has left
+    assert begun.wall_hours(2) == pytest.approx(alone.cpu_hours) and begun.wall_hours(2) > begun.cpu_hours / 2
+    assert "1 of them go on from a saved state, with 150 of their" in begun.line(2) and "saved" not in fresh.line(2)
