@@ -257,7 +257,8 @@ class TrainingDiagnostics(BaseCallback):
 
 class Checkpoints(BaseCallback):
     """Hands the policy to the runner (``on_checkpoint``) every ``eval_interval`` steps and once at the end
-    (unless training was stopped), with the ``sources``' extras; the runner's metrics go to ``observers``
+    (unless training was stopped: the run's last step is scored there, after its last updates), with the
+    ``sources``' extras; the runner's metrics go to ``observers``
     and, with the extras, into :attr:`history`."""
 
     STATE: ClassVar[tuple[str, ...]] = ("next_eval", "last_eval_step", "history")
@@ -292,7 +293,9 @@ class Checkpoints(BaseCallback):
         self.last_eval_step = step
 
     def _on_step(self) -> bool:
-        if self.num_timesteps >= self.next_eval:
+        # The run's last step is scored at its end instead, after the updates that follow the last collection
+        # (SB3 trains after each collection), so that the last row scores the policy the run stores.
+        if self.num_timesteps >= self.next_eval and self.num_timesteps < self.model._total_timesteps:
             self.checkpoint()
             while self.next_eval <= self.num_timesteps:
                 self.next_eval += self.eval_interval

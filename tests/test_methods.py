@@ -57,6 +57,18 @@ def test_every_method_trains_a_step_and_acts_in_bounds(
 
 
 @pytest.mark.parametrize("name", ["her", "ppo"])
+def test_the_last_checkpoint_scores_the_policy_the_run_returns(name: str) -> None:
+    """SB3 trains after each collection: the checkpoint at the run's last step comes after those updates, so
+    its row scores the policy that is stored, while the one before it saw the policy before its cycle's updates."""
+    method = methods.make_method(name, TINY[name])
+    acted: list[np.ndarray] = []
+    policy = method.train("T", BUDGET, 0, on_checkpoint=lambda s, p, e: acted.append(p.act(_obs())))
+    assert len(acted) == 2
+    np.testing.assert_array_equal(acted[-1], policy.act(_obs()))
+    assert not np.array_equal(acted[0], acted[-1])
+
+
+@pytest.mark.parametrize("name", ["her", "ppo"])
 def test_same_seed_same_first_updates(name: str) -> None:
     params = [_train(name, seed=7)[1].policy.parameters_to_vector() for _ in range(2)]
     np.testing.assert_array_equal(params[0], params[1])
@@ -271,6 +283,7 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "hold_air": [-0.1, 1.5],
         "air_ramp": [-1, 0.5],
         "air_ramp_start": [0.01, 0.5],
+        "air_relabel": [-0.1, 1.5],
         "smooth_delta": [1, True],  # True: without target_noise
         "init_from": [" runs/a1/state", 3],
         "stage_snapshots": ["true"],
@@ -602,8 +615,9 @@ def test_a_budget_is_rounded_up_to_whole_cycles_and_tatd_train_says_so(
     assert "after 150 steps" in out
     import pandas as pd
 
-    # the interval is the budget's when longer than it; the last checkpoint is the whole cycle's
-    assert pd.read_csv(tmp_path / "her" / "seed-0" / "evals.csv")["step"].tolist() == [100, 150]
+    # the interval is the budget's when longer than it; its checkpoint falls in the run's last cycle, so the run's
+    # end scores it, after that cycle's updates: one row, the whole cycle's
+    assert pd.read_csv(tmp_path / "her" / "seed-0" / "evals.csv")["step"].tolist() == [150]
     assert main([*args, "--steps", "300", "--out", str(tmp_path / "b")]) == 0
     assert "rounded up" not in capsys.readouterr().out  # a whole number of cycles: nothing to say
 
