@@ -86,20 +86,13 @@ def estimate(
     says), counting for each trial id in ``begun`` only the steps after the step it goes on from."""
     begun = begun or {}
     left = {t.id: max(0, t.total_steps - begun.get(t.id, 0)) for t in trials}
-    hours = {
-        t.id: (
-            left[t.id] / steps_per_second
-            + 2 * math.ceil(left[t.id] / t.eval_interval) * t.eval_episodes * EPISODE_STEPS / EVAL_STEPS_PER_SECOND
-        )
-        / 3600.0
-        for t in trials
-    }
-    evals = sum(2 * math.ceil(left[t.id] / t.eval_interval) * t.eval_episodes * EPISODE_STEPS for t in trials)
+    evals = {t.id: 2 * math.ceil(left[t.id] / t.eval_interval) * t.eval_episodes * EPISODE_STEPS for t in trials}
+    hours = {t.id: (left[t.id] / steps_per_second + evals[t.id] / EVAL_STEPS_PER_SECOND) / 3600.0 for t in trials}
     started = [t for t in trials if begun.get(t.id, 0) > 0]
     return Cost(
         len(trials),
         sum(left.values()),
-        evals,
+        sum(evals.values()),
         sum(hours.values()),
         steps_per_second,
         basis,

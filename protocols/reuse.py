@@ -124,22 +124,15 @@ def _link_or_copy(src: str, dst: str) -> None:
         shutil.copy2(src, dst)
 
 
-def reuse_all(
-    trials: Sequence[Trial],
-    out: Path,
-    reuse: Path,
-    identity: Callable[[Trial], Mapping[str, Any]],
-    write: bool,
-) -> list[str]:
-    """For each of ``trials`` (those to run) whose folder in ``out`` holds no saved state of its own,
-    :func:`plan` from ``reuse/METHOD/seed-S``, all checked before any is written; with ``write``, :func:`apply`
-    each. A trial that has begun in ``out`` and saved a state goes on from it. Returns one line per trial.
+def plans(trials: Sequence[Trial], out: Path, reuse: Path) -> tuple[list[Trial], list[tuple[Trial, dict[str, Any]]]]:
+    """The trials of ``trials`` that have begun in ``out`` and saved a state (they go on from it), and
+    :func:`plan` from ``reuse/METHOD/seed-S`` for each of the others, all checked before any is applied.
 
     :raises ValueError: when ``reuse`` is no folder, a trial's folder holds another trial, or a plan fails.
     """
     if not reuse.is_dir():
         raise ValueError(f"--reuse: {reuse}: no such results folder")
-    plans, lines = [], []
+    begun, planned = [], []
     for trial in trials:
         folder = out / trial.relpath
         record = store.read_json(folder / store.TRIAL_FILE)
@@ -147,10 +140,27 @@ def reuse_all(
             if trial.id not in (record.get("id"), store.last_attempt(record).get("id")):
                 raise ValueError(f"--reuse: {folder} holds another trial: reuse starts empty folders")
             if state.saved_progress(folder / WORK) is not None:
-                lines.append(f"reuse: {trial.method} seed {trial.seed} has begun here and goes on from its own state")
+                begun.append(trial)
                 continue
-        plans.append((trial, plan(trial, reuse / trial.relpath)))
-    for trial, reused in plans:
+        planned.append((trial, plan(trial, reuse / trial.relpath)))
+    return begun, planned
+
+
+def reuse_all(
+    trials: Sequence[Trial],
+    out: Path,
+    reuse: Path,
+    identity: Callable[[Trial], Mapping[str, Any]],
+    write: bool,
+) -> list[str]:
+    """:func:`plans` for ``trials`` (those to run); with ``write``, :func:`apply` each plan. Returns one line per
+    trial.
+
+    :raises ValueError: when ``reuse`` is no folder, a trial's folder holds another trial, or a plan fails.
+    """
+    begun, planned = plans(trials, out, reuse)
+    lines = [f"reuse: {t.method} seed {t.seed} has begun here and goes on from its own state" for t in begun]
+    for trial, reused in planned:
         if write:
             apply(trial, out / trial.relpath, reused, identity(trial))
         lines.append(

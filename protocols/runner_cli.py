@@ -280,12 +280,12 @@ def reused(todo: Sequence[Trial], out: Path, args: argparse.Namespace, write: bo
 
 def begun_at(todo: Sequence[Trial], out: Path, args: argparse.Namespace) -> dict[str, int]:
     """The step each of ``todo`` goes on from, by trial id: a state its folder in ``out`` saved (a resume), or
-    with ``--reuse`` the snapshot it would take (its plan, already checked); trials that start afresh are left out."""
+    with ``--reuse`` the snapshot it would take (``reuse.plans``, already checked); trials that start afresh are left
+    out."""
     from methods import state
     from protocols import reuse, store
     from protocols.worker import WORK
 
-    source: Path | None = getattr(args, "reuse", None)  # `tatd train` has no --reuse
     steps: dict[str, int] = {}
     for trial in todo:
         folder = out / trial.relpath
@@ -294,8 +294,9 @@ def begun_at(todo: Sequence[Trial], out: Path, args: argparse.Namespace) -> dict
         saved = state.saved_progress(folder / WORK) if own else None
         if saved is not None:
             steps[trial.id] = saved["step"]
-        elif source is not None and args.backend == "local":
-            steps[trial.id] = int(reuse.plan(trial, source / trial.relpath)["step"])
+    source: Path | None = getattr(args, "reuse", None)  # `tatd train` has no --reuse
+    if source is not None and args.backend == "local":
+        steps.update((trial.id, int(plan["step"])) for trial, plan in reuse.plans(todo, out, source)[1])
     return steps
 
 
