@@ -6,13 +6,12 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+import envs
 from protocols.trials import Trial
 
 EVAL_STEPS_PER_SECOND = 1000.0
 """Assumed environment steps per second of evaluation (deterministic actor, no updates) on one core."""
 
-EPISODE_STEPS = 150
-"""Assumed evaluation episode length (the paper's H = 150 for the two-cube task)."""
 
 LOCAL_LIMIT_HOURS = 2.0
 """Estimated wall-clock hours beyond which ``tatd run`` on the local backend starts nothing without
@@ -28,7 +27,8 @@ class Cost:
     train_steps: int
     """Environment steps of training, all trials together."""
     eval_steps: int
-    """Environment steps of evaluation, all trials together (twice per checkpoint: task and stage)."""
+    """Environment steps of evaluation, all trials together: each checkpoint's episodes at the evaluation
+    task's length H, twice for a curriculum (the task and the stage; :func:`eval_steps`)."""
     cpu_hours: float
     """Estimated CPU-hours (one core per trial)."""
     steps_per_second: float
@@ -54,7 +54,8 @@ class Cost:
             f"estimated cost: {self.trials} trials, {self.cpu_hours:.2f} CPU-hours "
             f"(about {self.wall_hours(cores):.2f} h on {cores} cores), assuming {self.steps_per_second:g} "
             f"training env steps/s per trial on one core{self.basis} and {EVAL_STEPS_PER_SECOND:g} evaluation steps/s "
-            f"with {EPISODE_STEPS}-step episodes (measure: `tatd bench train`, or time `tatd run PROTOCOL --methods M`)"
+            f"at each evaluation task's episode length "
+            f"(measure: `tatd bench train`, or time `tatd run PROTOCOL --methods M`)"
             + (
                 f"; {self.begun} of them go on from a saved state, with {self.begun_left:,} of their "
                 f"{self.begun_total:,} training steps left"
@@ -79,6 +80,15 @@ def throughput(native: float, fp32: float | None, native_bf16: bool | None) -> t
     return native, " (measured with native bf16, which this CPU lacks: expect several times slower)"
 
 
+def eval_steps(trial: Trial, steps: int) -> int:
+    """Evaluation env steps over ``steps`` training steps of ``trial``: each checkpoint runs its episodes for
+    the evaluation task's H (50 on Fetch's tasks, 150 on the two-cube ones; episodes never end early), and a
+    curriculum with a stage other than the evaluation task runs them on that stage as well."""
+    stages = (trial.config.get("stages") or ()) if envs.task_of(trial.task) else ()  # off the family: no curriculum
+    sets = 2 if any(stage != trial.eval_task for stage in stages) else 1
+    return sets * math.ceil(steps / trial.eval_interval) * trial.eval_episodes * envs.episode_steps(trial.eval_task)
+
+
 def estimate(
     trials: list[Trial], steps_per_second: float, basis: str = "", begun: Mapping[str, int] | None = None
 ) -> Cost:
@@ -86,7 +96,7 @@ def estimate(
     says), counting for each trial id in ``begun`` only the steps after the step it goes on from."""
     begun = begun or {}
     left = {t.id: max(0, t.total_steps - begun.get(t.id, 0)) for t in trials}
-    evals = {t.id: 2 * math.ceil(left[t.id] / t.eval_interval) * t.eval_episodes * EPISODE_STEPS for t in trials}
+    evals = {t.id: eval_steps(t, left[t.id]) for t in trials}
     hours = {t.id: (left[t.id] / steps_per_second + evals[t.id] / EVAL_STEPS_PER_SECOND) / 3600.0 for t in trials}
     started = [t for t in trials if begun.get(t.id, 0) > 0]
     return Cost(

@@ -6,6 +6,7 @@ import contextlib
 import errno
 import io
 import json
+import math
 import os
 import pickle
 import re
@@ -381,7 +382,7 @@ def test_tensorboard_logs_the_runners_evaluations(tmp_path: Path, capsys: pytest
         (
             True,
             True,
-            "2.23 CPU-hours (about 2.23 h on 1 cores), assuming 0.05 training env steps/s per trial on one "
+            "2.22 CPU-hours (about 2.22 h on 1 cores), assuming 0.05 training env steps/s per trial on one "
             "core (measured with native bf16, as this CPU has)",
         ),
         (
@@ -393,7 +394,7 @@ def test_tensorboard_logs_the_runners_evaluations(tmp_path: Path, capsys: pytest
         (
             False,
             False,
-            "2.23 CPU-hours (about 2.23 h on 1 cores), assuming 0.05 training env steps/s per trial on one "
+            "2.22 CPU-hours (about 2.22 h on 1 cores), assuming 0.05 training env steps/s per trial on one "
             "core (measured with native bf16, which this CPU lacks: expect several times slower)",
         ),
     ],
@@ -883,3 +884,18 @@ def test_the_estimate_counts_the_steps_left_of_a_begun_trial_and_no_fewer_hours_
     # two cores cannot finish sooner than the fresh trial alone takes, however little the other has left
     assert begun.wall_hours(2) == pytest.approx(alone.cpu_hours) and begun.wall_hours(2) > begun.cpu_hours / 2
     assert "1 of them go on from a saved state, with 150 of their" in begun.line(2) and "saved" not in fresh.line(2)
+
+
+def test_the_estimate_evaluates_at_each_tasks_episode_length_and_on_the_stage_only_for_a_curriculum() -> None:
+    from protocols import cost
+    from protocols.spec import load_protocol
+    from protocols.trials import expand
+
+    trials = {t.method: t for t in expand(load_protocol("smoke"))}
+    her, tatd, no_ta = trials["her"], trials["tatd_her"], trials["tatd_her_no_ta"]
+    checkpoints = math.ceil(1000 / her.eval_interval)
+    assert cost.eval_steps(her, 1000) == checkpoints * her.eval_episodes * 150
+    assert cost.eval_steps(tatd, 1000) == 2 * math.ceil(1000 / tatd.eval_interval) * tatd.eval_episodes * 150
+    assert cost.eval_steps(no_ta, 1000) == math.ceil(1000 / no_ta.eval_interval) * no_ta.eval_episodes * 150
+    pnp = expand(load_protocol("pnp_grip"))[0]
+    assert cost.eval_steps(pnp, 3 * pnp.eval_interval) == 3 * pnp.eval_episodes * 50  # Fetch's H = 50
