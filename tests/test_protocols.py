@@ -131,6 +131,20 @@ def test_paper_recipe_gives_the_shared_levers_to_every_method_alike() -> None:
         assert dict(with_levers.overrides) == expected, work.name
 
 
+def test_a2_compare_trains_its_methods_as_paper_recipe_does_on_the_episodes_of_the_recipes_a2_rows() -> None:
+    """The A2 comparison stands beside the recipe's A2 rows only while its methods keep paper_recipe's settings
+    and its evaluation is the recipe's (episodes, seed, delta), on A2."""
+    recipe, compare = load_protocol("paper_recipe"), load_protocol("a2_compare")
+    same = {m.name: m for m in recipe.methods}
+    assert compare.methods and all(dict(m.overrides) == dict(same[m.name].overrides) for m in compare.methods)
+    assert (compare.task, compare.eval.task) == ("A2", "A2")
+    assert (compare.eval.episodes, compare.eval.seed, compare.eval.delta) == (
+        recipe.eval.episodes,
+        recipe.eval.seed,
+        recipe.eval.delta,
+    )
+
+
 def test_quick_is_the_paper_table_at_a_short_budget() -> None:
     """The quick table compares the methods at paper.toml's settings: equal learning rates for every
     DDPG-based method, not each method's registry defaults."""
