@@ -52,7 +52,7 @@ run_and_report = rc=0; \
 	  $(if $(wildcard results/$(1)/*/seed-*/trial.json),--reference results/$(1)) || rc=$$?; \
 	exit $$rc
 
-# The paper's full table: 173 CPU-hours, ~87 h on 2 cores, so sized for a cluster (README, "Scaling out");
+# The paper's full table: 172 CPU-hours, ~86 h on 2 cores, so sized for a cluster (README, "Scaling out");
 # PROTOCOL=paper_working for the working DDPG setting.
 reproduce: $(STAMP)
 	@$(call run_and_report,$(PROTOCOL))

@@ -13,7 +13,36 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import envs
 from methods.settings import CurriculumSettings
+
+
+def run_stages(configured: Sequence[str], task: str) -> tuple[str, ...]:
+    """The stages a run on ``task`` trains (the method's contract: it trains for the task it is given): the
+    ``configured`` stages up to and including ``task``; a two-cube task they do not hold is trained alone (HER on
+    A1 trains A1), and so is any other env id."""
+    name = envs.task_of(task)
+    if name is None:
+        return (task,)
+    configured = tuple(configured)
+    return configured[: configured.index(name) + 1] if name in configured else (name,)
+
+
+def stage_budgets(
+    stages: Sequence[str], total_steps: int, stage_steps: Mapping[str, int], shares: Sequence[float] = ()
+) -> list[int]:
+    """Each stage's step budget: ``stage_steps`` where given, else ``total_steps`` split by ``shares`` (equal
+    shares when empty).
+
+    :raises ValueError: when ``stage_steps`` is given and lacks a stage.
+    """
+    if stage_steps:
+        missing = [s for s in stages if s not in stage_steps]
+        if missing:
+            raise ValueError(f"budget has no steps for stage(s) {missing}")
+        return [stage_steps[s] for s in stages]
+    weights = np.asarray(shares or [1.0] * len(stages), dtype=float)
+    return [int(total_steps * w / weights.sum()) for w in weights]
 
 
 def delta_schedule(i: int, anneal_iters: int, d0: float, dn: float) -> float:

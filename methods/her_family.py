@@ -27,7 +27,7 @@ from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, 
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, RedrawColumn, ShapingFn, SwapSlots
 from methods.callbacks import AirRamp, ExplorationFollowsDelta, SaveEvery, TrainingCallbacks
 from methods.core import HerDDPG, native_bf16
-from methods.curriculum import Curriculum
+from methods.curriculum import Curriculum, run_stages, stage_budgets
 from methods.network import FixedMeanStd, policy_kwargs
 from methods.policy import SB3Policy
 from methods.settings import CoreSettings, CurriculumSettings, DemoSettings, LeverSettings, RunSettings, field_names
@@ -165,11 +165,7 @@ class HerFamilyMethod(Method):
         """Curriculum stages for a run on ``task`` (the method's contract: it trains for the task it is
         given): the configured stages up to and including ``task``; a two-cube task the curriculum does not
         hold is trained alone (HER on A1 trains A1), and any other env id is trained alone."""
-        name = envs.task_of(task)
-        if name is None:
-            return (task,)
-        configured = self.config.stages
-        return configured[: configured.index(name) + 1] if name in configured else (name,)
+        return run_stages(self.config.stages, task)
 
     def env_id(self, task: str) -> str:
         """The env the run's training envs are made as: its first stage's, or ``task`` itself off the family."""
@@ -278,13 +274,10 @@ class HerFamilyMethod(Method):
         )
 
     def stage_budgets(self, stages: tuple[str, ...], budget: Budget) -> list[int]:
-        if budget.stage_steps:
-            missing = [s for s in stages if s not in budget.stage_steps]
-            if missing:
-                raise ValueError(f"budget has no steps for stage(s) {missing} of method {self.name}")
-            return [budget.stage_steps[s] for s in stages]
-        shares = np.asarray(self.config.stage_shares or [1.0] * len(stages), dtype=float)
-        return [int(budget.total_steps * s / shares.sum()) for s in shares]
+        try:
+            return stage_budgets(stages, budget.total_steps, budget.stage_steps, self.config.stage_shares)
+        except ValueError as error:
+            raise ValueError(f"{error} of method {self.name}") from None
 
     def demo_buffer(self, vec_env: VecEnv, task: str, seed: int, kwargs: dict[str, Any]) -> CurriculumHerBuffer:
         from envs.demo import collect_demos

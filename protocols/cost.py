@@ -7,6 +7,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import envs
+from methods.curriculum import run_stages, stage_budgets
 from protocols.trials import Trial
 
 EVAL_STEPS_PER_SECOND = 1000.0
@@ -15,7 +16,7 @@ EVAL_STEPS_PER_SECOND = 1000.0
 
 LOCAL_LIMIT_HOURS = 2.0
 """Estimated wall-clock hours beyond which ``tatd run`` on the local backend starts nothing without
-``--yes`` (the ``paper`` protocol is ~92 h on 2 cores: a cluster's work)."""
+``--yes`` (the ``paper`` protocol is ~86 h on 2 cores: a cluster's work)."""
 
 
 @dataclass(frozen=True)
@@ -80,13 +81,26 @@ def throughput(native: float, fp32: float | None, native_bf16: bool | None) -> t
     return native, " (measured with native bf16, which this CPU lacks: expect several times slower)"
 
 
-def eval_steps(trial: Trial, steps: int) -> int:
-    """Evaluation env steps over ``steps`` training steps of ``trial``: each checkpoint runs its episodes for
-    the evaluation task's H (50 on Fetch's tasks, 150 on the two-cube ones; episodes never end early), and a
-    curriculum with a stage other than the evaluation task runs them on that stage as well."""
-    stages = (trial.config.get("stages") or ()) if envs.task_of(trial.task) else ()  # off the family: no curriculum
-    sets = 2 if any(stage != trial.eval_task for stage in stages) else 1
-    return sets * math.ceil(steps / trial.eval_interval) * trial.eval_episodes * envs.episode_steps(trial.eval_task)
+def eval_steps(trial: Trial, begun: int = 0) -> int:
+    """Evaluation env steps of ``trial`` from step ``begun`` to its end: each checkpoint runs its episodes for
+    the evaluation task's H (50 on Fetch's tasks, 150 on the two-cube ones; episodes never end early), and
+    again on the stage while a curriculum trains a stage other than the evaluation task. Stages are placed at
+    their budgets (:func:`methods.curriculum.stage_budgets`, the last one to the end): one that ends early
+    leaves fewer."""
+    steps = max(0, trial.total_steps - begun)
+    configured = trial.config.get("stages")
+    other = 0
+    if configured:  # a curriculum method: its run's stages, as it cuts them at the task
+        stages = run_stages(configured, trial.task)
+        budgets = stage_budgets(stages, trial.total_steps, trial.stage_steps, trial.config.get("stage_shares") or ())
+        start = 0
+        for i, (stage, length) in enumerate(zip(stages, budgets, strict=True)):
+            end = trial.total_steps if i == len(stages) - 1 else start + length
+            if stage != trial.eval_task:
+                other += max(0, min(end, trial.total_steps) - max(start, begun))
+            start = end
+    per_checkpoint = trial.eval_episodes * envs.episode_steps(trial.eval_task)
+    return (math.ceil(steps / trial.eval_interval) + math.ceil(other / trial.eval_interval)) * per_checkpoint
 
 
 def estimate(
@@ -96,7 +110,7 @@ def estimate(
     says), counting for each trial id in ``begun`` only the steps after the step it goes on from."""
     begun = begun or {}
     left = {t.id: max(0, t.total_steps - begun.get(t.id, 0)) for t in trials}
-    evals = {t.id: eval_steps(t, left[t.id]) for t in trials}
+    evals = {t.id: eval_steps(t, begun.get(t.id, 0)) for t in trials}
     hours = {t.id: (left[t.id] / steps_per_second + evals[t.id] / EVAL_STEPS_PER_SECOND) / 3600.0 for t in trials}
     started = [t for t in trials if begun.get(t.id, 0) > 0]
     return Cost(

@@ -439,7 +439,7 @@ def test_the_estimate_takes_the_rate_measured_at_the_precision_this_cpu_trains_i
 def test_a_local_run_far_beyond_the_machine_starts_only_with_yes(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    # 400 steps at 0.05 steps/s (+ 12 s of evaluation): 2.2 h for the one trial, over the 2 h local limit
+    # 400 steps at 0.05 steps/s (+ 0.4 s of evaluation): 2.2 h for the one trial, over the 2 h local limit
     path = protocol_file(tmp_path, **{"steps_per_second = 1000.0": "steps_per_second = 0.05"})
     out = tmp_path / "out"
     args = ["run", str(path), "--out", str(out), "--methods", "fake_flat", "--seeds", "0", "--workers", "1"]
@@ -450,7 +450,7 @@ def test_a_local_run_far_beyond_the_machine_starts_only_with_yes(
         "add --yes (make: YES=1) to start it here anyway, or run it on Ray as printed above"
     )
     ray = shlex.join(["tatd", "run", str(path), "--methods", "fake_flat", "--seeds", "0", "--backend", "ray"])
-    assert "estimated cost: 1 trials, 2.23 CPU-hours (about 2.23 h on 1 cores)" in captured.out
+    assert "estimated cost: 1 trials, 2.22 CPU-hours (about 2.22 h on 1 cores)" in captured.out
     assert f"`ray start --head --num-cpus 1`, then `{ray} --address auto --out {shlex.quote(str(out))}`" in captured.out
     assert not out.exists()  # nothing started, nothing written
     assert cli.main([*args, "--dry-run"]) == 0  # an estimate alone needs no confirmation
@@ -886,16 +886,23 @@ def test_the_estimate_counts_the_steps_left_of_a_begun_trial_and_no_fewer_hours_
     assert "1 of them go on from a saved state, with 150 of their" in begun.line(2) and "saved" not in fresh.line(2)
 
 
-def test_the_estimate_evaluates_at_each_tasks_episode_length_and_on_the_stage_only_for_a_curriculum() -> None:
+def test_the_estimate_evaluates_at_each_tasks_episode_length_and_on_the_stage_while_a_curriculum_trains_one() -> None:
     from protocols import cost
     from protocols.spec import load_protocol
     from protocols.trials import expand
 
-    trials = {t.method: t for t in expand(load_protocol("smoke"))}
+    trials = {t.method: t for t in expand(load_protocol("smoke"), seeds=[0])}
     her, tatd, no_ta = trials["her"], trials["tatd_her"], trials["tatd_her_no_ta"]
-    checkpoints = math.ceil(1000 / her.eval_interval)
-    assert cost.eval_steps(her, 1000) == checkpoints * her.eval_episodes * 150
-    assert cost.eval_steps(tatd, 1000) == 2 * math.ceil(1000 / tatd.eval_interval) * tatd.eval_episodes * 150
-    assert cost.eval_steps(no_ta, 1000) == math.ceil(1000 / no_ta.eval_interval) * no_ta.eval_episodes * 150
-    pnp = expand(load_protocol("pnp_grip"))[0]
-    assert cost.eval_steps(pnp, 3 * pnp.eval_interval) == 3 * pnp.eval_episodes * 50  # Fetch's H = 50
+    once = her.eval_episodes * 150  # one checkpoint's episodes on the two-cube task
+    assert cost.eval_steps(her) == math.ceil(her.total_steps / her.eval_interval) * once
+    assert cost.eval_steps(no_ta) == math.ceil(no_ta.total_steps / no_ta.eval_interval) * once  # T only: its task
+    # A1 and A2 (150 steps each of smoke's 450) are scored on T and on the stage, T once
+    assert tatd.stage_steps == {"A1": 150, "A2": 150, "T": 150} and tatd.eval_interval == 150
+    assert cost.eval_steps(tatd) == (3 + 2) * once
+    assert cost.eval_steps(tatd, begun=300) == 1 * once  # gone on from a state in T
+    assert cost.eval_steps(tatd, begun=150) == (2 + 1) * once
+    # HER on A2 trains A2 alone, which is its evaluation task: once (its configured stages are T's)
+    on_a2 = expand(load_protocol("a2_compare"), seeds=[0])[0]
+    assert cost.eval_steps(on_a2) == math.ceil(on_a2.total_steps / on_a2.eval_interval) * on_a2.eval_episodes * 150
+    pnp = expand(load_protocol("pnp_grip"), seeds=[0])[0]
+    assert cost.eval_steps(pnp, begun=pnp.total_steps - 3 * pnp.eval_interval) == 3 * pnp.eval_episodes * 50
