@@ -134,7 +134,10 @@ def _policy_file(folder: Path) -> Path:
     record = store.read_json(folder / store.TRIAL_FILE) or {}
     path = folder / str(record.get("policy_file") or "policy.pt")
     if not path.is_file():
-        raise FileNotFoundError(f"{folder}: no policy file ({path.name})")
+        unfinished = " (an unfinished trial: probe its saved work/state with --protocol and --arm)"
+        raise FileNotFoundError(
+            f"{folder}: no policy file ({path.name}){unfinished if (folder / 'work').is_dir() else ''}"
+        )
     return path
 
 
@@ -149,11 +152,11 @@ def _episode_seed(folder: Path, given: int | None) -> int:
     return int(record.get("settings", {}).get("eval", {}).get("seed", REFERENCE_EVAL))
 
 
-def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = None) -> Any:
-    """One row per evaluation episode of a saved policy on a gymnasium-robotics Fetch task (episodes seeded
-    from ``seed``, default the reference runs' ``envs.seeds.REFERENCE_EVAL``): success at the last step, the
-    goal's height above the object's start and its distance on the table, the final distance, and how far
-    the object moved. Tells which goals fail."""
+def episodes(env_id: str, policy: Path | Any, n: int = 50, seed: int | None = None) -> Any:
+    """One row per evaluation episode of a policy (or its saved file) on a gymnasium-robotics Fetch task
+    (episodes seeded from ``seed``, default the reference runs' ``envs.seeds.REFERENCE_EVAL``): success at the
+    last step, the goal's height above the object's start and its distance on the table, the final distance,
+    and how far the object moved. Tells which goals fail."""
     import pandas as pd
 
     from envs.seeds import REFERENCE_EVAL
@@ -162,7 +165,8 @@ def episodes(env_id: str, policy_file: Path, n: int = 50, seed: int | None = Non
 
     evaluator = Evaluator(env_id)
     try:
-        records = evaluator.episodes(SB3Policy.load(policy_file), n, REFERENCE_EVAL if seed is None else seed)
+        acting = SB3Policy.load(policy) if isinstance(policy, Path) else policy
+        records = evaluator.episodes(acting, n, REFERENCE_EVAL if seed is None else seed)
     finally:
         evaluator.close()
     rows = []
@@ -682,8 +686,17 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_film)
     p = kinds.add_parser("episodes", help="a Fetch policy's evaluation episodes, one row each (episodes.csv)")
     p.add_argument("env")
-    p.add_argument("folder", type=Path, help="a trial folder (or an old tatd train run folder)")
+    p.add_argument(
+        "folder",
+        type=Path,
+        help="a trial folder (or an old tatd train run folder), or a saved state (with --protocol, --arm)",
+    )
     p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
+    p.add_argument("--protocol", type=Path, default=None, help="the protocol whose run saved the state")
+    p.add_argument("--arm", default=None, help="the protocol's method whose run saved the state")
+    p.add_argument(
+        "--out", type=Path, default=None, help="the CSV to write (default: episodes.csv in the trial folder)"
+    )
     p.set_defaults(func=cmd_episodes)
     p = kinds.add_parser(
         "cubes", help="two-cube policies on A1, A2 and T goals, placed starts and a held cube 2 (probe.csv)"
@@ -738,12 +751,27 @@ def cmd_film(args: argparse.Namespace) -> int:
 
 
 def cmd_episodes(args: argparse.Namespace) -> int:
-    table = episodes(args.env, _policy_file(args.folder), seed=_episode_seed(args.folder, args.seed))
-    store.atomic_write_text(args.folder / EPISODES_FILE, table.to_csv(index=False))
+    folder = args.folder
+    try:  # the policy loaded first: a bad folder, protocol or arm runs nothing and writes nothing
+        if _is_trial(folder):
+            policy: Any = _policy_file(folder)
+            seed, step = _episode_seed(folder, args.seed), None
+        elif args.protocol is None or args.arm is None or args.out is None:
+            raise ValueError(f"{folder} is no trial folder; a saved state needs --protocol, --arm and --out")
+        else:  # a run's state/ (an unfinished trial's work/state) or a stage snapshot
+            policy, step = state_policy(args.protocol, args.arm, folder)
+            seed = _arm(args.protocol, args.arm)[1].eval_seed if args.seed is None else args.seed
+    except (FileNotFoundError, ValueError) as error:
+        print(f"tatd probe episodes: {error}", file=sys.stderr)
+        return 2
+    table = episodes(args.env, policy, seed=seed)
+    out = args.out or folder / EPISODES_FILE
+    store.atomic_write_text(out, table.to_csv(index=False))
     print(table.round(3).to_string(index=False))
     failed = sorted(table.goal_height[~table.success].round(3))
-    print(f"success {table.success.mean():.2f}; goal heights of the failed episodes (m): {failed}")
-    print(f"stored in {args.folder / EPISODES_FILE}")
+    at = "" if step is None else f" at step {step}"
+    print(f"success {table.success.mean():.2f}{at}; goal heights of the failed episodes (m): {failed}")
+    print(f"stored in {out}")
     return 0
 
 

@@ -110,6 +110,58 @@ def test_episodes_lists_each_evaluation_episode_of_a_saved_policy(tmp_path: Path
     assert pd.read_csv(trial / EPISODES_FILE)["final_distance"].tolist() != stored["final_distance"].tolist()
 
 
+def test_episodes_reads_an_unfinished_trials_saved_state_with_its_protocol_and_arm(tmp_path: Path) -> None:
+    """`tatd probe episodes ENV STATE --protocol P --arm A --out CSV`: the policy saved in a run's state (a trial
+    in flight has no policy.pt), on the arm's evaluation episodes; without the protocol, arm and out it writes
+    nothing, and a trial folder without a policy says where its state is."""
+    import methods
+    from methods import state
+    from methods.base import Budget
+    from methods.policy import SB3Policy
+    from protocols import probes
+    from protocols.cli import main
+
+    tiny = {"n_envs": 1, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 16, "buffer_size": 500}
+    method = methods.make_method("her", tiny)
+    method.save_every = 100
+    running, work = tmp_path / "running", tmp_path / "trial" / "work"
+
+    def keep(step: int, *_: object) -> None:  # the state a run in flight has on disk
+        if state.saved_progress(running) and not work.exists():
+            shutil.copytree(running, work)
+
+    method.train("FetchReach-v4", Budget(300, 100), 0, on_checkpoint=keep, workdir=running)
+    protocol = tmp_path / "p.toml"
+    arm = "\n".join(f"{k} = {v}" for k, v in tiny.items())
+    protocol.write_text(
+        'name = "p"\ntask = "FetchReach-v4"\nseeds = [0]\n[budget]\ntotal_steps = 200\n'
+        f'[eval]\ninterval = 100\ntask = "FetchReach-v4"\nseed = 10000\n[methods.arm]\nmethod = "her"\n{arm}\n'
+    )
+    out = tmp_path / "episodes.csv"
+    bad = ["probe", "episodes", "FetchReach-v4", str(work / "state")]
+    assert main(bad) == 2 and main([*bad, "--protocol", str(protocol), "--arm", "no", "--out", str(out)]) == 2
+    (tmp_path / "trial" / "trial.json").write_text(json.dumps({"policy_file": "policy.pt"}))
+    assert main(["probe", "episodes", "FetchReach-v4", str(tmp_path / "trial")]) == 2  # no policy yet
+    assert not out.exists() and not (tmp_path / "trial" / probes.EPISODES_FILE).exists()
+    assert main([*bad, "--protocol", str(protocol), "--arm", "arm", "--out", str(out)]) == 0
+    stored = pd.read_csv(out)
+    saved, step = probes.state_policy(protocol, "arm", work / "state")
+    assert step >= 100 and stored["final_distance"].tolist() == pytest.approx(
+        episodes_of(saved, seed=10_000)["final_distance"].tolist()  # the arm's eval.seed, not REFERENCE_EVAL
+    )
+    fresh = SB3Policy(probes._arm_builder(protocol, "arm")().policy)
+    assert stored["final_distance"].tolist() != pytest.approx(
+        episodes_of(fresh, seed=10_000)["final_distance"].tolist()
+    )
+    assert stored["final_distance"].tolist() != pytest.approx(episodes_of(saved, seed=None)["final_distance"].tolist())
+
+
+def episodes_of(policy: object, seed: int | None) -> pd.DataFrame:
+    from protocols.probes import episodes
+
+    return episodes("FetchReach-v4", policy, n=50, seed=seed)
+
+
 def test_probe_tells_the_seven_conditions_apart() -> None:
     from protocols.probes import PROBES, cubes
 
