@@ -107,6 +107,7 @@ class HerDDPG(DDPG):
     :param bf16: run hidden layers under bf16 autocast (AMX on recent Xeons); outputs stay fp32.
     :param twin_critics: TD3's clipped double Q: two critics (SB3's ``n_critics = 2``), each regressed on the
         target made from the smaller of the two target critics' values; the actor follows the first.
+    :param twin_target: how the target critics' values combine: ``"min"`` (TD3's) or ``"mean"``.
     :param target_noise: std of TD3's target smoothing, Gaussian noise on the target action (in the
         policy's [-1, 1] action range), clipped to ``+-target_noise_clip``; 0: none (DDPG's target).
 
@@ -137,6 +138,7 @@ class HerDDPG(DDPG):
         q_filter: bool = True,
         bf16: bool = False,
         twin_critics: bool = False,
+        twin_target: str = "min",
         target_noise: float = 0.0,
         target_noise_clip: float = 0.5,
         **kwargs: Any,
@@ -159,6 +161,7 @@ class HerDDPG(DDPG):
         self.bc_lambda2 = bc_lambda2
         self.q_filter = q_filter
         self.bf16 = bf16
+        self.twin_target = twin_target
         policy_kwargs = dict(kwargs.get("policy_kwargs") or {})
         if twin_critics:
             policy_kwargs["n_critics"] = 2
@@ -298,11 +301,17 @@ class HerDDPG(DDPG):
 
     def critic_target_value(self, batch: Batch) -> th.Tensor:
         """The critic's regression target ``r + (1 - done) * gamma * Q'(s', a')``, ``Q'`` the smallest of the
-        target critics (one: DDPG's), clipped to ``[-1/(1-gamma), 0]`` when ``clip_target`` is on."""
+        target critics (their mean with ``twin_target = "mean"``; one: DDPG's), clipped to ``[-1/(1-gamma), 0]``
+        when ``clip_target`` is on."""
         with th.no_grad():
             next_in = th.cat([batch.next_obs, self.target_action(batch.next_obs)], 1)
             values = [self._run(q, next_in) for q in self.critic_target.q_networks]
-            next_q = values[0] if len(values) == 1 else th.min(th.stack(values), 0).values
+            if len(values) == 1:
+                next_q = values[0]
+            elif self.twin_target == "mean":
+                next_q = th.stack(values).mean(0)
+            else:
+                next_q = th.min(th.stack(values), 0).values
             target = batch.rewards + (1 - batch.dones) * self.gamma * next_q
             if self.clip_target:
                 target = target.clamp(-1.0 / (1.0 - self.gamma), 0.0)

@@ -241,6 +241,7 @@ class HerFamilyMethod(Method):
             q_filter=cfg.q_filter,
             bf16=cfg.bf16 and native_bf16(),  # emulated bf16 is slower than fp32
             twin_critics=cfg.twin_critics,
+            twin_target=cfg.twin_target,
             target_noise=cfg.target_noise,
             target_noise_clip=cfg.target_noise_clip,
             tensorboard_log=self.tensorboard_log,

@@ -243,6 +243,11 @@ class LeverSettings:
     a target made from the smaller of the two target critics' values, against the overestimation a single
     critic's target feeds back on itself; the actor follows the first critic. A warm start from a one-critic
     state loads it into the first critic and leaves the second one as initialised (``methods.state``)."""
+    twin_target: str = "min"
+    """With ``twin_critics``, how the two target critics' values make the target: "min", TD3's clipped double Q;
+    or "mean", a lever (not the paper's): their mean, an ensemble without the minimum's pessimism. HER with
+    the minimum on FetchPickAndPlace failed every goal above 0.28 m at 1.4M steps, without it only those above
+    0.40 m (``pnp_grip``: rare successes for high goals are worth less under the smaller critic)."""
     target_noise: float = 0.0
     """A lever (not the paper's): std of TD3's target smoothing, Gaussian noise on the target action (in the
     actor's [-1, 1] range; TD3: 0.2), so the target cannot exploit a narrow peak of the critic. 0: off."""
@@ -316,6 +321,9 @@ class LeverSettings:
         checks.within(self, "swap_cubes", 0.0, 1.0)
         checks.one_of(self, "goal_norm", ("running", "workspace"))
         checks.flags(self, "twin_critics", "explore_delta", "random_keeps_grip", "smooth_delta")
+        checks.one_of(self, "twin_target", ("min", "mean"))
+        if self.twin_target != "min" and not self.twin_critics:
+            raise ValueError(f"twin_target {self.twin_target!r} combines two critics: set twin_critics = true")
         checks.non_negative(self, "target_noise")
         checks.positive(self, "target_noise_clip")
         if self.smooth_delta and not self.target_noise:

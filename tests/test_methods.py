@@ -276,6 +276,7 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "swap_cubes": [-0.1, 1.5],
         "goal_norm": ["batch"],
         "twin_critics": [1],
+        "twin_target": ["max", "mean"],  # "mean": without twin_critics
         "target_noise": [-0.2],
         "target_noise_clip": [0.0, -0.5],
         "explore_delta": [1],
@@ -476,14 +477,14 @@ def test_the_bf16_setting_runs_in_bf16_only_where_the_cpu_computes_it(
     assert model.bf16 is (setting and native)
 
 
-def test_twin_critics_regress_on_the_smaller_target_value_and_smoothing_stays_in_its_clip() -> None:
+def test_twin_critics_regress_on_the_smaller_or_mean_target_value_and_smoothing_stays_in_its_clip() -> None:
     from methods.core import Batch
 
     def last_layer(net: th.nn.Module) -> th.nn.Linear:
         return [m for m in net if isinstance(m, th.nn.Linear)][-1]
 
-    for twin, expected in ((False, -1.0), (True, -3.0)):
-        method = methods.make_method("her", {**TINY_HER, "twin_critics": twin})
+    for twin, combine, expected in ((False, "min", -1.0), (True, "min", -3.0), (True, "mean", -2.0)):
+        method = methods.make_method("her", {**TINY_HER, "twin_critics": twin, "twin_target": combine})
         method.train("T", Budget(300, 300), 0)
         model = method.model  # type: ignore[attr-defined]
         for net, value in zip(model.critic_target.q_networks, (-1.0, -3.0), strict=False):
