@@ -7,7 +7,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import envs
-from methods.curriculum import run_stages, stage_budgets
 from protocols.trials import Trial
 
 EVAL_STEPS_PER_SECOND = 1000.0
@@ -87,6 +86,8 @@ def eval_steps(trial: Trial, begun: int = 0) -> int:
     again on the stage while a curriculum trains a stage other than the evaluation task. Stages are placed at
     their budgets (:func:`methods.curriculum.stage_budgets`, the last one to the end): one that ends early
     leaves fewer."""
+    from methods.curriculum import run_stages, stage_budgets  # here: the report imports this module, never torch
+
     steps = max(0, trial.total_steps - begun)
     configured = trial.config.get("stages")
     other = 0

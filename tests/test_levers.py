@@ -288,6 +288,7 @@ SET_ONLY_DEFAULTS = {
     "swap_cubes": 0.0,
     "goal_norm": "running",
     "twin_critics": False,
+    "twin_target": "min",
     "target_noise": 0.0,
     "target_noise_clip": 0.5,
     "explore_delta": False,
