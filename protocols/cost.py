@@ -12,7 +12,6 @@ from protocols.trials import Trial
 EVAL_STEPS_PER_SECOND = 1000.0
 """Assumed environment steps per second of evaluation (deterministic actor, no updates) on one core."""
 
-
 LOCAL_LIMIT_HOURS = 2.0
 """Estimated wall-clock hours beyond which ``tatd run`` on the local backend starts nothing without
 ``--yes`` (the ``paper`` protocol is ~86 h on 2 cores: a cluster's work)."""
@@ -28,7 +27,7 @@ class Cost:
     """Environment steps of training, all trials together."""
     eval_steps: int
     """Environment steps of evaluation, all trials together: each checkpoint's episodes at the evaluation
-    task's length H, twice for a curriculum (the task and the stage; :func:`eval_steps`)."""
+    task's length H, again on the stage while a curriculum trains another (:func:`eval_steps`)."""
     cpu_hours: float
     """Estimated CPU-hours (one core per trial)."""
     steps_per_second: float

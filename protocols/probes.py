@@ -509,6 +509,25 @@ def state_policy(protocol: Path, arm: str, source: Path) -> tuple[Any, int]:
     return SB3Policy(model.policy), step
 
 
+def source_policy(folder: Path, args: argparse.Namespace) -> tuple[Any, int | None, int]:
+    """The policy a probe command runs from ``folder``, the step of its state (``None`` for a trial's policy) and
+    the first episode seed: a trial folder's policy file and the seed its trial was scored with, or a saved state's
+    policy (with ``args.protocol`` and ``args.arm``; such a probe writes only to ``args.out``) and its arm's eval
+    seed; ``args.seed`` wins where given.
+
+    :raises FileNotFoundError: when the folder, its policy, the protocol or the state does not exist.
+    :raises ValueError: when a state comes without ``--protocol``, ``--arm`` and ``--out``, or they do not fit it.
+    """
+    from methods.policy import SB3Policy
+
+    if _is_trial(folder):
+        return SB3Policy.load(_policy_file(folder)), None, _episode_seed(folder, args.seed)
+    if args.protocol is None or args.arm is None or args.out is None:
+        raise ValueError(f"{folder} is no trial folder; a saved state needs --protocol, --arm and --out")
+    policy, step = state_policy(args.protocol, args.arm, folder)
+    return policy, step, _arm(args.protocol, args.arm)[1].eval_seed if args.seed is None else args.seed
+
+
 def rewarded(
     protocol: Path,
     arm: str,
@@ -753,14 +772,7 @@ def cmd_film(args: argparse.Namespace) -> int:
 def cmd_episodes(args: argparse.Namespace) -> int:
     folder = args.folder
     try:  # the policy loaded first: a bad folder, protocol or arm runs nothing and writes nothing
-        if _is_trial(folder):
-            policy: Any = _policy_file(folder)
-            seed, step = _episode_seed(folder, args.seed), None
-        elif args.protocol is None or args.arm is None or args.out is None:
-            raise ValueError(f"{folder} is no trial folder; a saved state needs --protocol, --arm and --out")
-        else:  # a run's state/ (an unfinished trial's work/state) or a stage snapshot
-            policy, step = state_policy(args.protocol, args.arm, folder)
-            seed = _arm(args.protocol, args.arm)[1].eval_seed if args.seed is None else args.seed
+        policy, step, seed = source_policy(folder, args)
     except (FileNotFoundError, ValueError) as error:
         print(f"tatd probe episodes: {error}", file=sys.stderr)
         return 2
@@ -783,25 +795,11 @@ def _is_trial(folder: Path) -> bool:
 def cmd_cubes(args: argparse.Namespace) -> int:
     import pandas as pd
 
-    from methods.policy import SB3Policy
-
-    states = [f for f in args.folders if not _is_trial(f)]
     if args.episodes < 1:
         print("tatd probe cubes: --episodes must be >= 1", file=sys.stderr)
         return 2
-    if states and (args.protocol is None or args.arm is None or args.out is None):
-        print(
-            f"tatd probe cubes: {states[0]} is no trial folder; a saved state needs --protocol, --arm and --out",
-            file=sys.stderr,
-        )
-        return 2
     try:  # every policy loaded first: a bad source, protocol or arm runs nothing and writes nothing
-        policies = [
-            (f, SB3Policy.load(_policy_file(f)), None, _episode_seed(f, args.seed))
-            if _is_trial(f)
-            else (f, *state_policy(args.protocol, args.arm, f), EVAL_SEED if args.seed is None else args.seed)
-            for f in args.folders
-        ]
+        policies = [(f, *source_policy(f, args)) for f in args.folders]
     except (FileNotFoundError, ValueError) as error:
         print(f"tatd probe cubes: {error}", file=sys.stderr)
         return 2
