@@ -298,6 +298,15 @@ class HerFamilyMethod(Method):
             buffer.add_episode({k: demos[k][e] for k in ("obs", "achieved_goal", "desired_goal", "actions", "rewards")})
         return buffer
 
+    def warm_start(self, model: HerDDPG, curriculum: Curriculum | None) -> None:
+        """Start ``model`` from the state at ``init_from``; with ``init_keeps_delta``, delta from its rung too."""
+        cfg = self.config
+        state.warm_start(model, cfg.init_from)
+        if cfg.init_keeps_delta:
+            if curriculum is None or curriculum.success_rule is None:
+                raise ValueError('init_keeps_delta needs a curriculum with delta_rule "success" or "evaluated"')
+            state.keep_delta(curriculum, cfg.init_from)  # the curriculum callback sets the envs' delta at its start
+
     def train(
         self,
         task: str,
@@ -329,7 +338,7 @@ class HerFamilyMethod(Method):
         )
         resumed = work is not None and state.saved_progress(work) is not None
         if not resumed and self.config.init_from:
-            state.warm_start(model, self.config.init_from)
+            self.warm_start(model, curriculum)
         before = state.load(model, callback, work) if resumed and work is not None else 0.0
         elapsed = state.clock(before + setup())
         if work is not None and self.config.stage_snapshots:

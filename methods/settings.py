@@ -344,6 +344,11 @@ class RunSettings:
     (``goal_norm = "workspace"``) replace the loaded running ones. A relative path is from the working
     directory of the trial (the runner's); ``{seed}`` in it stands for the trial's seed (e.g.
     ``runs/a2_s{seed}``: each seed from its own state). Empty: from scratch."""
+    init_keeps_delta: bool = False
+    """With ``init_from`` and a success rule (``delta_rule`` "success" or "evaluated"): delta goes on from the
+    rung the source state stood at in its current stage, which must be this run's first stage, instead of
+    restarting at ``delta_start`` (a warm start's curriculum is otherwise the new run's), so a run continued
+    past its budget under a new one does not re-climb the rungs it had taken. False: off."""
     stage_snapshots: bool = False
     """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's
     end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
@@ -356,7 +361,9 @@ class RunSettings:
             raise ValueError(
                 f"init_from must be a path without surrounding blanks (empty: none), got {self.init_from!r}"
             )
-        checks.flags(self, "stage_snapshots")
+        checks.flags(self, "stage_snapshots", "init_keeps_delta")
+        if self.init_keeps_delta and not self.init_from:
+            raise ValueError("init_keeps_delta takes delta from a warm start's state: set init_from")
 
     def __post_init__(self) -> None:
         self.check()

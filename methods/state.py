@@ -213,6 +213,25 @@ def warm_start(model: Any, source: str | Path) -> None:
     model.lineage = _lineage(path, progress)
 
 
+def keep_delta(curriculum: Any, source: str | Path) -> None:
+    """Give ``curriculum`` (a fresh run's, with a success rule) the rung of delta the state saved in ``source``
+    stood at, in the same stage (``init_keeps_delta``).
+
+    :raises ValueError: when the state has no curriculum, or stood in another stage than the run's first.
+    """
+    path, progress = _source(source)
+    saved = progress["curriculum"]
+    if saved is None:
+        raise ValueError(f"the state in {path} has no curriculum to take delta from (init_keeps_delta)")
+    task = progress["stages"][saved["k"]].task
+    if task != curriculum.stage.task:
+        raise ValueError(
+            f"the state in {path} stood in stage {task}, this run starts in {curriculum.stage.task}: "
+            "init_keeps_delta goes on in the same stage only"
+        )
+    curriculum.rung = int(saved["rung"])
+
+
 def load_policy(model: Any, source: str | Path) -> int:
     """Give a freshly built ``model`` the networks and normaliser of the state saved in ``source`` (a
     ``state/`` folder or the folder holding one), for probes of a stage's policy: no replay buffer or

@@ -277,6 +277,7 @@ def test_levers_unset_leave_trial_ids_alone_and_set_change_them() -> None:
 
 SET_ONLY_DEFAULTS = {
     "init_from": "",
+    "init_keeps_delta": False,
     "stage_snapshots": False,
     "placed_start": 0.0,
     "placed_cube": "cube1",

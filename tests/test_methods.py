@@ -287,6 +287,7 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "air_relabel": [-0.1, 1.5],
         "smooth_delta": [1, True],  # True: without target_noise
         "init_from": [" runs/a1/state", 3],
+        "init_keeps_delta": [1, True],  # True: without init_from
         "stage_snapshots": ["true"],
     },
     methods.REGISTRY["ppo"].Config: {

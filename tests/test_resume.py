@@ -548,3 +548,31 @@ def test_tatd_run_refuses_a_negative_save_every_and_hands_its_value_to_the_trial
     assert Job.from_json(json.loads(json.dumps(job.to_json()))).save_every == 250_000  # as the worker reads it
     assert cli.main(["run", "smoke", "--out", str(tmp_path / "x"), "--save-every", "-1"]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_a_warm_start_that_keeps_delta_goes_on_from_the_source_s_rung_in_the_same_stage(tmp_path: Path) -> None:
+    rule = {**TINY, "stages": ("A2",), "delta_rule": "evaluated", "delta_level": 0.5, "delta_rungs": 4}
+    work = tmp_path / "a2"
+    passed: Callable[[int, Any, Any], dict[str, float]] = lambda s, p, e: {"success_delta_stage": 1.0}  # noqa: E731
+    source = methods.make_method("tatd_her", {**rule, "stage_snapshots": True})
+    source.train("A2", Budget(600, 300), 0, on_checkpoint=passed, workdir=work)  # two checkpoints: two rungs down
+    snap = work / state.SNAPSHOTS / "A2"
+    assert [h["delta"] for h in source.history] == pytest.approx([0.05, 0.05 + (0.005 - 0.05) / 4])
+
+    on = methods.make_method("tatd_her", {**rule, "init_from": str(snap), "init_keeps_delta": True})
+    seen: list[Any] = []
+    on.train("A2", Budget(300, 300), 1, on_checkpoint=lambda s, p, e: seen.append(e["delta"]), workdir=tmp_path / "on")
+    assert seen == pytest.approx([0.05 + 2 * (0.005 - 0.05) / 4])  # the source's rung, 2 of 4: not delta_start
+    assert on.model.env.get_attr("delta") == pytest.approx([seen[0]] * 2)
+    fresh = methods.make_method("tatd_her", {**rule, "init_from": str(snap)})
+    fresh.train("A2", Budget(300, 300), 1, on_checkpoint=lambda s, p, e: seen.append(e["delta"]), workdir=tmp_path)
+    assert seen[-1] == pytest.approx(0.05)  # without it delta restarts at delta_start
+
+    with pytest.raises(ValueError, match="stood in stage A2, this run starts in T"):
+        on_t = {**rule, "stages": ("T",), "init_from": str(snap), "init_keeps_delta": True}
+        methods.make_method("tatd_her", on_t).train("T", Budget(300, 300), 1, workdir=tmp_path / "t")
+    with pytest.raises(ValueError, match="needs a curriculum with delta_rule"):
+        linear = {**TINY, "stages": ("A2",), "init_from": str(snap), "init_keeps_delta": True}
+        methods.make_method("tatd_her", linear).train("A2", Budget(300, 300), 1, workdir=tmp_path / "l")
+    with pytest.raises(ValueError, match="init_keeps_delta takes delta from a warm start's state: set init_from"):
+        methods.make_method("tatd_her", {**rule, "init_keeps_delta": True})
