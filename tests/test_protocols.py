@@ -118,8 +118,8 @@ def test_paper_recipe_gives_the_shared_levers_to_every_method_alike() -> None:
     assert (working.seeds, working.eval) == (recipe.seeds, recipe.eval)
     shared = {
         **{"relabel": "per_cube", "swap_cubes": 0.5, "placed_start": 0.5, "placed_cube": "either"},
-        **{"layout": "fetch_a2", "reward": "per_cube", "goal_norm": "workspace", "random_keeps_grip": True},
-        **{"twin_critics": True, "target_noise": 0.2, "grasped_start": 0.5, "hold_air": 0.5},
+        **{"layout": "fetch_a2", "goal_norm": "workspace"},
+        **{"twin_critics": True, "target_noise": 0.2, "twin_target": "mean"},
     }
     curriculum = {"delta_rule": "evaluated", "delta_level": 0.5, "delta_rungs": 9, "explore_delta": True}
     recipe_curriculum = {**curriculum, "smooth_delta": True, "stage_snapshots": True}
