@@ -2,7 +2,8 @@
 
 - :class:`StopOnRequest`: a signal's stop, taken at a cycle boundary, where a saved state is whole;
 - :class:`CurriculumCallback`: TATD's task and delta (:class:`methods.curriculum.Curriculum`) at cycle ends;
-- :class:`ExplorationFollowsDelta`: a lever, exploration noise scaled with delta (``explore_delta``);
+- :class:`ExplorationFollowsDelta`: levers, exploration noise, target smoothing and the critics' combination
+  following delta (``explore_delta``, ``smooth_delta``, ``twin_delta``);
 - :class:`AirRamp`: a lever, T's air targets capped by a schedule (``air_ramp``);
 - :class:`TrainingDiagnostics`: what the training episodes did (success, cube 2 moved, the last update's losses);
 - :class:`Checkpoints`: the policy handed to the runner every ``eval_interval`` steps, and the history;
@@ -140,7 +141,9 @@ class ExplorationFollowsDelta(BaseCallback):
     the current threshold's share of the stage's first one; a value given as None is left alone. The noise
     object SB3 acts with is changed in place (its ``learn`` hands it to every cycle's rollout, wrapped per
     sub-env once at the start), so the cycle about to be collected uses the new std, and the cycle's
-    updates the new smoothing. Its extras are the values in use."""
+    updates the new smoothing. With ``twin`` (``twin_delta``) the cycle's targets on T take the target
+    critics' minimum once delta is below D_k0, and their mean while it is D_k0 and on the other stages. Its
+    extras are the values in use (``twin_min``: 1 for the minimum)."""
 
     STATE: ClassVar[tuple[str, ...]] = ()  # a function of the curriculum's delta, which is saved
 
@@ -150,12 +153,14 @@ class ExplorationFollowsDelta(BaseCallback):
         noise_eps: float | None,
         random_eps: float | None,
         target_noise: float | None = None,
+        twin: bool = False,
     ) -> None:
         super().__init__()
         self.curriculum = curriculum
         self.noise_eps = noise_eps
         self.random_eps = random_eps
         self.target_noise = target_noise
+        self.twin = twin
 
     def _noises(self) -> list[Any]:
         noise: Any = self.model.action_noise
@@ -174,6 +179,9 @@ class ExplorationFollowsDelta(BaseCallback):
             model.random_eps = self.random_eps * scale
         if self.target_noise is not None:
             model.target_policy_noise = self.target_noise * scale
+        if self.twin:
+            tight = self.curriculum.stage.task == "T" and scale < 1.0 - 1e-9
+            model.twin_target = "min" if tight else "mean"
 
     def extras(self) -> dict[str, Any]:
         model: Any = self.model
@@ -184,6 +192,8 @@ class ExplorationFollowsDelta(BaseCallback):
             out["random_eps"] = float(model.random_eps)
         if self.target_noise is not None:
             out["target_noise"] = float(model.target_policy_noise)
+        if self.twin:
+            out["twin_min"] = float(model.twin_target == "min")
         return out
 
 

@@ -259,19 +259,21 @@ class HerFamilyMethod(Method):
         return model, curriculum
 
     def exploration(self, curriculum: Curriculum | None) -> ExplorationFollowsDelta | None:
-        """The callback of the ``explore_delta`` and ``smooth_delta`` levers, or None when both are off."""
+        """The callback of the ``explore_delta``, ``smooth_delta`` and ``twin_delta`` levers, or None when all
+        are off."""
         cfg = self.config
-        if not (cfg.explore_delta or cfg.smooth_delta):
+        on = [name for name in ("explore_delta", "smooth_delta", "twin_delta") if getattr(cfg, name)]
+        if not on:
             return None
         if curriculum is None:
-            lever = "explore_delta" if cfg.explore_delta else "smooth_delta"
-            raise ValueError(f"{lever} scales with a curriculum's delta: a two-cube task only")
+            raise ValueError(f"{on[0]} follows a curriculum's delta: a two-cube task only")
         explore = cfg.explore_delta
         return ExplorationFollowsDelta(
             curriculum,
             cfg.noise_eps if explore else None,
             cfg.random_eps if explore else None,
             cfg.target_noise if cfg.smooth_delta else None,
+            twin=cfg.twin_delta,
         )
 
     def stage_budgets(self, stages: tuple[str, ...], budget: Budget) -> list[int]:

@@ -299,6 +299,15 @@ class LeverSettings:
     and a relabelled one is as high as the cube went, so no sample shows a pick from the table under a high
     target; redrawn, the picks and lifts made for low targets are valued under high ones too, through the
     carries the critic knows (``grasped_start``). A1 and A2 draw nothing. 0: off."""
+    twin_delta: bool = False
+    """A lever (not the paper's): on T, the target critics' combination follows delta: their mean while delta
+    is T's first value, their minimum once the curriculum has tightened it (set at each cycle start by
+    ``methods.callbacks.ExplorationFollowsDelta``); A1 and A2 keep ``twin_target``. From recipe v2: with the
+    mean in every stage, A1 and A2 were solved and T lifted cube 2 at 5 cm on both seeds, then seed 0 came
+    apart at delta = 1 cm (5 cm 0.60 -> 0.08); switched to the minimum from its 6.5M state (delta 3.5 cm), it
+    held and reached 0.52 at 0.5 cm (``t_v2``'s ``min``). T only, so a trial with it trains A1 and A2 as one
+    without it does and can go on from that one's A2 snapshot (``tatd run --reuse``). Needs
+    ``twin_critics``, ``twin_target = "mean"`` and a curriculum."""
     smooth_delta: bool = False
     """A lever (not the paper's): TD3's target smoothing at the scale of the threshold: at each cycle start
     its std is ``target_noise`` times delta / delta_start (``methods.callbacks.ExplorationFollowsDelta``).
@@ -320,10 +329,12 @@ class LeverSettings:
         checks.one_of(self, "layout", envs.LAYOUTS)
         checks.within(self, "swap_cubes", 0.0, 1.0)
         checks.one_of(self, "goal_norm", ("running", "workspace"))
-        checks.flags(self, "twin_critics", "explore_delta", "random_keeps_grip", "smooth_delta")
+        checks.flags(self, "twin_critics", "explore_delta", "random_keeps_grip", "smooth_delta", "twin_delta")
         checks.one_of(self, "twin_target", ("min", "mean"))
         if self.twin_target != "min" and not self.twin_critics:
             raise ValueError(f"twin_target {self.twin_target!r} combines two critics: set twin_critics = true")
+        if self.twin_delta and self.twin_target != "mean":
+            raise ValueError('twin_delta switches T from the critics\' mean: set twin_target = "mean"')
         checks.non_negative(self, "target_noise")
         checks.positive(self, "target_noise_clip")
         if self.smooth_delta and not self.target_noise:

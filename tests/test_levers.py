@@ -304,6 +304,7 @@ SET_ONLY_DEFAULTS = {
     "delta_rungs": 20,
     "delta_window": 64,
     "delta_back_level": None,
+    "twin_delta": False,
 }
 """A SET_ONLY field at its default is left out of a trial's settings and id: changing the default would
 silently change what every committed trial that left it unset means. Add new fields here; never edit one."""
@@ -603,7 +604,7 @@ def test_explore_delta_scales_noise_and_random_actions_with_delta_and_only_when_
     assert "noise_eps" not in plain[-1] and "random_eps" not in plain[-1]
     assert {round(u[0][0], 6) for u in used} == {0.2}
     assert {u[1] for u in used} == {0.3}
-    with pytest.raises(ValueError, match="explore_delta scales with a curriculum"):
+    with pytest.raises(ValueError, match="explore_delta follows a curriculum"):
         methods.make_method("her", {**TINY_HER, "explore_delta": True}).train("FetchPush-v4", Budget(300, 150), 0)
 
 
@@ -643,6 +644,41 @@ def test_smooth_delta_scales_the_critic_target_s_smoothing_with_delta_and_leaves
     assert per_cycle > 0 and [used[i * per_cycle] for i in range(4)] == pytest.approx([0.2, 0.15, 0.1, 0.1])
     with pytest.raises(ValueError, match="smooth_delta scales target_noise"):
         methods.make_method("tatd_her", {**settings, "target_noise": 0.0})
+
+
+def test_twin_delta_takes_the_critics_minimum_on_t_once_delta_tightens_and_the_mean_elsewhere(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Through the method, delta 1 -> 0.75 -> 0.5 m by the success rule: on T the first cycles' targets are the
+    target critics' mean, every later one's their minimum, as the checkpoints' extras report; on A1 the same
+    schedule keeps the mean; the lever is refused without the mean to start from, and without a curriculum."""
+    from methods.core import HerDDPG
+
+    used: list = []
+    target_value = HerDDPG.critic_target_value
+
+    def spy(self: Any, batch: Any) -> Any:
+        used.append(self.twin_target)
+        return target_value(self, batch)
+
+    monkeypatch.setattr(HerDDPG, "critic_target_value", spy)
+    settings = {**TINY_HER, "n_envs": 2, "delta_start": 1.0, "delta_end": 0.5, "delta_rule": "success"}
+    settings |= {"delta_rungs": 2, "delta_window": 1, "delta_level": 1.0}
+    settings |= {"twin_critics": True, "twin_target": "mean", "twin_delta": True}
+    for task, expected in (("T", ["mean", "min", "min", "min"]), ("A1", ["mean"] * 4)):
+        used.clear()
+        rows: list = []
+        method = methods.make_method("tatd_her", {**settings, "stages": [task]})
+        method.train(task, Budget(1200, 300), 0, on_checkpoint=lambda s, p, e, out=rows: out.append(e))
+        assert [r["delta"] for r in rows] == pytest.approx([1.0, 0.75, 0.5, 0.5]), task
+        assert [r["twin_min"] for r in rows] == [float(e == "min") for e in expected], task
+        per_cycle = len(used) // 4
+        assert per_cycle > 0 and [used[i * per_cycle] for i in range(4)] == expected, task
+    with pytest.raises(ValueError, match="twin_delta switches T from the critics' mean"):
+        methods.make_method("tatd_her", {**settings, "twin_target": "min"})
+    with pytest.raises(ValueError, match="twin_delta follows a curriculum"):
+        her = {**TINY_HER, "twin_critics": True, "twin_target": "mean", "twin_delta": True}
+        methods.make_method("her", her).train("FetchPush-v4", Budget(300, 150), 0)
 
 
 def test_hold_probe_a_held_cube_stays_up_without_noise_and_falls_under_random_actions(tmp_path: Path) -> None:
