@@ -301,8 +301,10 @@ class LeverSettings:
     carries the critic knows (``grasped_start``). A1 and A2 draw nothing. 0: off."""
     twin_delta: bool = False
     """A lever (not the paper's): on T, the target critics' combination follows delta: their mean while delta
-    is T's first value, their minimum once the curriculum has tightened it (set at each cycle start by
-    ``methods.callbacks.ExplorationFollowsDelta``); A1 and A2 keep ``twin_target``. From recipe v2: with the
+    is T's first value, their minimum while it is below (set at each cycle start by
+    ``methods.callbacks.ExplorationFollowsDelta``; a warm start that keeps a tightened delta starts on the
+    minimum, and ``delta_back_level``'s step back to the first rung returns to the mean); A1 and A2 keep
+    ``twin_target``, and without a T stage it does nothing. From recipe v2: with the
     mean in every stage, A1 and A2 were solved and T lifted cube 2 at 5 cm on both seeds, then seed 0 came
     apart at delta = 1 cm (5 cm 0.60 -> 0.08); switched to the minimum from its 6.5M state (delta 3.5 cm), it
     held and reached 0.52 at 0.5 cm (``t_v2``'s ``min``). T only, so a trial with it trains A1 and A2 as one

@@ -673,7 +673,7 @@ def test_twin_delta_takes_the_critics_minimum_on_t_once_delta_tightens_and_the_m
         assert [r["delta"] for r in rows] == pytest.approx([1.0, 0.75, 0.5, 0.5]), task
         assert [r["twin_min"] for r in rows] == [float(e == "min") for e in expected], task
         per_cycle = len(used) // 4
-        assert per_cycle > 0 and [used[i * per_cycle] for i in range(4)] == expected, task
+        assert per_cycle > 0 and used == [e for e in expected for _ in range(per_cycle)], task  # every update
     with pytest.raises(ValueError, match="twin_delta switches T from the critics' mean"):
         methods.make_method("tatd_her", {**settings, "twin_target": "min"})
     with pytest.raises(ValueError, match="twin_delta follows a curriculum"):
