@@ -70,6 +70,7 @@ ENV_LEVERS = ("layout",)
 TWO_CUBE_LEVERS = (
     *ENV_LEVERS,
     "reward",
+    "reward_delta",
     "placed_start",
     "placed_cube",
     "grasped_start",
@@ -106,15 +107,24 @@ AIR_GOAL_COLUMN = 5
 """The goal's column that ``air_relabel`` redraws: the height of cube 2's target, the one T puts in the air."""
 
 
-def lever_buffer_kwargs(cfg: LeverSettings, reward_env: Any) -> dict[str, Any]:
+def lever_buffer_kwargs(cfg: LeverSettings, reward_env: Any, delta_start: float) -> dict[str, Any]:
     """The replay buffer's sampler strategies for the reward, relabelling and symmetry levers (none when all
-    are off): a training reward other than the env's own, under the env's current task and delta; per-cube
+    are off): a training reward other than the env's own, under the env's current task and delta (with
+    ``reward_delta``, the per-cube one on T once delta is below ``delta_start``, the stage's first); per-cube
     relabelling and the swap, each only on the tasks whose reward counts both cubes, and air relabelling, only on
     the task with an air target (read at sample time)."""
     kwargs: dict[str, Any] = {}
     if cfg.reward != "sparse":
         reward = envs.REWARDS[cfg.reward]
         kwargs["compute_reward"] = lambda ag, g: reward(ag, g, reward_env.task, reward_env.delta)
+    elif cfg.reward_delta:
+
+        def tightened(ag: np.ndarray, g: np.ndarray) -> np.ndarray:
+            task, delta = reward_env.task, reward_env.delta
+            tight = task == "T" and delta < delta_start * (1.0 - 1e-9)
+            return (envs.per_cube_reward if tight else envs.sparse_reward)(ag, g, task, delta)
+
+        kwargs["compute_reward"] = tightened
     symmetric = lambda: reward_env.task in envs.SYMMETRIC_TASKS  # noqa: E731
     transforms: list[Any] = []
     if cfg.air_relabel > 0.0:  # before the swap, which may then move the redrawn target to cube 1's slot
@@ -207,7 +217,7 @@ class HerFamilyMethod(Method):
             "compute_reward": lambda ag, g: reward_env.compute_reward(ag, g, None),
             "shaping": staged_potential(gamma, cfg.shaping_scale) if cfg.shaping_scale > 0 else None,
         }
-        buffer_kwargs.update(lever_buffer_kwargs(cfg, reward_env))
+        buffer_kwargs.update(lever_buffer_kwargs(cfg, reward_env, cfg.delta_start))
         demo_buffer = self.demo_buffer(vec_env, stages[-1], seed, buffer_kwargs) if cfg.demos > 0 else None
         model = HerDDPG(
             "MultiInputPolicy",

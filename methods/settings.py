@@ -310,6 +310,14 @@ class LeverSettings:
     held and reached 0.52 at 0.5 cm (``t_v2``'s ``min``). T only, so a trial with it trains A1 and A2 as one
     without it does and can go on from that one's A2 snapshot (``tatd run --reuse``). Needs
     ``twin_critics``, ``twin_target = "mean"`` and a curriculum."""
+    reward_delta: bool = False
+    """A lever (not the paper's): on T, the sampler's reward follows delta: the paper's sparse reward while
+    delta is T's first value, the per-cube one (``reward = "per_cube"``) while it is below; A1 and A2 keep the
+    sparse reward. After recipe v2 and ``t_v2``: from T's start the per-cube reward kept cube 2 from being
+    lifted (``t_switch``: 0.00-0.02 at 5 cm against the sparse reward's 0.20-0.24), while on ``t_precision``'s
+    T at 0.5 cm it took cube 1's median final distance from 0.58 to 0.25 cm and T from 0.38 to 0.92; with the
+    critics' minimum at 0.5 cm (``t_v2``'s ``min``) cube 1 is the main failure (25% of 200 episodes). T only,
+    like ``twin_delta``. Needs ``reward = "sparse"``; on a stage whose delta never moves it does nothing."""
     smooth_delta: bool = False
     """A lever (not the paper's): TD3's target smoothing at the scale of the threshold: at each cycle start
     its std is ``target_noise`` times delta / delta_start (``methods.callbacks.ExplorationFollowsDelta``).
@@ -332,6 +340,9 @@ class LeverSettings:
         checks.within(self, "swap_cubes", 0.0, 1.0)
         checks.one_of(self, "goal_norm", ("running", "workspace"))
         checks.flags(self, "twin_critics", "explore_delta", "random_keeps_grip", "smooth_delta", "twin_delta")
+        checks.flags(self, "reward_delta")
+        if self.reward_delta and self.reward != "sparse":
+            raise ValueError(f"reward_delta switches T from the sparse reward to the per-cube one: not {self.reward!r}")
         checks.one_of(self, "twin_target", ("min", "mean"))
         if self.twin_target != "min" and not self.twin_critics:
             raise ValueError(f"twin_target {self.twin_target!r} combines two critics: set twin_critics = true")

@@ -305,6 +305,7 @@ SET_ONLY_DEFAULTS = {
     "delta_window": 64,
     "delta_back_level": None,
     "twin_delta": False,
+    "reward_delta": False,
 }
 """A SET_ONLY field at its default is left out of a trial's settings and id: changing the default would
 silently change what every committed trial that left it unset means. Add new fields here; never edit one."""
@@ -644,6 +645,36 @@ def test_smooth_delta_scales_the_critic_target_s_smoothing_with_delta_and_leaves
     assert per_cycle > 0 and [used[i * per_cycle] for i in range(4)] == pytest.approx([0.2, 0.15, 0.1, 0.1])
     with pytest.raises(ValueError, match="smooth_delta scales target_noise"):
         methods.make_method("tatd_her", {**settings, "target_noise": 0.0})
+
+
+def test_reward_delta_pays_each_cube_on_t_once_delta_is_below_its_first_value() -> None:
+    """The sampler's reward with ``reward_delta``: cube 1 placed and cube 2 not earns -1 (the sparse reward) on
+    T at its first delta and on A2 at any, -0.5 (the per-cube one) on T below it; both placed earn 0, neither
+    -1, everywhere; the lever is refused with another reward and off the two-cube tasks."""
+    from types import SimpleNamespace
+
+    from methods.her_family import lever_buffer_kwargs
+
+    env = SimpleNamespace(task="T", delta=0.05)
+    cfg = methods.HerConfig(reward_delta=True, stages=("A1", "A2", "T"), delta_start=0.05, delta_end=0.005)
+    reward = lever_buffer_kwargs(cfg, env, cfg.delta_start)["compute_reward"]
+    goal = np.zeros((3, 6))
+    achieved = np.array([[0.001, 0, 0, 0.2, 0, 0], [0.001, 0, 0, 0.001, 0, 0], [0.2, 0, 0, 0.2, 0, 0]])
+    paid = {}
+    for task, delta in (("T", 0.05), ("T", 0.045), ("T", 0.005), ("A2", 0.005)):
+        env.task, env.delta = task, delta
+        paid[task, delta] = reward(achieved, goal).tolist()
+    assert paid == {
+        ("T", 0.05): [-1.0, 0.0, -1.0],
+        ("T", 0.045): [-0.5, 0.0, -1.0],
+        ("T", 0.005): [-0.5, 0.0, -1.0],
+        ("A2", 0.005): [-1.0, 0.0, -1.0],
+    }
+    assert "compute_reward" not in lever_buffer_kwargs(methods.HerConfig(), env, 0.05)  # off: the env's own
+    with pytest.raises(ValueError, match="reward_delta switches T from the sparse reward"):
+        methods.make_method("tatd_her", {**TINY_HER, "reward_delta": True, "reward": "per_cube"})
+    with pytest.raises(ValueError, match="reward_delta applies to the two-cube tasks only"):
+        methods.make_method("her", {**TINY_HER, "reward_delta": True}).train("FetchPush-v4", Budget(300, 150), 0)
 
 
 def test_twin_delta_takes_the_critics_minimum_on_t_once_delta_tightens_and_the_mean_elsewhere(

@@ -286,6 +286,7 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "air_ramp_start": [0.01, 0.5],
         "air_relabel": [-0.1, 1.5],
         "twin_delta": [1, True],  # True: without twin_target "mean"
+        "reward_delta": [1],
         "smooth_delta": [1, True],  # True: without target_noise
         "init_from": [" runs/a1/state", 3],
         "init_keeps_delta": [1, True],  # True: without init_from
