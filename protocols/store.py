@@ -64,6 +64,7 @@ TRAINING_COLUMNS = (
     "random_eps",
     "target_noise",
     "air_cap",
+    "twin_min",
 )
 """Columns of an ``evals.csv`` row that the training side reports (``train/...`` in TensorBoard; the rest of
 the row is the runner's evaluation, ``eval/...``)."""
