@@ -36,7 +36,7 @@ test-expensive: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check envs methods protocols report tests
 	$(BIN)/ruff format --check envs methods protocols report tests
-	$(BIN)/mypy envs methods protocols report
+	$(BIN)/mypy envs methods protocols report tests
 
 # A run on this machine goes to results/local/NAME (git ignores it), never into a committed store; its report
 # sets the committed results/NAME beside it where there is one. `tatd run` prints its cost and the Ray command

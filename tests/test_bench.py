@@ -73,9 +73,9 @@ def test_float32_buffer_samples_what_the_scanning_sampler_samples() -> None:
     n_envs, rng = 3, np.random.default_rng(0)
     buf = CurriculumHerBuffer(
         300 * n_envs,
-        env.observation_space,  # type: ignore[arg-type]
+        env.observation_space,
         env.action_space,
-        env=None,  # type: ignore[arg-type]
+        env=None,
         n_envs=n_envs,
         compute_reward=lambda ag, g: base.compute_reward(ag, g, None),  # type: ignore[attr-defined]
     )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -94,7 +95,7 @@ def test_every_episode_and_update_of_a_stage_runs_under_that_stage(monkeypatch: 
     at_update: list[tuple[str, float]] = []
     train = HerDDPG.train
 
-    def recording_train(self: HerDDPG, *args: object, **kwargs: object) -> None:
+    def recording_train(self: HerDDPG, *args: Any, **kwargs: Any) -> None:
         env = self.get_env()
         assert env is not None
         at_update.append((env.get_attr("task")[0], env.get_attr("delta")[0]))

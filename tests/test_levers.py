@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -23,7 +23,7 @@ from envs.two_cube import (
     TwoCubeEnv,
     held_for_air,
 )
-from methods.base import Budget
+from methods.base import Budget, Policy
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel
 from methods.callbacks import TrainingCallbacks
 from protocols.trials import resolved_config
@@ -40,7 +40,7 @@ def _indexed_buffer(goal_slices: int) -> CurriculumHerBuffer:
         env.observation_space,
         env.action_space,
         env=None,
-        n_sampled_goal=4,  # type: ignore[arg-type]
+        n_sampled_goal=4,
         goal_selection_strategy="future",
         compute_reward=lambda ag, g: np.zeros(len(ag), dtype=np.float32),
         relabel=PerSliceRelabel(goal_slices) if goal_slices > 1 else None,
@@ -128,7 +128,8 @@ def test_per_cube_relabelling_needs_the_two_cube_goal() -> None:
 @pytest.mark.parametrize("task", envs.TASKS)
 def test_fetch_layout_draws_targets_independently_of_the_cubes(task: str) -> None:
     standard, fetch = TwoCubeEnv(task=task), TwoCubeEnv(task=task, layout="fetch")
-    near, separated_near = 0, 0
+    near: int | np.signedinteger[Any] = 0
+    separated_near: int | np.signedinteger[Any] = 0
     for seed in range(300):
         obs, _ = fetch.reset(seed=seed)
         cubes, goals = obs["achieved_goal"].reshape(2, 3), obs["desired_goal"].reshape(2, 3)
@@ -167,7 +168,7 @@ def test_fetch_layout_reaches_the_training_envs_only() -> None:
     method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["A2"], "layout": "fetch"})
     model, _ = method.build("A2", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
     assert [layout.name for layout in model.get_env().get_attr("layout")] == ["fetch"]
-    assert envs.make_env("A2").unwrapped.layout.name == "separated"  # what every evaluation builds
+    assert cast(TwoCubeEnv, envs.make_env("A2").unwrapped).layout.name == "separated"  # what every evaluation builds
 
 
 def test_a_layout_of_one_s_own_is_a_small_class() -> None:
@@ -450,9 +451,9 @@ def test_the_runner_scores_the_stage_at_the_curriculum_s_delta_too() -> None:
 
     scorer = CheckpointEvaluator("T", 4, 10_000)
     try:
-        plain = scorer(Still(), "A2")
-        loose = scorer(Still(), "A2", training_delta=1.0)  # every cube is within 1 m of its target
-        tight = scorer(Still(), "A2", training_delta=0.001)
+        plain = scorer(cast(Policy, Still()), "A2")
+        loose = scorer(cast(Policy, Still()), "A2", training_delta=1.0)  # every cube is within 1 m of its target
+        tight = scorer(cast(Policy, Still()), "A2", training_delta=0.001)
     finally:
         scorer.close()
     assert "success_delta_stage" not in plain
@@ -700,7 +701,7 @@ def test_twin_delta_takes_the_critics_minimum_on_t_once_delta_tightens_and_the_m
         used.clear()
         rows: list = []
         method = methods.make_method("tatd_her", {**settings, "stages": [task]})
-        method.train(task, Budget(1200, 300), 0, on_checkpoint=lambda s, p, e, out=rows: out.append(e))
+        method.train(task, Budget(1200, 300), 0, on_checkpoint=lambda s, p, e, out=rows: out.append(e))  # type: ignore[misc]
         assert [r["delta"] for r in rows] == pytest.approx([1.0, 0.75, 0.5, 0.5]), task
         assert [r["twin_min"] for r in rows] == [float(e == "min") for e in expected], task
         per_cycle = len(used) // 4
@@ -781,7 +782,7 @@ def test_hold_air_acts_in_a_share_of_the_episodes_drawn_at_each_episode_start() 
     steps = envs.episode_steps("T")
     held, grips, starts = _explore(model, 4 * steps)
     closed = np.where(held, grips == -1.0, True)
-    kept = closed.reshape(4, steps, -1).all(axis=1)  # (episode, sub-env): closed at every held step
+    kept = cast(np.ndarray, closed.reshape(4, steps, -1).all(axis=1))  # (episode, sub-env): closed at every held step
     assert 0 < kept.sum() < kept.size
     assert (held.reshape(4, steps, -1)[:, 0] & ~kept).any()  # an episode held at its start whose grip is random
     assert not np.array_equal(kept[0], kept[1]) or not np.array_equal(kept[1], kept[2])  # redrawn
@@ -845,7 +846,7 @@ def test_hold_air_draws_nothing_where_no_target_is_in_the_air() -> None:
         model: Any = methods.make_method("her", settings).build(task, Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
         np.random.seed(0)
         _, grips, _ = _explore(model, 2 * envs.episode_steps(task))
-        _, keys, position, *_ = np.random.get_state()
+        _, keys, position, *_ = cast("tuple[str, np.ndarray, int, int, float]", np.random.get_state())
         return grips, (keys.tolist(), position)
 
     for task in ("A1", "A2"):

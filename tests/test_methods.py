@@ -7,6 +7,7 @@ import json
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from tiny import TINY_HER as ONE_STEP
 
 import envs
 import methods
+from envs.two_cube import TwoCubeEnv
 from methods.base import Budget
 from methods.buffer import CurriculumHerBuffer
 from methods.curriculum import Curriculum, Stage, delta_schedule
@@ -143,13 +145,13 @@ def test_tatd_her_walks_its_stages_and_logs_them() -> None:
 
 def test_changing_delta_or_task_changes_stored_rewards() -> None:
     env = envs.make_env("T")
-    base = env.unwrapped
+    base = cast(TwoCubeEnv, env.unwrapped)
     buf = CurriculumHerBuffer(
         100,
         env.observation_space,
         env.action_space,
         env=None,
-        n_sampled_goal=0,  # type: ignore[arg-type]
+        n_sampled_goal=0,
         compute_reward=lambda ag, g: base.compute_reward(ag, g, None),
     )
     obs, _ = env.reset(seed=0)
@@ -173,7 +175,7 @@ def test_changing_delta_or_task_changes_stored_rewards() -> None:
         env.observation_space,
         env.action_space,
         env=None,
-        n_sampled_goal=0,  # type: ignore[arg-type]
+        n_sampled_goal=0,
         compute_reward=buf.compute_reward,
     )
     buf2.add_episode({**ep, "achieved_goal": np.repeat(ag2[None], 11, 0)})
@@ -344,7 +346,7 @@ def test_the_config_is_its_concerns_settings_each_checking_its_own_fields() -> N
         for field in field_names(concern):
             value = BAD_SETTINGS[methods.HerConfig][field][0]
             with pytest.raises(ValueError, match=field):
-                concern(**{field: tuple(value) if isinstance(value, list) else value})
+                concern(**{field: tuple(value) if isinstance(value, list) else value})  # type: ignore[arg-type]
     assert set(methods.HerConfig.SET_ONLY) >= {*field_names(LeverSettings), *field_names(RunSettings)}
     assert not set(methods.HerConfig.SET_ONLY) & {*field_names(DemoSettings), "stages", "delta_start"}
     assert CurriculumSettings().delta_rule == methods.HerConfig().delta_rule == "linear"
@@ -399,7 +401,7 @@ def test_bad_settings_fail_tatd_train_and_a_protocol_before_anything_runs(
     assert f"methods.{name}: method {name!r}:" in capsys.readouterr().err and not out.exists()
 
 
-def _reference_update(model, data, gamma: float) -> dict[str, th.Tensor]:  # type: ignore[no-untyped-def]
+def _reference_update(model, data, gamma: float) -> dict[str, th.Tensor]:
     """HER's update written with SB3's own module forwards (fp32): the math the fast path must keep. With
     two critics, TD3's clipped double Q as SB3's ``TD3.train`` writes it, the loss averaged where SB3 sums
     (under Adam the same steps but for its eps)."""
@@ -410,7 +412,7 @@ def _reference_update(model, data, gamma: float) -> dict[str, th.Tensor]:  # typ
         next_q = next_q.min(dim=1, keepdim=True).values
         target = (data.rewards + (1 - data.dones) * gamma * next_q).clamp(-1 / (1 - gamma), 0)
     qs = model.critic(data.observations, data.actions)
-    critic_loss = sum(F.mse_loss(q, target) for q in qs) / len(qs)
+    critic_loss = cast(th.Tensor, sum(F.mse_loss(q, target) for q in qs) / len(qs))
     model.critic.optimizer.zero_grad()
     critic_loss.backward()
     model.critic.optimizer.step()
@@ -445,7 +447,7 @@ def test_fast_update_matches_the_reference_math(bf16: bool, twin: bool) -> None:
         opt.load_state_dict(st)
     ref = _reference_update(model, data, model.gamma)
     ref_params = model.policy.parameters_to_vector()
-    tol = {"rel": 2e-2, "abs": 2e-3} if bf16 else {"rel": 1e-5, "abs": 1e-6}
+    tol: dict[str, Any] = {"rel": 2e-2, "abs": 2e-3} if bf16 else {"rel": 1e-5, "abs": 1e-6}
     assert fast["critic_loss"] == pytest.approx(float(ref["critic"]), **tol)
     assert fast["actor_loss"] == pytest.approx(float(ref["actor"]), **tol)
     before = state_vector(state, model)
@@ -483,7 +485,7 @@ def test_the_bf16_setting_runs_in_bf16_only_where_the_cpu_computes_it(
 def test_twin_critics_regress_on_the_smaller_or_mean_target_value_and_smoothing_stays_in_its_clip() -> None:
     from methods.core import Batch
 
-    def last_layer(net: th.nn.Module) -> th.nn.Linear:
+    def last_layer(net: th.nn.Sequential) -> th.nn.Linear:
         return [m for m in net if isinstance(m, th.nn.Linear)][-1]
 
     for twin, combine, expected in ((False, "min", -1.0), (True, "min", -3.0), (True, "mean", -2.0)):
@@ -532,7 +534,7 @@ def test_twin_critics_regress_on_the_smaller_or_mean_target_value_and_smoothing_
     th.testing.assert_close(model.target_action(batch.next_obs), plain)
 
 
-def state_vector(state: dict, model) -> np.ndarray:  # type: ignore[no-untyped-def]
+def state_vector(state: dict, model) -> np.ndarray:
     params = dict(model.policy.named_parameters())
     return np.concatenate([state[k].numpy().ravel() for k in params])
 

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import unicodedata
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -119,7 +120,10 @@ def test_the_report_orders_methods_as_their_protocol_lists_them_and_imports_no_m
     from report.load import method_order
 
     methods = ["zeta", "her", "mine", "tatd_her"]
-    mine = [{"protocol_methods": ["mine", "her"]}, {"protocol": "paper"}]  # a record of before it was kept
+    mine: list[dict[str, Any]] = [
+        {"protocol_methods": ["mine", "her"]},
+        {"protocol": "paper"},  # a record of before it was kept
+    ]
     assert method_order(methods, mine) == ["mine", "her", "tatd_her", "zeta"]
     assert method_order(methods, [{"protocol": "paper"}]) == ["tatd_her", "her", "mine", "zeta"]
     assert method_order(methods, [{"protocol": "no_such"}]) == sorted(methods)
@@ -188,13 +192,15 @@ def test_a_goal_task_store_gets_the_5cm_diagnostic_curves_and_a_store_without_no
     assert list(report.figures).index(DIAGNOSTIC_TITLE) == list(report.figures).index("Success during training") + 1
     axes = report.figures[DIAGNOSTIC_TITLE].axes[0]
     assert "not a score" in axes.get_title()
-    tatd = next(line for line in axes.get_lines() if line.get_label().startswith(LABELS["tatd_her"]))
+    tatd = next(line for line in axes.get_lines() if cast(str, line.get_label()).startswith(LABELS["tatd_her"]))
     score = next(
         line
         for line in report.figures["Success during training"].axes[0].get_lines()
         if line.get_label() == tatd.get_label()
     )
-    np.testing.assert_allclose(tatd.get_ydata(), np.minimum(100, 2 * score.get_ydata()), atol=1e-6)  # its column
+    np.testing.assert_allclose(  # its column
+        cast(np.ndarray, tatd.get_ydata()), np.minimum(100, 2 * cast(np.ndarray, score.get_ydata())), atol=1e-6
+    )
     assert images(to_html(report)).count(DIAGNOSTIC_TITLE) == 1
 
 

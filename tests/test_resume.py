@@ -9,9 +9,9 @@ import pickle
 import shutil
 import signal
 import socket
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
@@ -21,13 +21,19 @@ import methods
 from methods import state
 from methods.base import Budget, TrainingInterrupted
 from methods.callbacks import TrainingCallbacks
-from methods.network import FixedMeanStd
+from methods.her_family import HerFamilyMethod
+from methods.network import FixedMeanStd, NormalizedGoalExtractor
 from protocols import cli, store
 from protocols.evaluation import CheckpointEvaluator
 
 TINY = {"n_envs": 2, "episodes_per_env": 1, "gradient_steps": 2, "batch_per_env": 16, "buffer_size": 2_000}
 """Two sub-envs (the buffer's env axis is saved too), one 150-step episode each per 300-step cycle."""
 BUDGET = Budget(1200, 300, {"A1": 600, "A2": 300, "T": 300})
+
+
+def make_her(name: str, overrides: Mapping[str, Any]) -> HerFamilyMethod:
+    """``methods.make_method`` for the HER family's methods, typed as such (their ``build``, ``model``)."""
+    return cast(HerFamilyMethod, methods.make_method(name, overrides))
 
 
 def sigterm_at(n: int, calls: list[int]) -> Callable[[int, Any, Any], None]:
@@ -47,7 +53,8 @@ def params(model: Any) -> dict[str, np.ndarray]:
 
 def test_a_stopped_run_saves_everything_and_resumes_where_it_stopped(tmp_path: Path) -> None:
     work = tmp_path / "work"
-    first, calls = methods.make_method("tatd_her", TINY), []
+    first = make_her("tatd_her", TINY)
+    calls: list[int] = []
     with pytest.raises(TrainingInterrupted) as stop:
         first.train("T", BUDGET, 0, on_checkpoint=sigterm_at(2, calls), workdir=work)
     assert calls == [300, 600] and stop.value.step == 600  # stopped at the next cycle start, step taken back
@@ -56,7 +63,7 @@ def test_a_stopped_run_saves_everything_and_resumes_where_it_stopped(tmp_path: P
     assert saved is not None and saved["step"] == 600 and saved["elapsed_s"] > 0
 
     # the saved state, loaded into a fresh build, is the stopped run's state
-    fresh = methods.make_method("tatd_her", TINY)
+    fresh = make_her("tatd_her", TINY)
     model, curriculum = fresh.build("T", BUDGET, 0, work)
     callback = TrainingCallbacks(BUDGET.eval_interval, None, curriculum, task="T")
     state.load(model, callback, work)
@@ -70,6 +77,7 @@ def test_a_stopped_run_saves_everything_and_resumes_where_it_stopped(tmp_path: P
     np.testing.assert_array_equal(model.normalizer.obs.sum, old.normalizer.obs.sum)
     assert (model.num_timesteps, model._n_updates, model._episode_num) == (600, old._n_updates, old._episode_num)
     assert curriculum is not None and curriculum.stage.task == "A2" and curriculum.stage_start == 600
+    assert model.env is not None
     assert model.env.get_attr("task") == ["A2", "A2"] and callback.checkpoints.next_eval == 900
     assert [h["step"] for h in callback.history] == [300, 600] and len(callback.diagnostics.moved_cube2) == 4
 
@@ -81,7 +89,7 @@ def test_a_stopped_run_saves_everything_and_resumes_where_it_stopped(tmp_path: P
     parts = progress.pop("callbacks")
     progress["callback"] = {**parts["checkpoints"], **parts["diagnostics"]}
     pkl.write_bytes(pickle.dumps(progress))
-    model_b, curriculum_b = methods.make_method("tatd_her", TINY).build("T", BUDGET, 0, old_format)
+    model_b, curriculum_b = make_her("tatd_her", TINY).build("T", BUDGET, 0, old_format)
     callback_b = TrainingCallbacks(BUDGET.eval_interval, None, curriculum_b, task="T")
     state.load(model_b, callback_b, old_format)
     assert callback_b.state() == callback.state() and callback_b.stage == "A2"
@@ -91,9 +99,14 @@ def test_a_stopped_run_saves_everything_and_resumes_where_it_stopped(tmp_path: P
     shutil.copytree(work, copy)
     runs = []
     for folder in (work, copy):
-        method, seen = methods.make_method("tatd_her", TINY), []
+        method = make_her("tatd_her", TINY)
+        seen: list[tuple[int, str]] = []
         method.train(
-            "T", BUDGET, 0, on_checkpoint=lambda s, p, e, seen=seen: seen.append((s, e["stage"])), workdir=folder
+            "T",
+            BUDGET,
+            0,
+            on_checkpoint=lambda s, p, e, seen=seen: seen.append((s, e["stage"])),  # type: ignore[misc]
+            workdir=folder,
         )
         runs.append(method)
         assert seen == [(900, "A2"), (1200, "T")]
@@ -105,13 +118,13 @@ def test_a_stopped_run_saves_everything_and_resumes_where_it_stopped(tmp_path: P
 
 def test_a_run_starts_from_another_runs_saved_state(tmp_path: Path) -> None:
     work = tmp_path / "a1"
-    a1 = methods.make_method("tatd_her", {**TINY, "stages": ("A1",)})
+    a1 = make_her("tatd_her", {**TINY, "stages": ("A1",)})
     with pytest.raises(TrainingInterrupted):  # an A1 run stopped after two cycles keeps its state
         a1.train("A1", Budget(1200, 300), 0, on_checkpoint=sigterm_at(2, []), workdir=work)
     a2_settings = {**TINY, "stages": ("A2",), "init_from": str(work / state.STATE), "actor_lr": 5e-4}
 
     # the networks, optimisers, normaliser and buffer are the A1 run's; counters and learning rates are new
-    model, _ = methods.make_method("tatd_her", a2_settings).build("A2", Budget(600, 300), 1, None)
+    model, _ = make_her("tatd_her", a2_settings).build("A2", Budget(600, 300), 1, None)
     state.warm_start(model, work)  # the folder holding state/ works too
     assert all(np.array_equal(v, params(a1.model)[k]) for k, v in params(model).items())
     assert model.critic.optimizer.state_dict()["state"][0]["step"] > 0
@@ -120,9 +133,10 @@ def test_a_run_starts_from_another_runs_saved_state(tmp_path: Path) -> None:
     np.testing.assert_array_equal(model.normalizer.obs.sum, a1.model.normalizer.obs.sum)
 
     # it trains its own budget on A2 with its own checkpoints, and stops and resumes as any run does
-    a2_work, seen = tmp_path / "a2", []
+    a2_work = tmp_path / "a2"
+    seen: list[Any] = []
     with pytest.raises(TrainingInterrupted):
-        methods.make_method("tatd_her", a2_settings).train(
+        make_her("tatd_her", a2_settings).train(
             "A2", Budget(600, 300), 1, on_checkpoint=sigterm_at(1, seen), workdir=a2_work
         )
     # its state records where it came from, with the command of the run that saved the source, so a
@@ -134,29 +148,30 @@ def test_a_run_starts_from_another_runs_saved_state(tmp_path: Path) -> None:
         (str(state.state_dir(a2_work).resolve()), 300),
     ]
     assert "command" not in chain[0] and chain[1]["command"] == "tatd train tatd_her --task A2"
-    variant, _ = methods.make_method("tatd_her", a2_settings).build("A2", Budget(600, 300), 2, None)
+    variant, _ = make_her("tatd_her", a2_settings).build("A2", Budget(600, 300), 2, None)
     state.warm_start(variant, a2_work)
     assert variant.lineage == chain
-    a2 = methods.make_method("tatd_her", a2_settings)
+    a2 = make_her("tatd_her", a2_settings)
     a2.train("A2", Budget(600, 300), 1, on_checkpoint=lambda s, p, e: seen.append((s, e["stage"])), workdir=a2_work)
     assert seen == [300, (600, "A2")] and a2.model.replay_buffer.pos == 300 + 600 // 2
+    assert a2.model.env is not None
     assert a2.model.env.get_attr("task") == ["A2", "A2"]
     assert any(not np.array_equal(v, params(a1.model)[k]) for k, v in params(a2.model).items())  # it trained
 
     with pytest.raises(FileNotFoundError, match="no saved training state in"):
         state.warm_start(model, tmp_path)
-    small = methods.make_method("tatd_her", {**a2_settings, "buffer_size": 100}).build("A2", Budget(600, 300), 1, None)
+    small = make_her("tatd_her", {**a2_settings, "buffer_size": 100}).build("A2", Budget(600, 300), 1, None)
     with pytest.raises(ValueError, match="does not fit this run: saved buffer has 300 rows"):
         state.warm_start(small[0], work)
 
 
 def test_a_twin_critic_run_starts_from_a_one_critic_state_with_its_second_critic_as_built(tmp_path: Path) -> None:
     work = tmp_path / "a1"
-    a1 = methods.make_method("tatd_her", {**TINY, "stages": ("A1",)})
+    a1 = make_her("tatd_her", {**TINY, "stages": ("A1",)})
     with pytest.raises(TrainingInterrupted):
         a1.train("A1", Budget(1200, 300), 0, on_checkpoint=sigterm_at(2, []), workdir=work)
     twin = {**TINY, "stages": ("A2",), "twin_critics": True}
-    model, _ = methods.make_method("tatd_her", twin).build("A2", Budget(600, 300), 1, None)
+    model, _ = make_her("tatd_her", twin).build("A2", Budget(600, 300), 1, None)
     built = params(model)
     state.warm_start(model, work)
     loaded, saved = params(model), params(a1.model)
@@ -179,17 +194,15 @@ def test_a_twin_critic_run_starts_from_a_one_critic_state_with_its_second_critic
     # a resume is exact: a twin run's own state holds both critics; a one-critic run cannot take a twin state
     twin_work = tmp_path / "twin"
     with pytest.raises(TrainingInterrupted):
-        methods.make_method("tatd_her", twin).train(
-            "A2", Budget(1200, 300), 0, on_checkpoint=sigterm_at(1, []), workdir=twin_work
-        )
-    single, _ = methods.make_method("tatd_her", {**TINY, "stages": ("A2",)}).build("A2", Budget(600, 300), 1, None)
+        make_her("tatd_her", twin).train("A2", Budget(1200, 300), 0, on_checkpoint=sigterm_at(1, []), workdir=twin_work)
+    single, _ = make_her("tatd_her", {**TINY, "stages": ("A2",)}).build("A2", Budget(600, 300), 1, None)
     with pytest.raises(ValueError, match="does not fit this run"):
         state.warm_start(single, twin_work)
 
 
 def test_a_warm_start_keeps_the_goal_statistics_the_run_fixes_itself(tmp_path: Path) -> None:
     work = tmp_path / "a1"
-    a1 = methods.make_method("tatd_her", {**TINY, "stages": ("A1",)})
+    a1 = make_her("tatd_her", {**TINY, "stages": ("A1",)})
     with pytest.raises(TrainingInterrupted):
         a1.train("A1", Budget(1200, 300), 0, on_checkpoint=sigterm_at(1, []), workdir=work)
     running = a1.model.normalizer.goal
@@ -197,27 +210,27 @@ def test_a_warm_start_keeps_the_goal_statistics_the_run_fixes_itself(tmp_path: P
 
     # running statistics -> workspace ones: the loaded observation statistics, the run's own goal ones
     fixed = {**TINY, "stages": ("A2", "T"), "goal_norm": "workspace"}
-    model, _ = methods.make_method("tatd_her", fixed).build("T", Budget(600, 300), 1, None)
+    model, _ = make_her("tatd_her", fixed).build("T", Budget(600, 300), 1, None)
     workspace = model.normalizer.goal
     state.warm_start(model, work)
     assert model.normalizer.goal is workspace and isinstance(workspace, FixedMeanStd)
     np.testing.assert_array_equal(model.normalizer.obs.sum, a1.model.normalizer.obs.sum)
-    extractor = model.policy.actor.features_extractor
+    extractor = cast(NormalizedGoalExtractor, model.policy.actor.features_extractor)
     assert np.allclose(extractor.goal_std.numpy(), workspace.std)  # what the networks normalise by
     assert not np.allclose(workspace.std, running.std)
 
     # and a run whose statistics go on running cannot start from fixed ones (they never counted anything)
     fixed_work = tmp_path / "fixed"
     with pytest.raises(TrainingInterrupted):
-        methods.make_method("tatd_her", {**fixed, "stages": ("A1",)}).train(
+        make_her("tatd_her", {**fixed, "stages": ("A1",)}).train(
             "A1", Budget(1200, 300), 0, on_checkpoint=sigterm_at(1, []), workdir=fixed_work
         )
-    model, _ = methods.make_method("tatd_her", {**TINY, "stages": ("A2",)}).build("A2", Budget(600, 300), 1, None)
+    model, _ = make_her("tatd_her", {**TINY, "stages": ("A2",)}).build("A2", Budget(600, 300), 1, None)
     with pytest.raises(ValueError, match="has fixed goal statistics"):
         state.warm_start(model, fixed_work)
     # nor does a run resume with other goal statistics than it saved
     with pytest.raises(ValueError, match="goal statistics are running, this run's fixed"):
-        methods.make_method("tatd_her", {**fixed, "stages": ("A1",)}).train("A1", Budget(1200, 300), 0, workdir=work)
+        make_her("tatd_her", {**fixed, "stages": ("A1",)}).train("A1", Budget(1200, 300), 0, workdir=work)
 
     # `tatd probe goals` says how T's air targets reach the networks under each state's statistics
     out = tmp_path / "goals.csv"
@@ -234,7 +247,7 @@ def test_a_warm_start_keeps_the_goal_statistics_the_run_fixes_itself(tmp_path: P
 def test_stage_snapshots_keep_the_state_at_each_stage_end_to_start_other_runs_from(tmp_path: Path) -> None:
     work, settings = tmp_path / "run", {**TINY, "stages": ("A1", "A2"), "stage_snapshots": True}
     budget = Budget(900, 300, {"A1": 600, "A2": 300})
-    methods.make_method("tatd_her", settings).train("A2", budget, 0, workdir=work)
+    make_her("tatd_her", settings).train("A2", budget, 0, workdir=work)
     snapshots = work / state.SNAPSHOTS
     assert sorted(p.name for p in snapshots.iterdir()) == ["A1", "A2"]
     steps = {task: (state.saved_progress(snapshots / task) or {}).get("step") for task in ("A1", "A2")}
@@ -242,12 +255,12 @@ def test_stage_snapshots_keep_the_state_at_each_stage_end_to_start_other_runs_fr
     assert state.saved_progress(work) is None  # the run's own state goes at the budget's end, as before
 
     (work / "run.json").write_text(json.dumps({"command": "tatd train tatd_her --task A2 --out run"}))
-    model, _ = methods.make_method("tatd_her", {**TINY, "stages": ("A2",)}).build("A2", Budget(300, 300), 1, None)
+    model, _ = make_her("tatd_her", {**TINY, "stages": ("A2",)}).build("A2", Budget(300, 300), 1, None)
     state.warm_start(model, snapshots / "A1")  # A2 variants start from A1's end without rerunning A1
     assert model.replay_buffer.pos == 600 // 2 and model.lineage[-1]["step"] == 600
     assert model.lineage[-1]["command"] == "tatd train tatd_her --task A2 --out run"
     with pytest.raises(ValueError, match="stage_snapshots needs a workdir"):
-        methods.make_method("tatd_her", settings).train("A2", budget, 0)
+        make_her("tatd_her", settings).train("A2", budget, 0)
 
 
 def test_tatd_train_resumes_its_trial_and_a_warm_start_names_it(
@@ -268,7 +281,7 @@ def test_tatd_train_resumes_its_trial_and_a_warm_start_names_it(
     folder = tmp_path / trial.relpath
     score, calls = CheckpointEvaluator.__call__, []
 
-    def sigterm_at_the_second(self, policy, stage, training_delta=None):  # type: ignore[no-untyped-def]
+    def sigterm_at_the_second(self, policy, stage, training_delta=None):
         calls.append(1)
         if len(calls) == 2:
             os.kill(os.getpid(), signal.SIGTERM)  # as `timeout` does at the end of its time box
@@ -315,7 +328,7 @@ def test_the_runner_resumes_a_stopped_trial_from_its_state(tmp_path: Path, monke
     job = Job(trial=trial, folder=str(tmp_path))
     score, calls = CheckpointEvaluator.__call__, []
 
-    def sigterm_at_the_second(self, policy, stage, training_delta=None):  # type: ignore[no-untyped-def]
+    def sigterm_at_the_second(self, policy, stage, training_delta=None):
         calls.append(1)
         if len(calls) == 2:
             os.kill(os.getpid(), signal.SIGTERM)
@@ -387,7 +400,7 @@ def _t_arm_snapshot(tmp_path: Path) -> tuple[Path, Path, Any]:
     protocol, T's snapshot (taken where the run ends) and the run's policy."""
     settings = {**TINY, "stages": ("T",), "stage_snapshots": True}
     work = tmp_path / "run"
-    trained = methods.make_method("tatd_her", settings).train("T", Budget(600, 300), 0, workdir=work)
+    trained = make_her("tatd_her", settings).train("T", Budget(600, 300), 0, workdir=work)
     arm = "\n".join(f"{k} = {json.dumps(list(v) if isinstance(v, tuple) else v)}" for k, v in settings.items())
     protocol = tmp_path / "p.toml"
     protocol.write_text(
@@ -522,17 +535,17 @@ def test_save_every_keeps_a_state_during_training_that_a_fresh_run_resumes_and_c
         if saved and not kept.exists():
             shutil.copytree(work, kept)
 
-    saving = methods.make_method("tatd_her", TINY)
+    saving = make_her("tatd_her", TINY)
     saving.save_every = 300
     saving.train("T", BUDGET, 0, on_checkpoint=on_checkpoint, workdir=work)
     assert seen == [(300, None), (600, 300), (900, 600), (1200, 900)]  # saved at each cycle start from 300
     assert state.saved_progress(work) is None  # gone at the budget's end, as always
-    plain = methods.make_method("tatd_her", TINY)
+    plain = make_her("tatd_her", TINY)
     plain.train("T", BUDGET, 0, workdir=tmp_path / "plain")
     with_saves, without = params(saving.model), params(plain.model)
     assert all(np.array_equal(with_saves[k], without[k]) for k in without) and with_saves.keys() == without.keys()
 
-    resumed, calls = methods.make_method("tatd_her", TINY), []
+    resumed, calls = make_her("tatd_her", TINY), []
     resumed.train("T", BUDGET, 0, on_checkpoint=lambda step, *_: calls.append(step), workdir=kept)
     assert calls == [600, 900, 1200] and resumed.model.num_timesteps == 1200
 
@@ -554,25 +567,26 @@ def test_a_warm_start_that_keeps_delta_goes_on_from_the_source_s_rung_in_the_sam
     rule = {**TINY, "stages": ("A2",), "delta_rule": "evaluated", "delta_level": 0.5, "delta_rungs": 4}
     work = tmp_path / "a2"
     passed: Callable[[int, Any, Any], dict[str, float]] = lambda s, p, e: {"success_delta_stage": 1.0}  # noqa: E731
-    source = methods.make_method("tatd_her", {**rule, "stage_snapshots": True})
+    source = make_her("tatd_her", {**rule, "stage_snapshots": True})
     source.train("A2", Budget(600, 300), 0, on_checkpoint=passed, workdir=work)  # two checkpoints: two rungs down
     snap = work / state.SNAPSHOTS / "A2"
     assert [h["delta"] for h in source.history] == pytest.approx([0.05, 0.05 + (0.005 - 0.05) / 4])
 
-    on = methods.make_method("tatd_her", {**rule, "init_from": str(snap), "init_keeps_delta": True})
+    on = make_her("tatd_her", {**rule, "init_from": str(snap), "init_keeps_delta": True})
     seen: list[Any] = []
     on.train("A2", Budget(300, 300), 1, on_checkpoint=lambda s, p, e: seen.append(e["delta"]), workdir=tmp_path / "on")
     assert seen == pytest.approx([0.05 + 2 * (0.005 - 0.05) / 4])  # the source's rung, 2 of 4: not delta_start
+    assert on.model.env is not None
     assert on.model.env.get_attr("delta") == pytest.approx([seen[0]] * 2)
-    fresh = methods.make_method("tatd_her", {**rule, "init_from": str(snap)})
+    fresh = make_her("tatd_her", {**rule, "init_from": str(snap)})
     fresh.train("A2", Budget(300, 300), 1, on_checkpoint=lambda s, p, e: seen.append(e["delta"]), workdir=tmp_path)
     assert seen[-1] == pytest.approx(0.05)  # without it delta restarts at delta_start
 
     with pytest.raises(ValueError, match="stood in stage A2, this run starts in T"):
         on_t = {**rule, "stages": ("T",), "init_from": str(snap), "init_keeps_delta": True}
-        methods.make_method("tatd_her", on_t).train("T", Budget(300, 300), 1, workdir=tmp_path / "t")
+        make_her("tatd_her", on_t).train("T", Budget(300, 300), 1, workdir=tmp_path / "t")
     with pytest.raises(ValueError, match="needs a curriculum with delta_rule"):
         linear = {**TINY, "stages": ("A2",), "init_from": str(snap), "init_keeps_delta": True}
-        methods.make_method("tatd_her", linear).train("A2", Budget(300, 300), 1, workdir=tmp_path / "l")
+        make_her("tatd_her", linear).train("A2", Budget(300, 300), 1, workdir=tmp_path / "l")
     with pytest.raises(ValueError, match="init_keeps_delta takes delta from a warm start's state: set init_from"):
-        methods.make_method("tatd_her", {**rule, "init_keeps_delta": True})
+        make_her("tatd_her", {**rule, "init_keeps_delta": True})

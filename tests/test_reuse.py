@@ -4,6 +4,7 @@ settings cannot differ (``protocols.reuse``), and only there."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -81,7 +82,7 @@ def test_reuse_is_refused_in_one_line_with_nothing_written_where_a_difference_ac
 
 
 def test_shared_stages_end_where_a_differing_setting_first_acts() -> None:
-    base = {"seed": 0, "config": {"stages": ["A1", "A2", "T"], "air_target": 0.0}}
+    base: dict[str, Any] = {"seed": 0, "config": {"stages": ["A1", "A2", "T"], "air_target": 0.0}}
     grasped = {**base, "config": {**base["config"], "grasped_start": 0.5}}
     assert shared_stages(base, grasped) == (["A1", "A2"], ["grasped_start"])
     ramp = {**base, "config": {**base["config"], "air_ramp": 1000, "air_ramp_start": 0.2}}

@@ -19,13 +19,13 @@ import time
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pytest
 from fake_methods import ENV_ID, GainPolicy
 
-from envs.two_cube import DIAGNOSTIC_KEYS
+from envs.two_cube import DIAGNOSTIC_KEYS, TwoCubeEnv
 from protocols import cli, store
 from protocols.evaluation import CHECKPOINT_KEYS, CheckpointEvaluator, Evaluator, evaluate, summarise
 from protocols.runner import RunOptions, run
@@ -120,7 +120,7 @@ def test_evaluate_same_seeded_episodes_whatever_the_batch() -> None:
 
 def test_evaluate_falls_back_to_is_success_on_fetch() -> None:
     class Reach(GainPolicy):
-        def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
+        def act(self, obs, deterministic=True):
             move = np.clip(10 * (obs["desired_goal"] - obs["achieved_goal"]), -1, 1)
             return np.concatenate([move, np.zeros((*move.shape[:-1], 1))], axis=-1)
 
@@ -140,7 +140,7 @@ class Scripted(GainPolicy):
 
         self.demo, self.t = ScriptedDemonstrator(task), 0
 
-    def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
+    def act(self, obs, deterministic=True):
         import envs
 
         if self.t % envs.MAX_EPISODE_STEPS == 0:
@@ -154,7 +154,8 @@ def test_final_distance_counts_the_cubes_the_task_needs() -> None:
         evaluator = Evaluator(task, batch=1)  # the script acts on one env copy
         solved = evaluator.summarise(evaluator.episodes(Scripted(task), 1, seed=3))  # with the family's diagnostics
         assert solved == summarise(
-            evaluator.episodes(Scripted(task), 1, seed=3), type(evaluator.envs[0].unwrapped).episode_diagnostics
+            evaluator.episodes(Scripted(task), 1, seed=3),
+            cast("type[TwoCubeEnv]", type(evaluator.envs[0].unwrapped)).episode_diagnostics,
         )
         assert solved["success"] == 1.0 and solved["final_distance"] < 0.005 and solved["success_5cm"] == 1.0
         assert solved["dist_cube1"] < 0.005
@@ -163,7 +164,7 @@ def test_final_distance_counts_the_cubes_the_task_needs() -> None:
 
     # a still arm leaves every cube at its start, at least MIN_SEPARATION (8 cm) from its target
     class Still(GainPolicy):
-        def act(self, obs, deterministic=True):  # type: ignore[no-untyped-def]
+        def act(self, obs, deterministic=True):
             return np.zeros((len(obs["observation"]), 4), dtype=np.float32)
 
     evaluator = Evaluator("A1")
@@ -459,7 +460,7 @@ def test_a_local_run_far_beyond_the_machine_starts_only_with_yes(
     assert store.trial_state(out / "fake_flat/seed-0").status == "done"
 
 
-def wait_for(predicate, timeout: float = 240.0) -> None:  # type: ignore[no-untyped-def]
+def wait_for(predicate, timeout: float = 240.0) -> None:
     end = time.time() + timeout
     while not predicate():
         assert time.time() < end, "timed out"
