@@ -71,6 +71,7 @@ TWO_CUBE_LEVERS = (
     *ENV_LEVERS,
     "reward",
     "reward_delta",
+    "reward_delta_final",
     "placed_start",
     "placed_cube",
     "grasped_start",
@@ -107,10 +108,11 @@ AIR_GOAL_COLUMN = 5
 """The goal's column that ``air_relabel`` redraws: the height of cube 2's target, the one T puts in the air."""
 
 
-def lever_buffer_kwargs(cfg: LeverSettings, reward_env: Any, delta_start: float) -> dict[str, Any]:
+def lever_buffer_kwargs(cfg: LeverSettings, reward_env: Any, delta_start: float, delta_end: float) -> dict[str, Any]:
     """The replay buffer's sampler strategies for the reward, relabelling and symmetry levers (none when all
     are off): a training reward other than the env's own, under the env's current task and delta (with
-    ``reward_delta``, the per-cube one on T once delta is below ``delta_start``, the stage's first); per-cube
+    ``reward_delta``, the per-cube one on T once delta is below ``delta_start``, the stage's first, or with
+    ``reward_delta_final`` once it is down to ``delta_end``, its last); per-cube
     relabelling and the swap, each only on the tasks whose reward counts both cubes, and air relabelling, only on
     the task with an air target (read at sample time)."""
     kwargs: dict[str, Any] = {}
@@ -121,7 +123,10 @@ def lever_buffer_kwargs(cfg: LeverSettings, reward_env: Any, delta_start: float)
 
         def tightened(ag: np.ndarray, g: np.ndarray) -> np.ndarray:
             task, delta = reward_env.task, reward_env.delta
-            tight = task == "T" and delta < delta_start * (1.0 - 1e-9)
+            if cfg.reward_delta_final:
+                tight = task == "T" and delta_end < delta_start and delta <= delta_end * (1.0 + 1e-9)
+            else:
+                tight = task == "T" and delta < delta_start * (1.0 - 1e-9)
             return (envs.per_cube_reward if tight else envs.sparse_reward)(ag, g, task, delta)
 
         kwargs["compute_reward"] = tightened
@@ -217,7 +222,7 @@ class HerFamilyMethod(Method):
             "compute_reward": lambda ag, g: reward_env.compute_reward(ag, g, None),
             "shaping": staged_potential(gamma, cfg.shaping_scale) if cfg.shaping_scale > 0 else None,
         }
-        buffer_kwargs.update(lever_buffer_kwargs(cfg, reward_env, cfg.delta_start))
+        buffer_kwargs.update(lever_buffer_kwargs(cfg, reward_env, cfg.delta_start, cfg.delta_end))
         demo_buffer = self.demo_buffer(vec_env, stages[-1], seed, buffer_kwargs) if cfg.demos > 0 else None
         model = HerDDPG(
             "MultiInputPolicy",

@@ -318,6 +318,12 @@ class LeverSettings:
     T at 0.5 cm it took cube 1's median final distance from 0.58 to 0.25 cm and T from 0.38 to 0.92; with the
     critics' minimum at 0.5 cm (``t_v2``'s ``min``) cube 1 is the main failure (25% of 200 episodes). T only,
     like ``twin_delta``. Needs ``reward = "sparse"``; on a stage whose delta never moves it does nothing."""
+    reward_delta_final: bool = False
+    """With ``reward_delta``: the per-cube reward starts on T only once delta reaches its final value
+    (``delta_end``), not at its first step below ``delta_start``. After recipe v4's seed 0: switched at the first
+    step (4.5 cm, from v3's own state), delta stalled at 3.5-4 cm and cube 2 fell back (5 cm 0.42-0.50 to 7.15M,
+    against v3's 0.64-0.74 at 1 cm), while ``t_precision``'s per-cube arm gained at 0.5 cm from a T held at 5 cm
+    at 0.92-0.98. Needs ``reward_delta``."""
     smooth_delta: bool = False
     """A lever (not the paper's): TD3's target smoothing at the scale of the threshold: at each cycle start
     its std is ``target_noise`` times delta / delta_start (``methods.callbacks.ExplorationFollowsDelta``).
@@ -340,7 +346,9 @@ class LeverSettings:
         checks.within(self, "swap_cubes", 0.0, 1.0)
         checks.one_of(self, "goal_norm", ("running", "workspace"))
         checks.flags(self, "twin_critics", "explore_delta", "random_keeps_grip", "smooth_delta", "twin_delta")
-        checks.flags(self, "reward_delta")
+        checks.flags(self, "reward_delta", "reward_delta_final")
+        if self.reward_delta_final and not self.reward_delta:
+            raise ValueError("reward_delta_final moves reward_delta's switch: it needs reward_delta = true")
         if self.reward_delta and self.reward != "sparse":
             raise ValueError(f"reward_delta switches T from the sparse reward to the per-cube one: not {self.reward!r}")
         checks.one_of(self, "twin_target", ("min", "mean"))

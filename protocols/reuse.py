@@ -34,11 +34,12 @@ STAGE_BOUND: dict[str, Callable[[Mapping[str, Any]], tuple[str, ...]]] = {
     "air_relabel": lambda config: ("T",),
     "twin_delta": lambda config: ("T",),
     "reward_delta": lambda config: ("T",),
+    "reward_delta_final": lambda config: ("T",),
 }
 """Settings that act on some tasks only, each with the tasks it acts on under a trial's config (the reset levers
-draw only on their own tasks' resets; ``twin_delta`` and ``reward_delta`` change T's critic targets and rewards
-only; ``hold_air`` acts where a target is in the air: T, and A2 with ``air_target``). Every other setting counts as
-acting on every stage."""
+draw only on their own tasks' resets; ``twin_delta``, ``reward_delta`` and ``reward_delta_final`` change T's
+critic targets and rewards only; ``hold_air`` acts where a target is in the air: T, and A2 with ``air_target``).
+Every other setting counts as acting on every stage."""
 
 
 def differing(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:

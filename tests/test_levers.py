@@ -307,6 +307,7 @@ SET_ONLY_DEFAULTS = {
     "delta_back_level": None,
     "twin_delta": False,
     "reward_delta": False,
+    "reward_delta_final": False,
 }
 """A SET_ONLY field at its default is left out of a trial's settings and id: changing the default would
 silently change what every committed trial that left it unset means. Add new fields here; never edit one."""
@@ -658,7 +659,7 @@ def test_reward_delta_pays_each_cube_on_t_once_delta_is_below_its_first_value() 
 
     env = SimpleNamespace(task="T", delta=0.05)
     cfg = methods.HerConfig(reward_delta=True, stages=("A1", "A2", "T"), delta_start=0.05, delta_end=0.005)
-    reward = lever_buffer_kwargs(cfg, env, cfg.delta_start)["compute_reward"]
+    reward = lever_buffer_kwargs(cfg, env, cfg.delta_start, cfg.delta_end)["compute_reward"]
     goal = np.zeros((3, 6))
     achieved = np.array([[0.001, 0, 0, 0.2, 0, 0], [0.001, 0, 0, 0.001, 0, 0], [0.2, 0, 0, 0.2, 0, 0]])
     paid = {}
@@ -671,11 +672,38 @@ def test_reward_delta_pays_each_cube_on_t_once_delta_is_below_its_first_value() 
         ("T", 0.005): [-0.5, 0.0, -1.0],
         ("A2", 0.005): [-1.0, 0.0, -1.0],
     }
-    assert "compute_reward" not in lever_buffer_kwargs(methods.HerConfig(), env, 0.05)  # off: the env's own
+    assert "compute_reward" not in lever_buffer_kwargs(methods.HerConfig(), env, 0.05, 0.005)  # off: the env's own
     with pytest.raises(ValueError, match="reward_delta switches T from the sparse reward"):
         methods.make_method("tatd_her", {**TINY_HER, "reward_delta": True, "reward": "per_cube"})
     with pytest.raises(ValueError, match="reward_delta applies to the two-cube tasks only"):
         methods.make_method("her", {**TINY_HER, "reward_delta": True}).train("FetchPush-v4", Budget(300, 150), 0)
+
+
+def test_reward_delta_final_pays_each_cube_on_t_only_at_the_last_delta() -> None:
+    """With ``reward_delta_final`` the per-cube reward waits for delta's final value: cube 1 placed and cube 2
+    not earns -1 on T at 5 and 1 cm, -0.5 at 0.5 cm; a T whose delta never moves keeps the sparse reward; the
+    option is refused without ``reward_delta``."""
+    from types import SimpleNamespace
+
+    from methods.her_family import lever_buffer_kwargs
+
+    env = SimpleNamespace(task="T", delta=0.05)
+    achieved = np.array([[0.001, 0, 0, 0.2, 0, 0], [0.001, 0, 0, 0.001, 0, 0]])
+    goal = np.zeros((2, 6))
+
+    def paid(start: float, end: float, deltas: tuple[float, ...]) -> list[list[float]]:
+        cfg = methods.HerConfig(reward_delta=True, reward_delta_final=True, delta_start=start, delta_end=end)
+        reward = lever_buffer_kwargs(cfg, env, start, end)["compute_reward"]
+        out = []
+        for delta in deltas:
+            env.delta = delta
+            out.append(reward(achieved, goal).tolist())
+        return out
+
+    assert paid(0.05, 0.005, (0.05, 0.01, 0.005)) == [[-1.0, 0.0], [-1.0, 0.0], [-0.5, 0.0]]
+    assert paid(0.005, 0.005, (0.005,)) == [[-1.0, 0.0]]  # no curriculum: delta never moves, nothing switches
+    with pytest.raises(ValueError, match="reward_delta_final moves reward_delta's switch"):
+        methods.HerConfig(reward_delta_final=True)
 
 
 def test_twin_delta_takes_the_critics_minimum_on_t_once_delta_tightens_and_the_mean_elsewhere(

@@ -289,6 +289,7 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "air_relabel": [-0.1, 1.5],
         "twin_delta": [1, True],  # True: without twin_target "mean"
         "reward_delta": [1],
+        "reward_delta_final": [1, True],  # True: without reward_delta
         "smooth_delta": [1, True],  # True: without target_noise
         "init_from": [" runs/a1/state", 3],
         "init_keeps_delta": [1, True],  # True: without init_from

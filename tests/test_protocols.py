@@ -122,7 +122,7 @@ def test_paper_recipe_gives_the_shared_levers_to_every_method_alike() -> None:
         **{"twin_critics": True, "target_noise": 0.2, "twin_target": "mean"},
     }
     curriculum = {"delta_rule": "evaluated", "delta_level": 0.5, "delta_rungs": 9, "explore_delta": True}
-    follows_delta = {"smooth_delta": True, "twin_delta": True, "reward_delta": True}
+    follows_delta = {"smooth_delta": True, "twin_delta": True, "reward_delta": True, "reward_delta_final": True}
     recipe_curriculum = {**curriculum, **follows_delta, "stage_snapshots": True}
     own = {name: recipe_curriculum for name in ("tatd_her", "tatd_her_no_her", "tatd_her_no_ta")}
     own["tatd_her_no_td"] = {"stage_snapshots": True}  # delta fixed at 0.5 cm: nothing follows it

@@ -91,6 +91,8 @@ def test_shared_stages_end_where_a_differing_setting_first_acts() -> None:
     assert shared_stages(base, twin) == (["A1", "A2"], ["twin_delta"])
     tight_reward = {**base, "config": {**base["config"], "reward_delta": True}}  # T's sampler reward only
     assert shared_stages(twin, tight_reward) == (["A1", "A2"], ["reward_delta", "twin_delta"])
+    final_reward = {**tight_reward, "config": {**tight_reward["config"], "reward_delta_final": True}}
+    assert shared_stages(tight_reward, final_reward) == (["A1", "A2"], ["reward_delta_final"])
     held_a2 = {**base, "config": {**base["config"], "air_target": 0.5, "hold_air": 0.5}}
     assert shared_stages(grasped, held_a2)[0] == ["A1"]  # air_target acts on A2, and hold_air with it
     assert shared_stages(base, {**base, "config": {**base["config"], "relabel": "per_cube"}})[0] == []
