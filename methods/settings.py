@@ -323,7 +323,8 @@ class LeverSettings:
     (``delta_end``), not at its first step below ``delta_start``. After recipe v4's seed 0: switched at the first
     step (4.5 cm, from v3's own state), delta stalled at 3.5-4 cm and cube 2 fell back (5 cm 0.42-0.50 to 7.15M,
     against v3's 0.64-0.74 at 1 cm), while ``t_precision``'s per-cube arm gained at 0.5 cm from a T held at 5 cm
-    at 0.92-0.98. Needs ``reward_delta``."""
+    at 0.92-0.98. The switch follows the current delta, so ``delta_back_level``'s step back up from the last rung
+    returns to the sparse reward. Needs ``reward_delta``."""
     smooth_delta: bool = False
     """A lever (not the paper's): TD3's target smoothing at the scale of the threshold: at each cycle start
     its std is ``target_noise`` times delta / delta_start (``methods.callbacks.ExplorationFollowsDelta``).

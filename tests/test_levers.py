@@ -680,28 +680,26 @@ def test_reward_delta_pays_each_cube_on_t_once_delta_is_below_its_first_value() 
 
 
 def test_reward_delta_final_pays_each_cube_on_t_only_at_the_last_delta() -> None:
-    """With ``reward_delta_final`` the per-cube reward waits for delta's final value: cube 1 placed and cube 2
-    not earns -1 on T at 5 and 1 cm, -0.5 at 0.5 cm; a T whose delta never moves keeps the sparse reward; the
-    option is refused without ``reward_delta``."""
-    from types import SimpleNamespace
-
-    from methods.her_family import lever_buffer_kwargs
-
-    env = SimpleNamespace(task="T", delta=0.05)
+    """With ``reward_delta_final`` the built model's sampler reward waits for delta's final value: cube 1
+    placed and cube 2 not earns -1 on T at 5 and 1 cm and on A2 at 0.5 cm, -0.5 on T at 0.5 cm; a T whose delta
+    never moves keeps the sparse reward; the option is refused without ``reward_delta``."""
     achieved = np.array([[0.001, 0, 0, 0.2, 0, 0], [0.001, 0, 0, 0.001, 0, 0]])
     goal = np.zeros((2, 6))
 
-    def paid(start: float, end: float, deltas: tuple[float, ...]) -> list[list[float]]:
-        cfg = methods.HerConfig(reward_delta=True, reward_delta_final=True, delta_start=start, delta_end=end)
-        reward = lever_buffer_kwargs(cfg, env, start, end)["compute_reward"]
+    def paid(start: float, points: tuple[tuple[str, float], ...]) -> list[list[float]]:
+        settings = {**TINY_HER, "stages": ["A2", "T"], "delta_start": start, "delta_end": 0.005}
+        method = methods.make_method("tatd_her", {**settings, "reward_delta": True, "reward_delta_final": True})
+        model, _ = method.build("T", Budget(600, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
+        env = model.env.envs[0].unwrapped
         out = []
-        for delta in deltas:
-            env.delta = delta
-            out.append(reward(achieved, goal).tolist())
+        for task, delta in points:
+            env.task, env.delta = task, delta
+            out.append(model.replay_buffer.compute_reward(achieved, goal).tolist())
         return out
 
-    assert paid(0.05, 0.005, (0.05, 0.01, 0.005)) == [[-1.0, 0.0], [-1.0, 0.0], [-0.5, 0.0]]
-    assert paid(0.005, 0.005, (0.005,)) == [[-1.0, 0.0]]  # no curriculum: delta never moves, nothing switches
+    points = (("T", 0.05), ("T", 0.01), ("T", 0.005), ("A2", 0.005))
+    assert paid(0.05, points) == [[-1.0, 0.0], [-1.0, 0.0], [-0.5, 0.0], [-1.0, 0.0]]
+    assert paid(0.005, (("T", 0.005),)) == [[-1.0, 0.0]]  # no curriculum: delta never moves, nothing switches
     with pytest.raises(ValueError, match="reward_delta_final moves reward_delta's switch"):
         methods.HerConfig(reward_delta_final=True)
 
