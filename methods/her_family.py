@@ -120,13 +120,13 @@ def lever_buffer_kwargs(cfg: LeverSettings, reward_env: Any, delta_start: float,
         reward = envs.REWARDS[cfg.reward]
         kwargs["compute_reward"] = lambda ag, g: reward(ag, g, reward_env.task, reward_env.delta)
     elif cfg.reward_delta:
+        below = delta_start * (1.0 - 1e-9)  # the switch: any delta under this (none where delta never moves)
+        if cfg.reward_delta_final:
+            below = min(below, delta_end * (1.0 + 1e-9))
 
         def tightened(ag: np.ndarray, g: np.ndarray) -> np.ndarray:
             task, delta = reward_env.task, reward_env.delta
-            if cfg.reward_delta_final:
-                tight = task == "T" and delta_end < delta_start and delta <= delta_end * (1.0 + 1e-9)
-            else:
-                tight = task == "T" and delta < delta_start * (1.0 - 1e-9)
+            tight = task == "T" and delta < below
             return (envs.per_cube_reward if tight else envs.sparse_reward)(ag, g, task, delta)
 
         kwargs["compute_reward"] = tightened
