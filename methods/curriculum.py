@@ -72,6 +72,9 @@ class SuccessRule:
     """``"evaluation"`` only: a checkpoint whose greedy success on the stage at 5 cm (``success_5cm_stage``)
     falls below this moves delta one rung back up instead (None: never back). A policy that comes apart at
     a tight delta gets the coarser reward it last held at."""
+    hold_level: float | None = None
+    """``"evaluation"`` only: on the last stage, the success at the first rung (D_k0) that moves delta off it,
+    in place of ``level`` (None: ``level``)."""
 
 
 @dataclass(frozen=True)
@@ -121,7 +124,12 @@ class Curriculum:
         if settings.delta_rule in ("success", "evaluated"):
             signal = "training" if settings.delta_rule == "success" else "evaluation"
             rule = SuccessRule(
-                settings.delta_level, settings.delta_rungs, settings.delta_window, signal, settings.delta_back_level
+                settings.delta_level,
+                settings.delta_rungs,
+                settings.delta_window,
+                signal,
+                settings.delta_back_level,
+                settings.delta_hold_level,
             )
         return cls(
             [Stage(t, s, int(settings.anneal_fraction * s / cycle_steps)) for t, s in stage_steps.items()],
@@ -145,7 +153,8 @@ class Curriculum:
     def observe(self, metrics: Mapping[str, float] | None) -> None:
         """Take the runner's evaluation of the current stage: it may end the stage early, and under an
         ``"evaluation"`` success rule, its success at the current delta moves delta one rung down (or, with
-        ``back_level``, its success at 5 cm below that level one rung back up)."""
+        ``back_level``, its success at 5 cm below that level one rung back up; with ``hold_level``, the last
+        stage's first rung needs that level instead)."""
         thr = self.converge_threshold
         if thr is not None and metrics and metrics.get("success_stage", 0.0) >= thr:
             self.converged = True
@@ -155,8 +164,13 @@ class Curriculum:
         coarse = metrics.get("success_5cm_stage")
         if rule.back_level is not None and coarse is not None and coarse < rule.back_level:
             self.rung = max(self.rung - 1, 0)
-        elif self.rung < rule.rungs and metrics.get("success_delta_stage", 0.0) >= rule.level:
+        elif self.rung < rule.rungs and metrics.get("success_delta_stage", 0.0) >= self._level(rule):
             self.rung += 1
+
+    def _level(self, rule: SuccessRule) -> float:
+        """The evaluated success that moves delta one rung down from where it is now."""
+        held = rule.hold_level is not None and self.rung == 0 and self.k == len(self.stages) - 1
+        return rule.hold_level if held and rule.hold_level is not None else rule.level
 
     def end_cycle(self, num_timesteps: int, successes: Sequence[bool] = ()) -> bool:
         """Advance one iteration, given the successes of the training episodes it finished; move to the next

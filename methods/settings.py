@@ -122,6 +122,13 @@ class CurriculumSettings:
     """A lever ("evaluated" rule only): at a checkpoint whose greedy success on the stage at 5 cm falls below
     this, delta steps one rung back up instead of down (None: never). On T every arm that tightened delta
     came apart at its tightest delta (t_precision), losing what it had held at 5 cm."""
+    delta_hold_level: float | None = None
+    """A lever ("evaluated" rule only): on the curriculum's last stage (T), the greedy success at
+    ``delta_start`` that moves delta off its first rung, in place of ``delta_level`` (None: ``delta_level``);
+    the later rungs, and the earlier stages, keep ``delta_level``. Recipe v3's seed 0 left 5 cm at T's 5 cm
+    success of 0.5 (6.35M) and never passed 0.84 there, while seed 1 reached 0.96: a higher level holds T at
+    the coarse reward until its gross skill is there. A step back (``delta_back_level``) to the first rung
+    needs this level again to leave it."""
     stage_shares: tuple[float, ...] = ()
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
@@ -129,6 +136,23 @@ class CurriculumSettings:
 
     def check(self) -> None:
         """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
+        self.check_stages()
+        checks.positive(self, "delta_start", "delta_end")
+        if not self.delta_end <= self.delta_start:
+            raise ValueError(f"need delta_end <= delta_start, got {self.delta_end} > {self.delta_start}")
+        checks.within(self, "anneal_fraction", 0.0, 1.0)
+        checks.within(self, "converge_threshold", 0.0, 1.0, open_low=True)
+        checks.one_of(self, "delta_rule", ("linear", "success", "evaluated"))
+        checks.within(self, "delta_level", 0.0, 1.0, open_low=True)
+        checks.integers(self, 1, "delta_rungs", "delta_window")
+        for name in ("delta_back_level", "delta_hold_level"):  # the "evaluated" rule's optional levels
+            if getattr(self, name) is not None:
+                checks.within(self, name, 0.0, 1.0, open_low=True)
+                if self.delta_rule != "evaluated":
+                    raise ValueError(f'{name} needs delta_rule = "evaluated", got {self.delta_rule!r}')
+
+    def check_stages(self) -> None:
+        """Raise ``ValueError`` (one line) for stages that are not distinct tasks, or shares that do not fit them."""
         if not isinstance(self.stages, (tuple, list)) or not self.stages:
             raise ValueError(f"stages must be a non-empty list of tasks {envs.TASKS}, got {self.stages!r}")
         for task in self.stages:
@@ -143,18 +167,6 @@ class CurriculumSettings:
             raise ValueError(f"stage_shares must be a list of positive numbers, got {shares!r}")
         if shares and len(shares) != len(self.stages):
             raise ValueError("stage_shares must have one entry per stage")
-        checks.positive(self, "delta_start", "delta_end")
-        if not self.delta_end <= self.delta_start:
-            raise ValueError(f"need delta_end <= delta_start, got {self.delta_end} > {self.delta_start}")
-        checks.within(self, "anneal_fraction", 0.0, 1.0)
-        checks.within(self, "converge_threshold", 0.0, 1.0, open_low=True)
-        checks.one_of(self, "delta_rule", ("linear", "success", "evaluated"))
-        checks.within(self, "delta_level", 0.0, 1.0, open_low=True)
-        checks.integers(self, 1, "delta_rungs", "delta_window")
-        if self.delta_back_level is not None:
-            checks.within(self, "delta_back_level", 0.0, 1.0, open_low=True)
-            if self.delta_rule != "evaluated":
-                raise ValueError(f'delta_back_level needs delta_rule = "evaluated", got {self.delta_rule!r}')
 
     def __post_init__(self) -> None:
         self.check()

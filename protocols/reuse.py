@@ -35,11 +35,12 @@ STAGE_BOUND: dict[str, Callable[[Mapping[str, Any]], tuple[str, ...]]] = {
     "twin_delta": lambda config: ("T",),
     "reward_delta": lambda config: ("T",),
     "reward_delta_final": lambda config: ("T",),
+    "delta_hold_level": lambda config: tuple(config.get("stages") or ())[-1:],
 }
 """Settings that act on some tasks only, each with the tasks it acts on under a trial's config (the reset levers
 draw only on their own tasks' resets; ``twin_delta``, ``reward_delta`` and ``reward_delta_final`` change T's
-critic targets and rewards only; ``hold_air`` acts where a target is in the air: T, and A2 with ``air_target``).
-Every other setting counts as acting on every stage."""
+critic targets and rewards only; ``delta_hold_level`` acts on the curriculum's last stage; ``hold_air`` acts where
+a target is in the air: T, and A2 with ``air_target``). Every other setting counts as acting on every stage."""
 
 
 def differing(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:

@@ -308,6 +308,7 @@ SET_ONLY_DEFAULTS = {
     "twin_delta": False,
     "reward_delta": False,
     "reward_delta_final": False,
+    "delta_hold_level": None,
 }
 """A SET_ONLY field at its default is left out of a trial's settings and id: changing the default would
 silently change what every committed trial that left it unset means. Add new fields here; never edit one."""
@@ -428,6 +429,43 @@ def test_evaluated_rule_steps_back_up_when_the_stage_s_5cm_success_falls() -> No
     plain = Curriculum([Stage("A1", 10_000, 0)], 0.05, 0.005, None, SuccessRule(0.5, 2, 4, signal="evaluation"))
     plain.observe({"success_delta_stage": 1.0, "success_5cm_stage": 0.0})  # without back_level: down
     assert plain.delta == pytest.approx(0.0275)
+
+
+def test_hold_level_keeps_the_last_stage_at_its_first_rung_until_that_level() -> None:
+    from methods.curriculum import Curriculum, Stage, SuccessRule
+
+    rule = SuccessRule(0.5, 2, 4, signal="evaluation", back_level=0.3, hold_level=0.9)
+    cur = Curriculum([Stage("A2", 10_000, 0), Stage("T", 10_000, 0)], 0.05, 0.005, None, rule)
+    cur.observe({"success_delta_stage": 0.5, "success_5cm_stage": 0.5})  # not the last stage: the plain level
+    assert cur.delta == pytest.approx(0.0275)
+    assert cur.end_cycle(10_000) and cur.stage.task == "T" and cur.delta == pytest.approx(0.05)
+    cur.observe({"success_delta_stage": 0.8, "success_5cm_stage": 0.8})  # T's first rung: 0.8 < 0.9 holds it
+    assert cur.delta == pytest.approx(0.05)
+    cur.observe({"success_delta_stage": 0.9, "success_5cm_stage": 0.9})
+    assert cur.delta == pytest.approx(0.0275)
+    cur.observe({"success_delta_stage": 0.5, "success_5cm_stage": 0.5})  # later rungs: the plain level again
+    assert cur.delta == pytest.approx(0.005)
+    cur.observe({"success_delta_stage": 0.0, "success_5cm_stage": 0.2})  # back up twice, to the first rung ...
+    cur.observe({"success_delta_stage": 0.0, "success_5cm_stage": 0.2})
+    cur.observe({"success_delta_stage": 0.6, "success_5cm_stage": 0.6})  # ... which needs the hold level again
+    assert cur.delta == pytest.approx(0.05)
+
+
+def test_delta_hold_level_reaches_the_curriculum_through_the_method() -> None:
+    """Through the method, on a one-stage curriculum (its last): delta leaves its first rung at the hold level."""
+    method = methods.make_method(
+        "tatd_her",
+        {**TINY_HER, "stages": ["A1"], "delta_start": 1.0, "delta_end": 0.5, "delta_rule": "evaluated"}
+        | {"delta_rungs": 2, "delta_level": 0.5, "delta_hold_level": 0.9},
+    )
+    calls: list = []
+
+    def runner(step: int, policy: Any, extras: Any) -> dict[str, float]:
+        calls.append(extras["delta"])
+        return {"success_stage": 0.0, "success_delta_stage": 1.0 if step >= 450 else 0.6}
+
+    method.train("A1", Budget(750, 150), 0, on_checkpoint=runner)
+    assert calls == pytest.approx([1.0, 1.0, 1.0, 0.75, 0.5])
 
 
 def test_delta_back_level_reaches_the_curriculum_through_the_method() -> None:

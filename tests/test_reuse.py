@@ -93,6 +93,13 @@ def test_shared_stages_end_where_a_differing_setting_first_acts() -> None:
     assert shared_stages(twin, tight_reward) == (["A1", "A2"], ["reward_delta", "twin_delta"])
     final_reward = {**tight_reward, "config": {**tight_reward["config"], "reward_delta_final": True}}
     assert shared_stages(tight_reward, final_reward) == (["A1", "A2"], ["reward_delta_final"])
+    hold = {**base, "config": {**base["config"], "delta_rule": "evaluated", "delta_hold_level": 0.9}}
+    assert shared_stages({**base, "config": {**base["config"], "delta_rule": "evaluated"}}, hold) == (
+        ["A1", "A2"],
+        ["delta_hold_level"],
+    )  # the curriculum's last stage only
+    short = {**hold, "config": {**hold["config"], "stages": ["A1", "T"]}}
+    assert shared_stages({**short, "config": {**short["config"], "delta_hold_level": None}}, short)[0] == ["A1"]
     held_a2 = {**base, "config": {**base["config"], "air_target": 0.5, "hold_air": 0.5}}
     assert shared_stages(grasped, held_a2)[0] == ["A1"]  # air_target acts on A2, and hold_air with it
     assert shared_stages(base, {**base, "config": {**base["config"], "relabel": "per_cube"}})[0] == []
