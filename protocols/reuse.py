@@ -21,26 +21,28 @@ from typing import Any
 
 from envs.two_cube import AIR_TARGET_TASKS, GRASPED_START_TASKS
 from methods import state
+from methods.curriculum import run_stages
 from protocols import store
 from protocols.trials import Trial
 from protocols.worker import WORK
 
-STAGE_BOUND: dict[str, Callable[[Mapping[str, Any]], tuple[str, ...]]] = {
-    "grasped_start": lambda config: GRASPED_START_TASKS,
-    "air_target": lambda config: AIR_TARGET_TASKS,
-    "hold_air": lambda config: ("T", *(AIR_TARGET_TASKS if config.get("air_target") else ())),
-    "air_ramp": lambda config: ("T",),
-    "air_ramp_start": lambda config: ("T",),
-    "air_relabel": lambda config: ("T",),
-    "twin_delta": lambda config: ("T",),
-    "reward_delta": lambda config: ("T",),
-    "reward_delta_final": lambda config: ("T",),
-    "delta_hold_level": lambda config: tuple(config.get("stages") or ())[-1:],
+STAGE_BOUND: dict[str, Callable[[Mapping[str, Any], str], tuple[str, ...]]] = {
+    "grasped_start": lambda config, task: GRASPED_START_TASKS,
+    "air_target": lambda config, task: AIR_TARGET_TASKS,
+    "hold_air": lambda config, task: ("T", *(AIR_TARGET_TASKS if config.get("air_target") else ())),
+    "air_ramp": lambda config, task: ("T",),
+    "air_ramp_start": lambda config, task: ("T",),
+    "air_relabel": lambda config, task: ("T",),
+    "twin_delta": lambda config, task: ("T",),
+    "reward_delta": lambda config, task: ("T",),
+    "reward_delta_final": lambda config, task: ("T",),
+    "delta_hold_level": lambda config, task: run_stages(config.get("stages") or (), task)[-1:],
 }
-"""Settings that act on some tasks only, each with the tasks it acts on under a trial's config (the reset levers
-draw only on their own tasks' resets; ``twin_delta``, ``reward_delta`` and ``reward_delta_final`` change T's
-critic targets and rewards only; ``delta_hold_level`` acts on the curriculum's last stage; ``hold_air`` acts where
-a target is in the air: T, and A2 with ``air_target``). Every other setting counts as acting on every stage."""
+"""Settings that act on some tasks only, each with the tasks it acts on under a trial's config and task (the
+reset levers draw only on their own tasks' resets; ``twin_delta``, ``reward_delta`` and ``reward_delta_final``
+change T's critic targets and rewards only; ``delta_hold_level`` acts on the last stage the trial trains, its task;
+``hold_air`` acts where a target is in the air: T, and A2 with ``air_target``). Every other setting counts as
+acting on every stage."""
 
 
 def differing(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
@@ -60,7 +62,8 @@ def shared_stages(old: Mapping[str, Any], new: Mapping[str, Any]) -> tuple[list[
     configs = (old.get("config", {}), new.get("config", {}))
     if any(name not in STAGE_BOUND for name in names):
         return [], names
-    acting = {task for name in names for config in configs for task in STAGE_BOUND[name](config)}
+    trained = [(config, str(settings.get("task", "T"))) for config, settings in ((configs[0], old), (configs[1], new))]
+    acting = {t for name in names for config, task in trained for t in STAGE_BOUND[name](config, task)}
     stages = list(configs[1].get("stages") or ())
     first = next((i for i, stage in enumerate(stages) if stage in acting), len(stages))
     return stages[:first], names
