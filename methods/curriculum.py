@@ -169,8 +169,9 @@ class Curriculum:
 
     def _level(self, rule: SuccessRule) -> float:
         """The evaluated success that moves delta one rung down from where it is now."""
-        held = rule.hold_level is not None and self.rung == 0 and self.k == len(self.stages) - 1
-        return rule.hold_level if held and rule.hold_level is not None else rule.level
+        if rule.hold_level is not None and self.rung == 0 and self.k == len(self.stages) - 1:
+            return rule.hold_level
+        return rule.level
 
     def end_cycle(self, num_timesteps: int, successes: Sequence[bool] = ()) -> bool:
         """Advance one iteration, given the successes of the training episodes it finished; move to the next

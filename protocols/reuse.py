@@ -62,7 +62,7 @@ def shared_stages(old: Mapping[str, Any], new: Mapping[str, Any]) -> tuple[list[
     configs = (old.get("config", {}), new.get("config", {}))
     if any(name not in STAGE_BOUND for name in names):
         return [], names
-    trained = [(config, str(settings.get("task", "T"))) for config, settings in ((configs[0], old), (configs[1], new))]
+    trained = [(settings.get("config", {}), str(settings.get("task", "T"))) for settings in (old, new)]
     acting = {t for name in names for config, task in trained for t in STAGE_BOUND[name](config, task)}
     stages = list(configs[1].get("stages") or ())
     first = next((i for i, stage in enumerate(stages) if stage in acting), len(stages))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
@@ -451,37 +452,39 @@ def test_hold_level_keeps_the_last_stage_at_its_first_rung_until_that_level() ->
     assert cur.delta == pytest.approx(0.05)
 
 
-def test_delta_hold_level_reaches_the_curriculum_through_the_method() -> None:
-    """Through the method, on a one-stage curriculum (its last): delta leaves its first rung at the hold level."""
+def checkpoint_deltas(level: dict[str, float], metrics: Callable[[int], dict[str, float]]) -> list[float]:
+    """The delta at each checkpoint of a 750-step A1 curriculum trained by the method (evaluated rule, delta from 1.0
+    to 0.5 in 2 rungs at level 0.5, plus ``level``), whose runner scores step ``s`` with ``metrics(s)``."""
     method = methods.make_method(
         "tatd_her",
         {**TINY_HER, "stages": ["A1"], "delta_start": 1.0, "delta_end": 0.5, "delta_rule": "evaluated"}
-        | {"delta_rungs": 2, "delta_level": 0.5, "delta_hold_level": 0.9},
+        | {"delta_rungs": 2, "delta_level": 0.5, **level},
     )
-    calls: list = []
+    calls: list[float] = []
 
     def runner(step: int, policy: Any, extras: Any) -> dict[str, float]:
         calls.append(extras["delta"])
-        return {"success_stage": 0.0, "success_delta_stage": 1.0 if step >= 450 else 0.6}
+        return metrics(step)
 
     method.train("A1", Budget(750, 150), 0, on_checkpoint=runner)
+    return calls
+
+
+def test_delta_hold_level_reaches_the_curriculum_through_the_method() -> None:
+    """Through the method, on a one-stage curriculum (its last): delta leaves its first rung at the hold level."""
+    calls = checkpoint_deltas(
+        {"delta_hold_level": 0.9},
+        lambda step: {"success_stage": 0.0, "success_delta_stage": 1.0 if step >= 450 else 0.6},
+    )
     assert calls == pytest.approx([1.0, 1.0, 1.0, 0.75, 0.5])
 
 
 def test_delta_back_level_reaches_the_curriculum_through_the_method() -> None:
     """Through the method: a checkpoint whose stage success at 5 cm is below the level moves delta back."""
-    method = methods.make_method(
-        "tatd_her",
-        {**TINY_HER, "stages": ["A1"], "delta_start": 1.0, "delta_end": 0.5, "delta_rule": "evaluated"}
-        | {"delta_rungs": 2, "delta_level": 0.5, "delta_back_level": 0.5},
+    calls = checkpoint_deltas(
+        {"delta_back_level": 0.5},
+        lambda step: {"success_stage": 0.0, "success_delta_stage": 1.0, "success_5cm_stage": float(step != 450)},
     )
-    calls: list = []
-
-    def runner(step: int, policy: Any, extras: Any) -> dict[str, float]:
-        calls.append(extras["delta"])
-        return {"success_stage": 0.0, "success_delta_stage": 1.0, "success_5cm_stage": 0.0 if step == 450 else 1.0}
-
-    method.train("A1", Budget(750, 150), 0, on_checkpoint=runner)
     assert calls == pytest.approx([1.0, 0.75, 0.5, 0.75, 0.5])
 
 
