@@ -97,6 +97,10 @@ class HerDDPG(DDPG):
         where it can act (e.g. those with a target in the air); only those draw ``hold_share`` at their
         start, so a stage where it never acts takes the same random numbers as without it. None: every
         episode draws.
+    :param greedy_share: the probability that a sub-env's episode is a greedy one (drawn at each episode start,
+        like ``hold_share``): its actions are the policy's own, without the Gaussian noise, the random actions
+        and ``keep_hold``, so the buffer holds the states the deterministic policy reaches (Ape-X's actors
+        explore at several levels, some near-greedy). 0: off, and no random numbers drawn for it.
     :param polyak_per_cycle: update the targets once after all gradient steps of a cycle (HER) instead of
         after every gradient step (SB3).
     :param norm_eps: floor of the normaliser's std; ``norm_clip``: clip of normalised inputs.
@@ -129,6 +133,7 @@ class HerDDPG(DDPG):
         keep_hold: Callable[[Any], np.ndarray] | None = None,
         hold_share: float = 1.0,
         hold_needed: Callable[[Any], np.ndarray] | None = None,
+        greedy_share: float = 0.0,
         polyak_per_cycle: bool = True,
         norm_eps: float = 0.01,
         demo_buffer: CurriculumHerBuffer | None = None,
@@ -153,6 +158,8 @@ class HerDDPG(DDPG):
         self.hold_share = hold_share
         self.hold_needed = hold_needed
         self._hold_episodes: np.ndarray | None = None  # per sub-env: does keep_hold act in its episode
+        self.greedy_share = greedy_share
+        self._greedy_episodes: np.ndarray | None = None  # per sub-env: is its episode a greedy one
         self.polyak_per_cycle = polyak_per_cycle
         self.norm_eps = norm_eps
         self.demo_buffer = demo_buffer
@@ -189,7 +196,8 @@ class HerDDPG(DDPG):
     # -- exploration ----------------------------------------------------------------------------------
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:
         """SB3's action (policy + Gaussian noise), replaced by a uniform random action w.p. ``random_eps``;
-        then, with ``keep_hold``, the fingers closed in every row whose observation it picks."""
+        then, with ``keep_hold``, the fingers closed in every row whose observation it picks; then, with
+        ``greedy_share``, the policy's own action in the sub-envs whose episode is a greedy one."""
         action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
         if self.random_eps > 0:
             buffer_action = random_actions(buffer_action, self.random_eps, self.random_keeps_grip)
@@ -199,7 +207,14 @@ class HerDDPG(DDPG):
                 self._draw_holds(self._last_obs, np.ones(n_envs, dtype=bool))
             buffer_action = buffer_action.copy()
             buffer_action[self.keep_hold(self._last_obs) & self._hold_episodes, GRIP] = -1.0
-        if self.random_eps > 0 or self.keep_hold is not None:
+        if self.greedy_share > 0:
+            if self._greedy_episodes is None:
+                self._greedy_episodes = np.random.uniform(size=n_envs) < self.greedy_share
+            if self._greedy_episodes.any():
+                assert self._last_obs is not None  # SB3 sets it before the first action
+                own = self.policy.scale_action(self.predict(self._last_obs, deterministic=True)[0])
+                buffer_action = np.where(self._greedy_episodes[:, None], own, buffer_action)
+        if self.random_eps > 0 or self.keep_hold is not None or self.greedy_share > 0:
             action = self.policy.unscale_action(buffer_action)
         return action, buffer_action
 
@@ -212,15 +227,19 @@ class HerDDPG(DDPG):
         dones: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
-        """SB3's, then a fresh draw of ``hold_share`` for each sub-env whose episode ended."""
+        """SB3's, then fresh draws of ``hold_share`` and ``greedy_share`` for each sub-env whose episode ended."""
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         if self._hold_episodes is not None:
             self._draw_holds(new_obs, np.asarray(dones, dtype=bool))  # new_obs: the new episodes' first
+        if self._greedy_episodes is not None and np.any(dones):
+            draw = np.random.uniform(size=len(dones)) < self.greedy_share
+            self._greedy_episodes = np.where(np.asarray(dones, dtype=bool), draw, self._greedy_episodes)
 
     def episodes_restarted(self) -> None:
         """The envs were reset outside SB3's loop (a curriculum's switch): every sub-env begins an episode,
-        and the next action draws ``hold_share`` for them."""
+        and the next action draws ``hold_share`` and ``greedy_share`` for them."""
         self._hold_episodes = None
+        self._greedy_episodes = None
 
     def _draw_holds(self, obs: Any, starting: np.ndarray) -> None:
         """Draw ``hold_share`` for the sub-envs ``starting`` an episode at ``obs`` that ``hold_needed`` picks

@@ -248,6 +248,7 @@ class HerFamilyMethod(Method):
             keep_hold=functools.partial(held_for_air, table=reward_env.height_offset) if cfg.hold_air else None,
             hold_share=cfg.hold_air,
             hold_needed=functools.partial(air_goals, table=reward_env.height_offset) if cfg.hold_air else None,
+            greedy_share=cfg.greedy_share,
             polyak_per_cycle=cfg.polyak_per_cycle,
             norm_eps=cfg.norm_eps,
             demo_buffer=demo_buffer,

@@ -291,6 +291,17 @@ class LeverSettings:
     within 5 cm in 12 of 12 episodes (return -1.1), but the policy's gripper command is -0.1 to -0.15, so its
     exploration noise opens the fingers and the cube drops (return -35.6), and the critic rates the carry's
     first action no higher than the policy's (Q -23.2 against -23.2) after 1.36M T steps of grasped starts."""
+    greedy_share: float = 0.0
+    """A lever (not the paper's): in a share P of the training episodes (drawn per sub-env at each episode
+    start), every action is the policy's own, without exploration noise or random actions, so the replay
+    buffer holds the states the deterministic policy reaches, as the runner's evaluation acts (Ape-X and
+    R2D2 give each actor its own exploration level, some near-greedy). After ``tatd probe place`` on recipe
+    v5's final T policy (results/paper_recipe_v5/greedy_probe.md): in 17% of 200 episodes it placed cube 1
+    and then hovered over it to the end, its critic rating staying, lifting and moving to cube 2 there within
+    a few units of each other (Q -37 to -61, below the -25 that staying alone earns), while a 4-step lift
+    handed back to the policy placed cube 2 in 5 of 7 such layouts. Its training episodes moved cube 2 in
+    91-99%, its evaluations in 56-92%: exploration noise leaves that fixed point before the critic learns it.
+    The training success the curriculum reads ("success" rule) counts these episodes too. 0: off."""
     air_ramp: int = 0
     """A lever (not the paper's): a schedule of T's air targets, as eq. (1) is one of its threshold. Over the
     first ``air_ramp`` steps of T, cube 2's training targets are drawn at most a cap above the table that rises
@@ -349,6 +360,7 @@ class LeverSettings:
         checks.within(self, "grasped_start", 0.0, 1.0)
         checks.within(self, "air_target", 0.0, 1.0)
         checks.within(self, "hold_air", 0.0, 1.0)
+        checks.within(self, "greedy_share", 0.0, 1.0)
         checks.integers(self, 0, "air_ramp")
         checks.within(self, "air_relabel", 0.0, 1.0)
         checks.within(self, "air_ramp_start", *AIR_HEIGHT)

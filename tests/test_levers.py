@@ -297,6 +297,7 @@ SET_ONLY_DEFAULTS = {
     "explore_delta": False,
     "random_keeps_grip": False,
     "hold_air": 0.0,
+    "greedy_share": 0.0,
     "air_ramp": 0,
     "air_ramp_start": 0.10,
     "air_relabel": 0.0,
@@ -878,6 +879,43 @@ def _explore(model: Any, steps: int) -> tuple[np.ndarray, np.ndarray, list[int]]
         if dones.all() and t + 1 < steps:
             starts.append(t + 1)
     return np.array(held), np.array(grips), starts
+
+
+def _greedy_rows(greedy_share: float, episodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """HER on FetchPush with 4 sub-envs, every exploration action random (random_eps 1) and noisy, for
+    ``episodes`` episodes as training takes them: per step and sub-env, whether the stored action is the
+    policy's own; and the actions."""
+    settings = {**TINY_HER, "n_envs": 4, "random_eps": 1.0, "greedy_share": greedy_share}
+    model: Any = methods.make_method("her", settings).build("FetchPush-v4", Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
+    model._last_obs = model.env.reset()
+    own_rows, actions = [], []
+    for _ in range(episodes * 50):  # FetchPush: 50 steps an episode
+        own = model.policy.scale_action(model.predict(model._last_obs, deterministic=True)[0])
+        action, buffer_action = model._sample_action(0, model.action_noise, model.n_envs)
+        own_rows.append(np.isclose(buffer_action, own).all(axis=1))
+        actions.append(buffer_action)
+        new_obs, rewards, dones, infos = model.env.step(action)
+        model._store_transition(model.replay_buffer, buffer_action, new_obs, rewards, dones, infos)
+    return np.array(own_rows), np.array(actions)
+
+
+@pytest.mark.parametrize("greedy_share", [0.0, 1.0])
+def test_greedy_share_stores_the_policy_s_own_actions_in_its_episodes(greedy_share: float) -> None:
+    """With every exploration action random, a greedy episode's actions are the deterministic policy's at every
+    step; without the lever no action is."""
+    own, _ = _greedy_rows(greedy_share, 1)
+    assert own.all() if greedy_share else not own.any()
+
+
+def test_greedy_share_draws_each_sub_env_s_episode_anew_at_its_start() -> None:
+    """With ``greedy_share`` 0.5 over 4 sub-envs and 6 episodes: an episode is greedy at every step or at none,
+    some are and some are not, and which is drawn anew at each episode start."""
+    own, _ = _greedy_rows(0.5, 6)
+    by_episode = own.reshape(6, 50, 4)
+    greedy = cast(np.ndarray, by_episode.all(axis=1))  # (episode, sub-env)
+    assert np.array_equal(greedy, by_episode.any(axis=1))  # all or nothing within an episode
+    assert 0 < greedy.sum() < greedy.size
+    assert len({tuple(row) for row in greedy}) > 1  # redrawn
 
 
 def test_a_protocol_run_with_explore_delta_stores_the_exploration_in_its_evals(tmp_path: Path) -> None:
