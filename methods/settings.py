@@ -295,13 +295,13 @@ class LeverSettings:
     """A lever (not the paper's): in a share P of the training episodes (drawn per sub-env at each episode
     start), every action is the policy's own, without exploration noise or random actions, so the replay
     buffer holds the states the deterministic policy reaches, as the runner's evaluation acts (Ape-X and
-    R2D2 give each actor its own exploration level, some near-greedy). After ``tatd probe place`` on recipe
-    v5's final T policy (results/paper_recipe_v5/greedy_probe.md): in 17% of 200 episodes it placed cube 1
-    and then hovered over it to the end, its critic rating staying, lifting and moving to cube 2 there within
-    a few units of each other (Q -37 to -61, below the -25 that staying alone earns), while a 4-step lift
-    handed back to the policy placed cube 2 in 5 of 7 such layouts. Its training episodes moved cube 2 in
-    91-99%, its evaluations in 56-92%: exploration noise leaves that fixed point before the critic learns it.
-    The training success the curriculum reads ("success" rule) counts these episodes too. 0: off."""
+    R2D2 give each actor its own exploration level, some near-greedy). After ``tatd probe handover`` on recipe
+    v5's final T policy (results/README.md, "T's handover"): in 30 of 200 episodes it never moved cube 2, in 29
+    of them having placed cube 1 and then hovered over it; its critics rated staying, lifting and its own action
+    there alike (within ~1, at Q -28 to -74), and a 4-step lift handed back to it placed cube 2 in 14 of the 30.
+    Its noisy training episodes moved cube 2 in 95% (88-100% a checkpoint), its evaluations in 79%: exploration
+    leaves that fixed point before the critic learns it. The training success the curriculum reads ("success"
+    rule) counts these episodes too. 0: off."""
     air_ramp: int = 0
     """A lever (not the paper's): a schedule of T's air targets, as eq. (1) is one of its threshold. Over the
     first ``air_ramp`` steps of T, cube 2's training targets are drawn at most a cap above the table that rises

@@ -12,6 +12,9 @@ so that the report only reads (``tatd probe ...``).
   at several deltas, on saved states' buffers.
 - ``tatd probe carry PROTOCOL ARM STATE... --out CSV``: how saved states' critics value a scripted carry of a
   held cube to the air against the policy's own actions, and what each earns.
+- ``tatd probe place FOLDER --out CSV``: how a two-cube policy's T episodes bring each cube to its target.
+- ``tatd probe handover FOLDER --out CSV``: whether the T episodes that never move cube 2 are stuck at a fixed
+  point a short lift of the gripper leaves.
 
 Rendering runs in its own process (``python -m protocols.probes``) so that the renderer is chosen before
 MuJoCo is imported (``MUJOCO_GL=egl``, ``PYOPENGL_PLATFORM=egl`` unless set) and so that a renderer that
@@ -459,6 +462,88 @@ def placement(policy: Any, n: int = 50, seed: int = EVAL_SEED) -> Any:
     return pd.DataFrame(rows)
 
 
+HANDOVER_LIFTS = (2, 4, 8)
+"""Lengths (steps) of the scripted lift that ``tatd probe handover`` hands back to the policy after."""
+HANDOVER_WAIT = 10
+"""Steps after cube 1 first comes within :data:`PLACE_NEAR` of its target at which the probe looks and lifts
+(at step 25 in an episode where it never does)."""
+LIFT = np.array([0.0, 0.0, 1.0, 1.0], dtype=np.float32)
+"""The scripted lift: the gripper straight up at full speed, fingers open."""
+STAY = np.array([0.0, 0.0, 0.0, 1.0], dtype=np.float32)
+"""Staying: no motion, fingers open."""
+
+
+def _min_q(policy: Any) -> Any:
+    """``q(obs, action)``: the smallest of a TD3/DDPG policy's critics on one observation and action."""
+    import torch as th
+
+    sb3: Any = getattr(policy, "policy", None)
+    if getattr(sb3, "critic", None) is None or not hasattr(sb3, "actor"):
+        raise ValueError("the policy has no critic of actions (a DDPG-family policy is needed)")
+
+    def q(obs: dict[str, np.ndarray], action: np.ndarray) -> float:
+        batch, _ = sb3.obs_to_tensor({k: np.asarray(v) for k, v in obs.items()})
+        with th.no_grad():
+            return min(float(v) for v in sb3.critic(batch, th.as_tensor(action, dtype=th.float32)[None]))
+
+    return q
+
+
+def handover(policy: Any, n: int = 50, seed: int = EVAL_SEED, lifts: tuple[int, ...] = HANDOVER_LIFTS) -> Any:
+    """What a two-cube policy does between its cubes on T: its evaluation episodes (seeds ``seed + i``, success
+    at the evaluation's 0.5 cm), one row per episode: success; whether cube 2 ever moved more than
+    :data:`PLACE_NEAR` from its start; the step cube 1 first came within :data:`PLACE_NEAR` of its target
+    (-1: never); and, in an episode where cube 2 never moved, at the step ``t0`` :data:`HANDOVER_WAIT` after that
+    one: the critics' smallest Q of the policy's action, of :data:`STAY` and of :data:`LIFT`, and for each ``k`` in
+    ``lifts`` the success when the lift acts for ``k`` steps from ``t0`` and the policy then acts to the end
+    (NaN where cube 2 moved). Tells a policy stuck at a fixed point it can leave (a short lift, then success)
+    from one that cannot do the second cube. A diagnostic, never a score."""
+    import pandas as pd
+
+    from envs import episode_steps
+    from protocols.evaluation import make_env
+
+    q = _min_q(policy)
+    steps = episode_steps("T")
+    env = make_env("T")
+    env.unwrapped.set_difficulty(EvalSpec.delta)  # type: ignore[attr-defined]
+
+    def run(episode_seed: int, lift_at: int = -1, lift: int = 0) -> tuple[float, list[dict[str, np.ndarray]]]:
+        obs, _ = env.reset(seed=episode_seed)
+        seen, info = [obs], dict[str, Any]()
+        for t in range(steps):
+            action = LIFT if lift_at <= t < lift_at + lift else np.asarray(policy.act(obs, deterministic=True))
+            obs, _, _, _, info = env.step(action)
+            seen.append(obs)
+        return float(info["is_success"]), seen
+
+    rows = []
+    try:
+        for i in range(n):
+            success, seen = run(seed + i)
+            path = np.stack([o["achieved_goal"] for o in seen])
+            goal = seen[0]["desired_goal"]
+            moved = bool(np.linalg.norm(path[:, 3:] - path[0, 3:], axis=1).max() > PLACE_NEAR)
+            near = np.flatnonzero(np.linalg.norm(path[:, :3] - goal[:3], axis=1) < PLACE_NEAR)
+            row: dict[str, Any] = {"episode": i, "success": success, "moved_cube2": float(moved)}
+            row["cube1_near_step"] = float(near[0]) if near.size else -1.0
+            row |= {"q_policy": np.nan, "q_stay": np.nan, "q_lift": np.nan}
+            row |= {f"success_lift{k}": np.nan for k in lifts}
+            if not moved:
+                t0 = min(int(near[0]) + HANDOVER_WAIT if near.size else 25, steps - 1)
+                at = seen[t0]
+                row |= {
+                    "q_policy": q(at, np.asarray(policy.act(at, deterministic=True))),
+                    "q_stay": q(at, STAY),
+                    "q_lift": q(at, LIFT),
+                }
+                row |= {f"success_lift{k}": run(seed + i, t0, k)[0] for k in lifts}
+            rows.append(row)
+    finally:
+        env.close()
+    return pd.DataFrame(rows)
+
+
 REWARD_DELTAS = (0.05, 0.01, 0.005)
 """Thresholds ``tatd probe rewards`` recomputes the sampled rewards at (m)."""
 
@@ -753,6 +838,14 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
     p.set_defaults(func=cmd_place)
+    p = kinds.add_parser(
+        "handover", help="whether a two-cube policy's T episodes that never move cube 2 are stuck at a fixed point"
+    )
+    p.add_argument("folder", type=Path, help="a finished trial folder (its policy)")
+    p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per episode)")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
+    p.set_defaults(func=cmd_handover)
 
 
 def _store_table(table: Any, out: Path, shown: Any) -> int:
@@ -875,6 +968,25 @@ def cmd_place(args: argparse.Namespace) -> int:
     table = placement(policy, args.episodes, _episode_seed(args.folder, args.seed))
     shown = table.drop(columns="episode").describe().loc[["mean", "25%", "50%", "75%"]].round(4)
     return _store_table(table, args.out, shown.reset_index())
+
+
+def cmd_handover(args: argparse.Namespace) -> int:
+    from methods.policy import SB3Policy
+
+    if args.episodes < 1:
+        print("tatd probe handover: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        policy = SB3Policy.load(_policy_file(args.folder))
+        _min_q(policy)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"tatd probe handover: {error}", file=sys.stderr)
+        return 2
+    table = handover(policy, args.episodes, _episode_seed(args.folder, args.seed))
+    stuck = table[table["moved_cube2"] == 0.0]
+    shown = stuck.drop(columns=["episode", "moved_cube2"]).describe().loc[["count", "mean", "min", "max"]]
+    print(f"{len(stuck)} of {len(table)} episodes never moved cube 2; success {table['success'].mean():.3f}")
+    return _store_table(table, args.out, shown.round(3).reset_index())
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -243,6 +244,34 @@ def test_place_probe_follows_each_episode_s_cubes_by_its_seed(tmp_path: Path) ->
     assert table["cube1_final"].nunique() == 12  # twelve layouts, not one repeated
     out = tmp_path / "place.csv"
     assert cli.main(["probe", "place", str(tmp_path), "--out", str(out)]) == 2 and not out.exists()
+
+
+def test_handover_probe_values_and_lifts_the_episodes_that_never_move_cube_2(tmp_path: Path) -> None:
+    """`tatd probe handover`: under an arm that never moves (with a DDPG critic to read), no episode moves cube 2
+    or brings cube 1 near, so every row is probed at step 25: three finite critic values, and no lift of the
+    gripper lets a still arm succeed. A policy without a critic of actions, or a folder without a policy, gets
+    one line and exit 2, with nothing written."""
+    import methods
+    from methods.base import Budget
+    from methods.policy import SB3Policy
+    from protocols import cli, probes
+
+    model = methods.make_method("her", {"n_envs": 1, "episodes_per_env": 1}).build("T", Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
+
+    class StillCritic(SB3Policy):
+        def act(self, obs: Mapping[str, np.ndarray], deterministic: bool = True) -> np.ndarray:
+            return np.zeros(4, dtype=np.float32)
+
+    table = probes.handover(StillCritic(model.policy), n=3, seed=7, lifts=(2, 4))
+    assert table["episode"].tolist() == [0, 1, 2] and (table["moved_cube2"] == 0.0).all()
+    assert (table["cube1_near_step"] == -1.0).all() and (table["success"] == 0.0).all()
+    values = table[["q_policy", "q_stay", "q_lift"]].to_numpy()
+    assert np.isfinite(values).all() and len(np.unique(values.round(6))) > 3  # three actions, three layouts
+    assert (table[["success_lift2", "success_lift4"]] == 0.0).all().all()
+    with pytest.raises(ValueError, match="no critic of actions"):
+        probes.handover(Still(), n=1)
+    out = tmp_path / "handover.csv"
+    assert cli.main(["probe", "handover", str(tmp_path), "--out", str(out)]) == 2 and not out.exists()
 
 
 def test_approach_tells_a_cube_knocked_off_from_one_placed_loosely() -> None:
