@@ -297,8 +297,9 @@ class LeverSettings:
     buffer holds the states the deterministic policy reaches, as the runner's evaluation acts (Ape-X and
     R2D2 give each actor its own exploration level, some near-greedy). After ``tatd probe handover`` on recipe
     v5's final T policy (results/README.md, "T's handover"): in 30 of 200 episodes it never moved cube 2, in 29
-    of them having placed cube 1 and then hovered over it; its critics rated staying, lifting and its own action
-    there alike (within ~1, at Q -28 to -74), and a 4-step lift handed back to it placed cube 2 in 14 of the 30.
+    of them having brought cube 1 within 1 cm (five traced: then at rest ~2 cm above it); its critics rated
+    staying, lifting and its own action there alike (mean differences -0.1 and -0.5, at most 3.1; Q of its
+    action -28.5 to -74.5), and a 4-step lift handed back to it placed cube 2 in 14 of the 30.
     Its noisy training episodes moved cube 2 in 95% (88-100% a checkpoint), its evaluations in 79%: exploration
     leaves that fixed point before the critic learns it. The training success the curriculum reads ("success"
     rule) counts these episodes too. 0: off."""

@@ -482,7 +482,7 @@ def _min_q(policy: Any) -> Any:
         raise ValueError("the policy has no critic of actions (a DDPG-family policy is needed)")
 
     def q(obs: dict[str, np.ndarray], action: np.ndarray) -> float:
-        batch, _ = sb3.obs_to_tensor({k: np.asarray(v) for k, v in obs.items()})
+        batch, _ = sb3.obs_to_tensor({k: np.asarray(obs[k]) for k in ("observation", "achieved_goal", "desired_goal")})
         with th.no_grad():
             return min(float(v) for v in sb3.critic(batch, th.as_tensor(action, dtype=th.float32)[None]))
 
@@ -501,12 +501,11 @@ def handover(policy: Any, n: int = 50, seed: int = EVAL_SEED, lifts: tuple[int, 
     import pandas as pd
 
     from envs import episode_steps
-    from protocols.evaluation import make_env
+    from protocols.evaluation import episode_success, make_env
 
     q = _min_q(policy)
     steps = episode_steps("T")
     env = make_env("T")
-    env.unwrapped.set_difficulty(EvalSpec.delta)  # type: ignore[attr-defined]
 
     def run(episode_seed: int, lift_at: int = -1, lift: int = 0) -> tuple[float, list[dict[str, np.ndarray]]]:
         obs, _ = env.reset(seed=episode_seed)
@@ -515,7 +514,7 @@ def handover(policy: Any, n: int = 50, seed: int = EVAL_SEED, lifts: tuple[int, 
             action = LIFT if lift_at <= t < lift_at + lift else np.asarray(policy.act(obs, deterministic=True))
             obs, _, _, _, info = env.step(action)
             seen.append(obs)
-        return float(info["is_success"]), seen
+        return float(episode_success(info)), seen  # at the nominal 0.5 cm, as the runner scores
 
     rows = []
     try:

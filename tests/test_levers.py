@@ -892,6 +892,7 @@ def _greedy_rows(greedy_share: float, episodes: int) -> tuple[np.ndarray, np.nda
     for _ in range(episodes * 50):  # FetchPush: 50 steps an episode
         own = model.policy.scale_action(model.predict(model._last_obs, deterministic=True)[0])
         action, buffer_action = model._sample_action(0, model.action_noise, model.n_envs)
+        assert np.allclose(action, model.policy.unscale_action(buffer_action))  # what acts is what is stored
         own_rows.append(np.isclose(buffer_action, own).all(axis=1))
         actions.append(buffer_action)
         new_obs, rewards, dones, infos = model.env.step(action)
@@ -916,6 +917,25 @@ def test_greedy_share_draws_each_sub_env_s_episode_anew_at_its_start() -> None:
     assert np.array_equal(greedy, by_episode.any(axis=1))  # all or nothing within an episode
     assert 0 < greedy.sum() < greedy.size
     assert len({tuple(row) for row in greedy}) > 1  # redrawn
+
+
+@pytest.mark.parametrize("greedy_share", [0.0, 0.5])
+def test_greedy_share_draws_once_per_episode_start_and_never_when_off(
+    greedy_share: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """NumPy's uniform draws over 2 episodes of 4 sub-envs: HER's random actions take two a step; the lever adds
+    one at the first action and one at each step where episodes end, and none at all at 0 (so the random stream
+    of every trial without it is as before)."""
+    calls = []
+    uniform = np.random.uniform
+
+    def counted(*args: Any, **kwargs: Any) -> Any:
+        calls.append(1)
+        return uniform(*args, **kwargs)
+
+    monkeypatch.setattr(np.random, "uniform", counted)
+    _greedy_rows(greedy_share, 2)
+    assert len(calls) == 2 * 100 + (1 + 2 if greedy_share else 0)
 
 
 def test_a_protocol_run_with_explore_delta_stores_the_exploration_in_its_evals(tmp_path: Path) -> None:

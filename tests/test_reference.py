@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from tiny import Still
+from tiny import TINY_HER, Still
 
 from envs.seeds import REFERENCE_EVAL
 from report.reference import experiments, figure, milestones, runs, warm_started
@@ -247,27 +247,42 @@ def test_place_probe_follows_each_episode_s_cubes_by_its_seed(tmp_path: Path) ->
 
 
 def test_handover_probe_values_and_lifts_the_episodes_that_never_move_cube_2(tmp_path: Path) -> None:
-    """`tatd probe handover`: under an arm that never moves (with a DDPG critic to read), no episode moves cube 2
-    or brings cube 1 near, so every row is probed at step 25: three finite critic values, and no lift of the
-    gripper lets a still arm succeed. A policy without a critic of actions, or a folder without a policy, gets
-    one line and exit 2, with nothing written."""
+    """`tatd probe handover`: under an arm that never moves (with two DDPG critics to read), no episode moves
+    cube 2 or brings cube 1 near, so every row is probed at step 25: the smaller critic's values there, and each
+    lift replaces the arm's actions for its length; no lift lets a still arm succeed. A policy without a critic
+    of actions, or a folder without a policy, gets one line and exit 2, with nothing written."""
+    import torch as th
+
     import methods
     from methods.base import Budget
     from methods.policy import SB3Policy
     from protocols import cli, probes
+    from protocols.evaluation import make_env
 
-    model = methods.make_method("her", {"n_envs": 1, "episodes_per_env": 1}).build("T", Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
+    settings = {**TINY_HER, "twin_critics": True}
+    model = methods.make_method("her", settings).build("T", Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
+    acted = []
 
     class StillCritic(SB3Policy):
         def act(self, obs: Mapping[str, np.ndarray], deterministic: bool = True) -> np.ndarray:
+            acted.append(1)
             return np.zeros(4, dtype=np.float32)
 
     table = probes.handover(StillCritic(model.policy), n=3, seed=7, lifts=(2, 4))
     assert table["episode"].tolist() == [0, 1, 2] and (table["moved_cube2"] == 0.0).all()
     assert (table["cube1_near_step"] == -1.0).all() and (table["success"] == 0.0).all()
-    values = table[["q_policy", "q_stay", "q_lift"]].to_numpy()
-    assert np.isfinite(values).all() and len(np.unique(values.round(6))) > 3  # three actions, three layouts
     assert (table[["success_lift2", "success_lift4"]] == 0.0).all().all()
+    assert len(acted) == 3 * (150 + 1 + (150 - 2) + (150 - 4))  # each run, the look at t0, the lifted runs
+    env = make_env("T")  # the first episode at step 25, replayed: the smaller critic of each action
+    obs, _ = env.reset(seed=7)
+    for _ in range(25):
+        obs, *_ = env.step(np.zeros(4, dtype=np.float32))
+    batch, _ = model.policy.obs_to_tensor({k: np.asarray(v) for k, v in obs.items()})
+    for column, action in (("q_policy", np.zeros(4)), ("q_stay", probes.STAY), ("q_lift", probes.LIFT)):
+        with th.no_grad():
+            values = model.policy.critic(batch, th.as_tensor(action, dtype=th.float32)[None])
+        assert table[column][0] == pytest.approx(min(float(v) for v in values), abs=1e-5)
+    assert float(values[0]) != pytest.approx(float(values[1]))  # two critics: the minimum is a choice
     with pytest.raises(ValueError, match="no critic of actions"):
         probes.handover(Still(), n=1)
     out = tmp_path / "handover.csv"
