@@ -98,6 +98,7 @@ class Curriculum:
         dn: float,
         converge_threshold: float | None,
         success_rule: SuccessRule | None = None,
+        final_train: float | None = None,
     ) -> None:
         if not stages:
             raise ValueError("a curriculum needs at least one stage")
@@ -108,6 +109,8 @@ class Curriculum:
         """Training episodes' successes since the last step of delta (``success_rule`` only)."""
         self.stages = list(stages)
         self.d0, self.dn = d0, dn
+        self.final_train = final_train
+        """The last stage's delta once it is down to ``dn`` (None: ``dn``; ``delta_final_train``)."""
         self.converge_threshold = converge_threshold
         self.k = 0
         self.cycle = 0
@@ -137,6 +140,7 @@ class Curriculum:
             settings.delta_end,
             settings.converge_threshold,
             rule,
+            settings.delta_final_train,
         )
 
     @property
@@ -147,8 +151,13 @@ class Curriculum:
     def delta(self) -> float:
         rule = self.success_rule
         if rule is not None:
-            return self.dn if self.rung >= rule.rungs else self.d0 + (self.dn - self.d0) * self.rung / rule.rungs
-        return delta_schedule(self.cycle, self.stage.anneal_cycles, self.d0, self.dn)
+            value = self.dn if self.rung >= rule.rungs else self.d0 + (self.dn - self.d0) * self.rung / rule.rungs
+        else:
+            value = delta_schedule(self.cycle, self.stage.anneal_cycles, self.d0, self.dn)
+        last = self.k == len(self.stages) - 1
+        if self.final_train is not None and last and value <= self.dn * (1.0 + 1e-9):
+            return self.final_train
+        return value
 
     def observe(self, metrics: Mapping[str, float] | None) -> None:
         """Take the runner's evaluation of the current stage: it may end the stage early, and under an

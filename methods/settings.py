@@ -129,6 +129,13 @@ class CurriculumSettings:
     success of 0.5 (6.35M) and never passed 0.84 there, while seed 1 reached 0.96: a higher level holds T at
     the coarse reward until its gross skill is there. A step back (``delta_back_level``) to the first rung
     needs this level again to leave it."""
+    delta_final_train: float | None = None
+    """A lever (not the paper's): on the curriculum's last stage (T), once delta stands at ``delta_end`` (its
+    last rung, or the end of eq. (1)'s anneal), the training envs, reward and exploration use this tighter
+    threshold instead, while the runner still scores at its own (0.5 cm): a margin for a policy that ends a
+    few millimetres out. Recipe v5's final T policy: of its 55 evaluation episodes that moved cube 2 and
+    failed, 24 ended with cube 2 5-7.5 mm from its air target (results/README.md, "T's handover"). The
+    checkpoints' ``delta`` shows it. None: off."""
     stage_shares: tuple[float, ...] = ()
     """Share of the total budget per stage when the protocol gives no per-stage budget (empty: equal)."""
     converge_threshold: float = 0.9
@@ -145,6 +152,12 @@ class CurriculumSettings:
         checks.one_of(self, "delta_rule", ("linear", "success", "evaluated"))
         checks.within(self, "delta_level", 0.0, 1.0, open_low=True)
         checks.integers(self, 1, "delta_rungs", "delta_window")
+        if self.delta_final_train is not None:
+            checks.positive(self, "delta_final_train")
+            if not self.delta_final_train < self.delta_end:
+                raise ValueError(
+                    f"delta_final_train must lie below delta_end ({self.delta_end}), got {self.delta_final_train}"
+                )
         for name in ("delta_back_level", "delta_hold_level"):  # the "evaluated" rule's optional levels
             if getattr(self, name) is not None:
                 checks.within(self, name, 0.0, 1.0, open_low=True)

@@ -311,6 +311,7 @@ SET_ONLY_DEFAULTS = {
     "reward_delta": False,
     "reward_delta_final": False,
     "delta_hold_level": None,
+    "delta_final_train": None,
 }
 """A SET_ONLY field at its default is left out of a trial's settings and id: changing the default would
 silently change what every committed trial that left it unset means. Add new fields here; never edit one."""
@@ -453,6 +454,31 @@ def test_hold_level_keeps_the_last_stage_at_its_first_rung_until_that_level() ->
     assert cur.delta == pytest.approx(0.05)
 
 
+@pytest.mark.parametrize("rule", [None, "evaluation"])
+def test_delta_final_train_tightens_the_last_stage_once_it_is_down_to_delta_end(rule: str | None) -> None:
+    """A2 then T, delta 5 cm -> 0.5 cm (eq. 1 over 2 cycles, or 2 rungs by the evaluated rule): A2 ends at 0.5
+    cm; T anneals as before and then trains at 0.3 cm, not 0.5; without the lever it stays at 0.5."""
+    from methods.curriculum import Curriculum, Stage, SuccessRule
+
+    def deltas(final_train: float | None) -> list[float]:
+        success = SuccessRule(0.5, 2, 4, signal="evaluation") if rule else None
+        stages = [Stage("A2", 10_000, 2), Stage("T", 10_000, 2)]
+        cur = Curriculum(stages, 0.05, 0.005, None, success, final_train)
+        seen = []
+        for _ in range(2):  # each stage: three steps of its anneal
+            for _ in range(3):
+                seen.append(cur.delta)
+                if rule:
+                    cur.observe({"success_delta_stage": 1.0})
+                else:
+                    cur.end_cycle(cur.stage_start + 1)
+            cur.end_cycle(cur.stage_start + 10_000)  # A2's budget spent: T begins (T's changes nothing)
+        return seen
+
+    assert deltas(0.003) == pytest.approx([0.05, 0.0275, 0.005, 0.05, 0.0275, 0.003])
+    assert deltas(None) == pytest.approx([0.05, 0.0275, 0.005, 0.05, 0.0275, 0.005])
+
+
 def checkpoint_deltas(level: dict[str, float], metrics: Callable[[int], dict[str, float]]) -> list[float]:
     """The delta at each checkpoint of a 750-step A1 curriculum trained by the method (evaluated rule, delta from 1.0
     to 0.5 in 2 rungs at level 0.5, plus ``level``), whose runner scores step ``s`` with ``metrics(s)``."""
@@ -478,6 +504,13 @@ def test_delta_hold_level_reaches_the_curriculum_through_the_method() -> None:
         lambda step: {"success_stage": 0.0, "success_delta_stage": 1.0 if step >= 450 else 0.6},
     )
     assert calls == pytest.approx([1.0, 1.0, 1.0, 0.75, 0.5])
+
+
+def test_delta_final_train_reaches_the_curriculum_through_the_method() -> None:
+    """Through the method, on a one-stage curriculum (its last): once delta is down to delta_end it trains tighter."""
+    scores = {"success_stage": 0.0, "success_delta_stage": 1.0}
+    calls = checkpoint_deltas({"delta_final_train": 0.25}, lambda step: scores)
+    assert calls == pytest.approx([1.0, 0.75, 0.25, 0.25, 0.25])
 
 
 def test_delta_back_level_reaches_the_curriculum_through_the_method() -> None:
