@@ -77,9 +77,10 @@ def bar_chart(methods: Sequence[str], scores: Mapping[str, np.ndarray], aggregat
             jitter = rng.uniform(-0.15, 0.15, values.size)
             ax.scatter(i + jitter, 100 * values, s=14, color="black", zorder=3, label="seed" if i == 0 else None)
     ax.set_xticks(range(len(methods)), [label(m) for m in methods], rotation=30, ha="right")
+    ax.set_xlim(-0.6, len(methods) - 0.4)  # one slot per method, a lone one centred
     ax.set_ylim(0, 108)
     ax.set_ylabel("success rate of the final policy (%)")
-    ax.set_title("Final success on T at 0.5 cm (mean, 95% bootstrap CI, dots: seeds)")
+    ax.set_title("Final success on T at 0.5 cm\n(mean, 95% bootstrap CI, dots: seeds)", fontsize=10)
     ax.grid(axis="y", alpha=0.3)
     return fig
 
