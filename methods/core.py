@@ -66,6 +66,16 @@ GRIP = 3
 """The gripper's dimension of a Fetch action (the first three move the arm)."""
 
 
+def draw_episodes(before: np.ndarray | None, starting: np.ndarray, share: float) -> np.ndarray:
+    """Per sub-env flags for a per-episode lever (``hold_share``, ``greedy_share``): drawn afresh with probability
+    ``share`` for the sub-envs ``starting`` an episode (one uniform draw per sub-env, taken only if any starts),
+    kept from ``before`` (False where None) for the others."""
+    if not starting.any():
+        return before if before is not None else np.zeros(len(starting), dtype=bool)
+    draw = np.random.uniform(size=len(starting)) < share
+    return np.where(starting, draw, before if before is not None else np.zeros_like(draw))
+
+
 def random_actions(
     actions: np.ndarray, random_eps: float, keeps_grip: bool = False, rng: Any = np.random
 ) -> np.ndarray:
@@ -209,7 +219,7 @@ class HerDDPG(DDPG):
             buffer_action[self.keep_hold(self._last_obs) & self._hold_episodes, GRIP] = -1.0
         if self.greedy_share > 0:
             if self._greedy_episodes is None:
-                self._greedy_episodes = np.random.uniform(size=n_envs) < self.greedy_share
+                self._greedy_episodes = draw_episodes(None, np.ones(n_envs, dtype=bool), self.greedy_share)
             if self._greedy_episodes.any():
                 assert self._last_obs is not None  # SB3 sets it before the first action
                 own = self.policy.scale_action(self.predict(self._last_obs, deterministic=True)[0])
@@ -229,11 +239,11 @@ class HerDDPG(DDPG):
     ) -> None:
         """SB3's, then fresh draws of ``hold_share`` and ``greedy_share`` for each sub-env whose episode ended."""
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        ended = np.asarray(dones, dtype=bool)
         if self._hold_episodes is not None:
-            self._draw_holds(new_obs, np.asarray(dones, dtype=bool))  # new_obs: the new episodes' first
-        if self._greedy_episodes is not None and np.any(dones):
-            draw = np.random.uniform(size=len(dones)) < self.greedy_share
-            self._greedy_episodes = np.where(np.asarray(dones, dtype=bool), draw, self._greedy_episodes)
+            self._draw_holds(new_obs, ended)  # new_obs: the new episodes' first
+        if self._greedy_episodes is not None:
+            self._greedy_episodes = draw_episodes(self._greedy_episodes, ended, self.greedy_share)
 
     def episodes_restarted(self) -> None:
         """The envs were reset outside SB3's loop (a curriculum's switch): every sub-env begins an episode,
@@ -247,9 +257,7 @@ class HerDDPG(DDPG):
         if self.hold_needed is not None:
             starting = starting & self.hold_needed(obs)
         if starting.any():
-            draw = np.random.uniform(size=len(starting)) < self.hold_share
-            before = self._hold_episodes if self._hold_episodes is not None else np.zeros_like(draw)
-            self._hold_episodes = np.where(starting, draw, before)
+            self._hold_episodes = draw_episodes(self._hold_episodes, starting, self.hold_share)
 
     # -- normaliser -----------------------------------------------------------------------------------
     def update_normalizer(self) -> None:

@@ -148,14 +148,18 @@ class Curriculum:
         return self.stages[self.k]
 
     @property
+    def on_last_stage(self) -> bool:
+        """Whether the curriculum is in its last stage (the task trained to the budget's end)."""
+        return self.k == len(self.stages) - 1
+
+    @property
     def delta(self) -> float:
         rule = self.success_rule
         if rule is not None:
             value = self.dn if self.rung >= rule.rungs else self.d0 + (self.dn - self.d0) * self.rung / rule.rungs
         else:
             value = delta_schedule(self.cycle, self.stage.anneal_cycles, self.d0, self.dn)
-        last = self.k == len(self.stages) - 1
-        if self.final_train is not None and last and value <= self.dn * (1.0 + 1e-9):
+        if self.final_train is not None and self.on_last_stage and value <= self.dn * (1.0 + 1e-9):
             return self.final_train
         return value
 
@@ -178,7 +182,7 @@ class Curriculum:
 
     def _level(self, rule: SuccessRule) -> float:
         """The evaluated success that moves delta one rung down from where it is now."""
-        if rule.hold_level is not None and self.rung == 0 and self.k == len(self.stages) - 1:
+        if rule.hold_level is not None and self.rung == 0 and self.on_last_stage:
             return rule.hold_level
         return rule.level
 
@@ -192,7 +196,7 @@ class Curriculum:
             if len(self.recent) >= rule.window and np.mean(self.recent[-rule.window :]) >= rule.level:
                 self.rung += 1
                 self.recent = []
-        last = self.k == len(self.stages) - 1
+        last = self.on_last_stage
         over = num_timesteps - self.stage_start >= self.stage.steps
         if not last and (over or self.converged):
             self.k += 1

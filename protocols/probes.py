@@ -953,16 +953,27 @@ def cmd_carry(args: argparse.Namespace) -> int:
     return _store_table(table, args.out, table.drop(columns="state").round(3))
 
 
-def cmd_place(args: argparse.Namespace) -> int:
+def _trial_policy(args: argparse.Namespace, kind: str, check: Any = None) -> Any:
+    """The policy of the trial folder a ``tatd probe KIND FOLDER --episodes N`` command names, passed to ``check``
+    (which raises ``ValueError`` for a policy the probe cannot read); None after one line on stderr for bad
+    input (``--episodes`` below 1, no policy, a policy ``check`` refuses)."""
     from methods.policy import SB3Policy
 
     if args.episodes < 1:
-        print("tatd probe place: --episodes must be >= 1", file=sys.stderr)
-        return 2
+        print(f"tatd probe {kind}: --episodes must be >= 1", file=sys.stderr)
+        return None
     try:
         policy = SB3Policy.load(_policy_file(args.folder))
-    except FileNotFoundError as error:
-        print(f"tatd probe place: {error}", file=sys.stderr)
+        if check is not None:
+            check(policy)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"tatd probe {kind}: {error}", file=sys.stderr)
+        return None
+    return policy
+
+
+def cmd_place(args: argparse.Namespace) -> int:
+    if (policy := _trial_policy(args, "place")) is None:
         return 2
     table = placement(policy, args.episodes, _episode_seed(args.folder, args.seed))
     shown = table.drop(columns="episode").describe().loc[["mean", "25%", "50%", "75%"]].round(4)
@@ -970,16 +981,7 @@ def cmd_place(args: argparse.Namespace) -> int:
 
 
 def cmd_handover(args: argparse.Namespace) -> int:
-    from methods.policy import SB3Policy
-
-    if args.episodes < 1:
-        print("tatd probe handover: --episodes must be >= 1", file=sys.stderr)
-        return 2
-    try:
-        policy = SB3Policy.load(_policy_file(args.folder))
-        _min_q(policy)
-    except (FileNotFoundError, ValueError) as error:
-        print(f"tatd probe handover: {error}", file=sys.stderr)
+    if (policy := _trial_policy(args, "handover", _min_q)) is None:
         return 2
     table = handover(policy, args.episodes, _episode_seed(args.folder, args.seed))
     stuck = table[table["moved_cube2"] == 0.0]
