@@ -497,7 +497,9 @@ def handover(policy: Any, n: int = 50, seed: int = EVAL_SEED, lifts: tuple[int, 
     one: the critics' smallest Q of the policy's action, of :data:`STAY` and of :data:`LIFT`, and for each ``k`` in
     ``lifts`` the success when the lift acts for ``k`` steps from ``t0`` and the policy then acts to the end
     (NaN where cube 2 moved). Tells a policy stuck at a fixed point it can leave (a short lift, then success)
-    from one that cannot do the second cube. A diagnostic, never a score."""
+    from one that cannot do the second cube. A diagnostic, never a score: it acts on one episode at a time, and
+    a forward pass on a batch of one rounds differently from the routine's batch of ten (``Evaluator``), so
+    some episodes end otherwise than in the runner's evaluation."""
     import pandas as pd
 
     from envs import episode_steps
