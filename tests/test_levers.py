@@ -27,7 +27,9 @@ from envs.two_cube import (
 from methods.base import Budget, Policy
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel
 from methods.callbacks import TrainingCallbacks
-from protocols.trials import resolved_config
+from methods.policy import SB3Policy
+from protocols.evaluation import CheckpointEvaluator
+from protocols.trials import Trial, resolved_config
 
 H = 20
 
@@ -169,7 +171,13 @@ def test_fetch_layout_reaches_the_training_envs_only() -> None:
     method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["A2"], "layout": "fetch"})
     model, _ = method.build("A2", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
     assert [layout.name for layout in model.get_env().get_attr("layout")] == ["fetch"]
-    assert cast(TwoCubeEnv, envs.make_env("A2").unwrapped).layout.name == "separated"  # what every evaluation builds
+    evaluator = CheckpointEvaluator("T", 2, 10000)  # the runner's: T, and the stage the trial is on
+    try:
+        evaluator(SB3Policy(model.policy), "A2")
+        scored = evaluator.main.envs + evaluator.staged.envs
+        assert len(scored) == 4 and {cast(TwoCubeEnv, e.unwrapped).layout.name for e in scored} == {"separated"}
+    finally:
+        evaluator.close()
 
 
 def test_a_layout_of_one_s_own_is_a_small_class() -> None:
@@ -270,11 +278,32 @@ def test_air_target_lifts_a_share_of_a2_s_cube_2_targets_over_the_same_layouts()
     assert "air_target" not in resolved_config("tatd_her", {})
 
 
+def _trial_id(overrides: dict[str, Any]) -> str:
+    config = resolved_config("tatd_her", overrides)
+    return Trial(
+        method="tatd_her",
+        seed=0,
+        config=config,
+        overrides=overrides,
+        task="T",
+        total_steps=1000,
+        stage_steps={},
+        eval_interval=500,
+        eval_episodes=2,
+        eval_task="T",
+        eval_delta=0.005,
+        eval_seed=10000,
+        protocol="p",
+    ).id
+
+
 def test_levers_unset_leave_trial_ids_alone_and_set_change_them() -> None:
-    plain = resolved_config("tatd_her", {})
-    assert "relabel" not in plain and "layout" not in plain
-    assert resolved_config("tatd_her", {"relabel": "per_cube"})["relabel"] == "per_cube"
-    assert resolved_config("tatd_her", {"layout": "fetch"})["layout"] == "fetch"
+    plain = _trial_id({})
+    assert "relabel" not in resolved_config("tatd_her", {}) and "layout" not in resolved_config("tatd_her", {})
+    spelled = {"relabel": "joint", "layout": "separated", "greedy_share": 0.0, "delta_final_train": None}
+    assert _trial_id(spelled) == plain  # a lever spelled at its default is the paper's trial
+    ids = {_trial_id({"relabel": "per_cube"}), _trial_id({"layout": "fetch"}), _trial_id({"greedy_share": 0.25})}
+    assert len(ids) == 3 and plain not in ids
 
 
 SET_ONLY_DEFAULTS = {

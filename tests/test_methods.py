@@ -134,11 +134,14 @@ def test_tatd_her_walks_its_stages_and_logs_them() -> None:
         "T",
         Budget(900, 150, {"A1": 300, "A2": 300, "T": 300}),
         0,
-        on_checkpoint=lambda s, p, e: calls.append(e),
+        on_checkpoint=lambda s, p, e: calls.append((s, e)),
     )
-    assert [e["stage"] for e in calls] == ["A1", "A1", "A2", "A2", "T", "T"]
-    assert all(0.0 <= e["train_moved_cube2"] <= 1.0 for e in calls)  # from the finished training episodes
-    assert calls[0]["delta"] > calls[1]["delta"] >= 0.005 or calls[0]["delta"] == pytest.approx(0.005)
+    assert [e["stage"] for _, e in calls] == ["A1", "A1", "A2", "A2", "T", "T"]
+    # eq. (1) over the first half of each 300-step stage: 5 cm at its first checkpoint, 0.5 cm at its second
+    assert [e["delta"] for _, e in calls] == pytest.approx([0.05, 0.005] * 3)
+    for step, e in calls:  # a share of the episodes finished so far (one env, 150 steps an episode)
+        finished = step // 150
+        assert e["train_moved_cube2"] * finished == pytest.approx(round(e["train_moved_cube2"] * finished))
     tasks = method.model.env.get_attr("task")  # type: ignore[attr-defined]
     assert tasks == ["T"]
 
@@ -217,6 +220,15 @@ def test_q_filter_keeps_exactly_the_better_demo_samples() -> None:
     assert mask[::2].sum() == 0  # a demo action equal to the policy's is never "better"
     want = sum(float(((pi[i] - a_demo[i]) ** 2).sum()) for i in range(64) if expected[i])
     assert float(loss) == pytest.approx(want, rel=1e-5)
+    # known values: only the first demo action is valued above the policy's, so only it is cloned
+    pi = th.tensor([[0.0, 0.0], [1.0, 1.0], [0.5, 0.0]])
+    a_demo = th.tensor([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
+    q_demo, q_pi = th.tensor([[-1.0], [-2.0], [-3.0]]), th.tensor([[-2.0], [-2.0], [-1.0]])
+    loss, mask = model.bc_loss(pi, a_demo, q_demo, q_pi)
+    assert mask.flatten().tolist() == [1.0, 0.0, 0.0] and float(loss) == pytest.approx(1.0)
+    model.q_filter = False  # without the filter every demo sample is cloned
+    loss, mask = model.bc_loss(pi, a_demo, q_demo, q_pi)
+    assert mask.flatten().tolist() == [1.0, 1.0, 1.0] and float(loss) == pytest.approx(1.0 + 1.0 + 0.25)
 
 
 def test_unknown_method_or_setting_is_a_clear_error() -> None:
@@ -372,9 +384,12 @@ def test_settings_at_the_ends_of_their_ranges_are_accepted() -> None:
         "stage_shares": [1, 2, 3],
         "delta_start": 0.05,
     }
-    for field, value in edges.items():
-        methods.make_method("tatd_her", {field: value})
-    methods.make_method("ppo", {"batch_size": 2, "gae_lambda": 1.0, "gamma": 0.0, "ent_coef": 0.0})
+    for field, value in edges.items():  # accepted as given, neither clamped nor replaced
+        got = getattr(methods.make_method("tatd_her", {field: value}).config, field)
+        assert (list(got) if isinstance(value, list) else got) == value, field
+    ppo_edges = {"batch_size": 2, "gae_lambda": 1.0, "gamma": 0.0, "ent_coef": 0.0}
+    ppo = methods.make_method("ppo", ppo_edges).config
+    assert {field: getattr(ppo, field) for field in ppo_edges} == ppo_edges
 
 
 def _toml(value: object) -> str:

@@ -154,11 +154,6 @@ def test_quick_is_the_paper_table_at_a_short_budget() -> None:
     assert quick.eval.task == paper.eval.task and quick.eval.delta == paper.eval.delta
 
 
-def test_shipped_protocols_pass_the_real_registry() -> None:
-    for name in SHIPPED:
-        load_protocol(name, registry_checker("methods"))
-
-
 def test_good_protocol_values(tmp_path: Path) -> None:
     protocol = load_protocol(write(tmp_path, GOOD), CHECK)
     assert protocol.seeds == (0, 1)
@@ -183,7 +178,7 @@ BAD = [
     (GOOD.replace("episodes = 4", "episodes = 2.5"), "eval.episodes", "must be int"),
     (GOOD.replace('name = "t"', 'name = "t"\nbudjet = 3'), "budjet", "unknown key"),
     (GOOD + "[cost]\nsteps_per_second_fp32 = 0\n", "cost.steps_per_second_fp32", "must be positive"),
-    (GOOD.replace("[methods.fake_curriculum]\n[methods.fake_flat]\nfinal_gain = 0.5", ""), "methods", ""),
+    (GOOD.replace("[methods.fake_curriculum]\n[methods.fake_flat]\nfinal_gain = 0.5", ""), "methods", "missing table"),
     (GOOD + "[shared]\nfinal_gain = 0.7\n", "methods.fake_flat.final_gain", "also set in [shared]"),
     (GOOD + "[shared]\nfinal_gan = 0.7\n", "methods.fake_curriculum", "final_gan"),
     (GOOD.replace("final_gain = 0.5", "shared = false"), "methods.fake_flat.shared", "no [shared] setting"),

@@ -44,8 +44,12 @@ def test_mean_and_iqm_with_intervals() -> None:
     assert 0.1 <= result["a"].mean.low and result["a"].mean.high <= 0.8
     assert result["const"].mean == Estimate(0.3, 0.3, 0.3) and result["const"].runs == 5
     assert result["one"].iqm == Estimate(0.7, 0.7, 0.7)  # one run: a zero-width interval
-    skewed = np.array([[0.0], [0.0], [0.5], [0.5], [0.5], [0.5], [1.0], [1.0]])
-    assert stats.aggregates({"s": skewed}, REPS)["s"].iqm.value == pytest.approx(0.5)
+    skewed = np.array([[0.0]] * 6 + [[1.0]] * 2)  # two of eight runs solve it: mean 0.25, the middle half all 0
+    s = stats.aggregates({"s": skewed}, REPS)["s"]
+    assert s.mean.value == pytest.approx(0.25) and s.iqm.value == pytest.approx(0.0)
+    tail = np.array([[0.0], [0.2], [0.3], [0.4], [0.5], [0.6], [0.7], [1.0]])  # middle half 0.3..0.6
+    t = stats.aggregates({"t": tail}, REPS)["t"]
+    assert t.iqm.value == pytest.approx(0.45) and t.mean.value == pytest.approx(0.4625)
     # deterministic: the same report twice gives the same intervals
     assert stats.aggregates({"a": eight}, REPS) == stats.aggregates({"a": eight}, REPS)
 
@@ -83,6 +87,9 @@ def test_curve_estimates() -> None:
     iqm, low, high = stats.curve_estimates(spread, REPS)
     assert iqm[0] == pytest.approx(0.4) and low[0] < 0.4 < high[0]
     assert np.isnan(iqm[1])  # a run has no value there: no estimate
+    skewed = np.array([[0.0, 0.0], [0.0, 0.1], [0.0, 0.2], [1.0, 0.9]])  # IQM: the middle two runs
+    iqm, _, _ = stats.curve_estimates(skewed, REPS)
+    assert iqm.tolist() == pytest.approx([0.0, 0.15])  # the means would be 0.25 and 0.3
 
 
 def agg(value: float) -> Aggregate:

@@ -65,7 +65,10 @@ def test_a_trial_that_differs_in_t_levers_goes_on_from_the_a2_snapshot_it_would_
     got = rows(new / "tatd_her/seed-0")
     assert got[:3] == before and [int(r["step"]) for r in got[3:]] == [1200] and got[3]["stage"] == "T"
     # the rerun of the same command leaves the finished trial alone
+    trial = new / "tatd_her/seed-0"
+    kept = {name: (trial / name).read_bytes() for name in (store.TRIAL_FILE, store.EVALS_FILE)}
     assert cli.main(["run", str(levers), "--out", str(new), "--workers", "1", "--yes", "--reuse", str(old)]) == 0
+    assert {name: (trial / name).read_bytes() for name in kept} == kept
 
 
 def test_reuse_is_refused_in_one_line_with_nothing_written_where_a_difference_acts_early(tmp_path: Path) -> None:

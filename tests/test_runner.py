@@ -21,6 +21,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, cast
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from fake_methods import ENV_ID, GainPolicy
@@ -85,11 +86,21 @@ def local_ray(num_cpus: int) -> Iterator[None]:
 # --- evaluation -------------------------------------------------------------------------------------
 
 
+def _steps_short_of(goal: np.ndarray, delta: float = 0.005, steps: int = 10) -> int:
+    """Steps of an episode of FakeReach-v0 that end ``delta`` or farther from ``goal`` when every axis moves
+    0.05 a step toward it (``GainPolicy(1.0)``): the episode's return is minus this."""
+    return sum(float(np.linalg.norm(np.maximum(np.abs(goal) - 0.05 * k, 0.0))) >= delta for k in range(1, steps + 1))
+
+
 def test_evaluate_counts_nominal_success_at_the_last_step() -> None:
+    env = gym.make(ENV_ID)
+    goals = [env.reset(seed=5 + i)[0]["desired_goal"] for i in range(12)]
+    expected_return = -float(np.mean([_steps_short_of(g) for g in goals]))
+    assert expected_return < -1.0  # the seeded goals need several steps: the return is not trivially 0
     assert evaluate(GainPolicy(1.0), ENV_ID, 12, seed=5) == pytest.approx(
         {
             "success": 1.0,
-            "mean_return": evaluate(GainPolicy(1.0), ENV_ID, 12, seed=5)["mean_return"],
+            "mean_return": expected_return,
             "mean_length": 10.0,
             "episodes": 12.0,
             "final_distance": 0.0,
