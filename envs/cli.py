@@ -8,6 +8,8 @@ import time
 import numpy as np
 
 from envs import NOMINAL_DELTA, TASKS, make_env
+from protocols import store
+from protocols.argtypes import count, natural
 
 BENCH_IDS = ("TwoCube-T-v0", "FetchPickAndPlace-v4")
 
@@ -16,20 +18,22 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     """Add this package's subcommands (and ``tatd bench`` targets) to the parser."""
     demo = sub.add_parser("demo", help="run the scripted demonstrator and print its success rate at 0.5 cm")
     demo.add_argument("--task", choices=TASKS, default="T")
-    demo.add_argument("--episodes", type=int, default=100)
-    demo.add_argument("--seed", type=int, default=0, help="reset seed of the first episode")
+    demo.add_argument("--episodes", type=count, default=100)
+    demo.add_argument("--seed", type=natural, default=0, help="reset seed of the first episode")
     demo.add_argument("--save", metavar="PATH.npz", help="save the episodes as .npz")
     demo.set_defaults(func=run_demo)
     env = bench.add_parser("env", help=f"steps per second of {' and '.join(BENCH_IDS)}")
-    env.add_argument("--steps", type=int, default=3000, help="steps per env and round")
-    env.add_argument("--rounds", type=int, default=3, help="alternating rounds; the best of each is kept")
+    env.add_argument("--steps", type=count, default=3000, help="steps per env and round")
+    env.add_argument("--rounds", type=count, default=3, help="alternating rounds; the best of each is kept")
     env.set_defaults(func=run_bench_env)
 
 
 def run_demo(args: argparse.Namespace) -> int:
     """``tatd demo``: collect demonstrations, print the success rate, optionally save them."""
-    from envs.demo import collect_demos, save_demos
+    from envs.demo import collect_demos, demos_path, save_demos
 
+    if args.save:  # checked before the episodes run: bad input writes nothing
+        store.check_out_file(demos_path(args.save), "--save")
     demos = collect_demos(args.task, args.episodes, args.seed)
     wins = int(demos["success"].sum())
     print(

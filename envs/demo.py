@@ -211,9 +211,17 @@ def collect_demos(task: str, episodes: int, seed: int) -> dict[str, np.ndarray]:
     return {key: np.stack(value) for key, value in out.items()}
 
 
-def save_demos(path: str | Path, demos: dict[str, np.ndarray]) -> Path:
-    """Write ``demos`` (from :func:`collect_demos`) to a compressed ``.npz`` file and return its path."""
+def demos_path(path: str | Path) -> Path:
+    """Where :func:`save_demos` writes for ``path``: ``path`` itself when it ends in ``.npz``, else with ``.npz``
+    added (as numpy adds it)."""
     path = Path(path)
+    return path if path.suffix == ".npz" else path.with_name(path.name + ".npz")
+
+
+def save_demos(path: str | Path, demos: dict[str, np.ndarray]) -> Path:
+    """Write ``demos`` (from :func:`collect_demos`) to a compressed ``.npz`` file at :func:`demos_path` of
+    ``path`` and return that path."""
+    path = demos_path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, allow_pickle=False, **demos)
     return path

@@ -1,12 +1,26 @@
-"""``tatd``: the one command-line entry of the suite. Each package adds its own subcommands."""
+"""``tatd``: the one command-line entry of the suite. Each package adds its own subcommands.
+
+Bad input ends in one line on stderr naming the problem, and exit code 2, before anything is written: the
+parser's own errors (:class:`OneLineParser`), the argument types of :mod:`protocols.argtypes`, and the errors
+:func:`main` turns into that line (a bad value, a missing or misplaced file or folder, a folder another run
+holds)."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from protocols import store
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse's parser with its errors in one line (argparse prints the usage first): what is wrong and
+    where the help is. Its subcommands' parsers are of this class too (``add_subparsers`` makes them so)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -14,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     from protocols import runner_cli
     from report import cli as report_cli
 
-    parser = argparse.ArgumentParser(prog="tatd", description="TATD-HER reproduction suite")
+    parser = OneLineParser(prog="tatd", description="TATD-HER reproduction suite")
     sub = parser.add_subparsers(dest="command", required=True)
     bench = sub.add_parser("bench", help="speed benchmarks").add_subparsers(dest="what", required=True)
     envs_cli.add_parsers(sub, bench)
@@ -24,12 +38,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as stop:  # the parser's error (its line printed) or --help: its exit code, returned
+        return stop.code if isinstance(stop.code, int) else 2
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, KeyError, store.FolderBusy) as exc:  # one clear line, exit code 2
-        print(f"tatd {args.command}: error: {exc}", file=sys.stderr)
+    except (ValueError, OSError, KeyError, store.FolderBusy) as exc:  # one clear line, exit code 2
+        print(f"tatd {args.command}: error: {_line(exc)}", file=sys.stderr)
         return 2
+
+
+def _line(exc: BaseException) -> str:
+    """The error as one line: an OS error as its file and what is wrong with it."""
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        return f"{exc.filename}: {exc.strerror.lower()}"
+    return " ".join(str(exc).split())
 
 
 if __name__ == "__main__":

@@ -156,7 +156,12 @@ def _toml(doc: Mapping[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    for path in map(Path, argv if argv is not None else sys.argv[1:]):
+    paths = [Path(a) for a in (argv if argv is not None else sys.argv[1:])]
+    missing = [p for p in paths if not p.exists()]
+    if missing:  # checked before any conversion: bad input writes nothing
+        print(f"python -m protocols.convert: error: {missing[0]}: no such file or folder", file=sys.stderr)
+        return 2
+    for path in paths:
         for folder in convert(path):
             print(folder)
     return 0

@@ -24,6 +24,7 @@ crashes or hangs costs a note, not the command.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import os
 import subprocess
@@ -35,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from protocols import store
+from protocols.argtypes import count, natural
 from protocols.spec import EvalSpec
 
 FILMSTRIP_FILE, EPISODES_FILE, CUBES_FILE = store.FILMSTRIP_FILE, store.EPISODES_FILE, store.CUBES_FILE
@@ -51,11 +53,16 @@ FILMED = "tatd_her"
 def film_trial(folder: Path, frames: int = FRAMES) -> str:
     """Render ``frames`` frames of the policy of the finished trial in ``folder`` on one episode of its
     evaluation task (its first evaluation seed) and store them in ``folder/filmstrip.npz``; returns what was
-    done, or why nothing was (then nothing is written)."""
+    done, or why the renderer did nothing (then nothing is written).
+
+    :raises ValueError: when ``folder`` holds no finished trial with a policy file.
+    :raises FileNotFoundError: when its record names a policy file that is not there."""
     record = store.read_json(folder / store.TRIAL_FILE) or {}
     policy_file, policy_class = record.get("policy_file"), record.get("policy_class")
     if record.get("status") != "done" or not policy_file or not policy_class:
-        return f"no filmstrip: {folder} holds no finished trial with a policy file"
+        raise ValueError(f"no filmstrip: {folder} holds no finished trial with a policy file")
+    if not (folder / str(policy_file)).is_file():
+        raise FileNotFoundError(f"no filmstrip: {folder}: no policy file ({policy_file})")
     evaluation = record.get("settings", {}).get("eval", {})
     env_id, seed = str(evaluation.get("task", "T")), int(evaluation.get("seed", 0))
     env = {**os.environ}
@@ -91,7 +98,7 @@ def film_store(root: Path, method: str = FILMED) -> str:
         raise FileNotFoundError(f"{root}: no such results folder")
     best = store.filmed_trial(root, method)
     if isinstance(best, str):
-        return f"no filmstrip: {best} in {root}"
+        raise ValueError(f"no filmstrip: {best} in {root}")
     return film_trial(best.path)
 
 
@@ -788,7 +795,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = kinds.add_parser("film", help=f"frames of the best finished {FILMED} trial of a store, for its report")
     p.add_argument("store", type=Path)
     p.add_argument("--method", default=FILMED)
-    p.set_defaults(func=cmd_film)
+    p.set_defaults(func=_inputs_checked(cmd_film))
     p = kinds.add_parser("episodes", help="a Fetch policy's evaluation episodes, one row each (episodes.csv)")
     p.add_argument("env")
     p.add_argument(
@@ -796,57 +803,81 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         type=Path,
         help="a trial folder (or an old tatd train run folder), or a saved state (with --protocol, --arm)",
     )
-    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
+    p.add_argument("--seed", type=natural, default=None, help="first episode seed (default: the trial's eval.seed)")
     p.add_argument("--protocol", type=Path, default=None, help="the protocol whose run saved the state")
     p.add_argument("--arm", default=None, help="the protocol's method whose run saved the state")
     p.add_argument(
         "--out", type=Path, default=None, help="the CSV to write (default: episodes.csv in the trial folder)"
     )
-    p.set_defaults(func=cmd_episodes)
+    p.set_defaults(func=_inputs_checked(cmd_episodes))
     p = kinds.add_parser(
         "cubes", help="two-cube policies on A1, A2 and T goals, placed starts and a held cube 2 (probe.csv)"
     )
     p.add_argument("folders", type=Path, nargs="+", help="trial folders, or saved states (with --protocol, --arm)")
-    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
+    p.add_argument("--seed", type=natural, default=None, help="first episode seed (default: the trial's eval.seed)")
     p.add_argument("--protocol", type=Path, default=None, help="the protocol whose runs saved the states")
     p.add_argument("--arm", default=None, help="the protocol's method whose runs saved the states")
     p.add_argument("--out", type=Path, default=None, help="one CSV for all sources (default: probe.csv in each)")
-    p.add_argument("--episodes", type=int, default=50, help="episodes per condition")
-    p.set_defaults(func=cmd_cubes)
+    p.add_argument("--episodes", type=count, default=50, help="episodes per condition")
+    p.set_defaults(func=_inputs_checked(cmd_cubes))
     p = kinds.add_parser("goals", help="how T's air targets normalise under saved states' goal statistics")
     p.add_argument("states", type=Path, nargs="+", help="saved training states (state/ or the folder holding one)")
     p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per state)")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed", type=int, default=EVAL_SEED, help="first reset seed (default: the protocols' eval.seed)")
-    p.set_defaults(func=cmd_goals)
+    p.add_argument("--episodes", type=count, default=50)
+    p.add_argument(
+        "--seed", type=natural, default=EVAL_SEED, help="first reset seed (default: the protocols' eval.seed)"
+    )
+    p.set_defaults(func=_inputs_checked(cmd_goals))
     p = kinds.add_parser("hold", help="how long a cube held in the air survives the core's exploration noise")
     p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per exploration setting)")
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--steps", type=int, default=50, help="steps the hold is timed over")
-    p.set_defaults(func=cmd_hold)
+    p.add_argument("--episodes", type=count, default=20)
+    p.add_argument("--steps", type=count, default=50, help="steps the hold is timed over")
+    p.set_defaults(func=_inputs_checked(cmd_hold))
     p = kinds.add_parser("rewards", help="which replayed samples an arm's training sampler rewards, at several deltas")
     _arm_states(p, "the protocol's method whose sampler draws (its first seed's trial)", "one row per state and delta")
-    p.add_argument("--batches", type=int, default=20)
+    p.add_argument("--batches", type=count, default=20)
     p.add_argument("--task", default=None, help="the task the sampler draws for (default: the protocol's)")
-    p.set_defaults(func=cmd_rewards)
+    p.set_defaults(func=_inputs_checked(cmd_rewards))
     p = kinds.add_parser("carry", help="how saved states' critics value carrying a held cube to the air")
     _arm_states(p, "the protocol's method whose runs saved the states", "one row per state")
-    p.add_argument("--episodes", type=int, default=12)
-    p.set_defaults(func=cmd_carry)
+    p.add_argument("--episodes", type=count, default=12)
+    p.set_defaults(func=_inputs_checked(cmd_carry))
     p = kinds.add_parser("place", help="how a two-cube policy's T evaluation episodes bring each cube to its target")
     p.add_argument("folder", type=Path, help="a finished trial folder (its policy)")
     p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per episode)")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
-    p.set_defaults(func=cmd_place)
+    p.add_argument("--episodes", type=count, default=50)
+    p.add_argument("--seed", type=natural, default=None, help="first episode seed (default: the trial's eval.seed)")
+    p.set_defaults(func=_inputs_checked(cmd_place))
     p = kinds.add_parser(
         "handover", help="whether a two-cube policy's T episodes that never move cube 2 are stuck at a fixed point"
     )
     p.add_argument("folder", type=Path, help="a finished trial folder (its policy)")
     p.add_argument("--out", type=Path, required=True, help="the CSV to write (one row per episode)")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: the trial's eval.seed)")
-    p.set_defaults(func=cmd_handover)
+    p.add_argument("--episodes", type=count, default=50)
+    p.add_argument("--seed", type=natural, default=None, help="first episode seed (default: the trial's eval.seed)")
+    p.set_defaults(func=_inputs_checked(cmd_handover))
+
+
+FOLDER_ARGUMENTS = ("store", "folder", "folders", "states")
+"""The probes' arguments that name existing folders (a store, trial folders, saved states)."""
+
+
+def _inputs_checked(cmd: Any) -> Any:
+    """``cmd`` run once its paths are checked: every folder argument an existing folder, ``--out`` a file it can
+    write. Bad input then stops before a probe runs (which can take minutes), with nothing written."""
+
+    @functools.wraps(cmd)
+    def checked(args: argparse.Namespace) -> int:
+        for name in FOLDER_ARGUMENTS:
+            value = getattr(args, name, None)
+            for path in value if isinstance(value, list) else [] if value is None else [value]:
+                if not path.is_dir():
+                    raise ValueError(f"{path}: {'not a folder' if path.exists() else 'no such folder'}")
+        if getattr(args, "out", None) is not None:
+            store.check_out_file(args.out)
+        return int(cmd(args))
+
+    return checked
 
 
 def _store_table(table: Any, out: Path, shown: Any) -> int:
@@ -858,15 +889,17 @@ def _store_table(table: Any, out: Path, shown: Any) -> int:
 
 
 def cmd_film(args: argparse.Namespace) -> int:
-    line = film_store(args.store, args.method)
-    print(line)
-    return 0 if line.startswith("filmstrip") else 1
+    line = film_store(args.store, args.method)  # bad input raises: one line, exit code 2 (protocols.cli)
+    done = line.startswith("filmstrip")
+    print(line, file=sys.stdout if done else sys.stderr)
+    return 0 if done else 1  # 1: the renderer failed on good input
 
 
 def cmd_episodes(args: argparse.Namespace) -> int:
     folder = args.folder
     try:  # the policy loaded first: a bad folder, protocol or arm runs nothing and writes nothing
         policy, step, seed = source_policy(folder, args)
+        _fits(policy, args.env, folder)
     except (FileNotFoundError, ValueError) as error:
         print(f"tatd probe episodes: {error}", file=sys.stderr)
         return 2
@@ -881,6 +914,24 @@ def cmd_episodes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fits(policy: Any, env_id: str, source: Path) -> None:
+    """Raise ``ValueError`` (one line) when ``policy`` (from ``source``) was trained on observations of other
+    shapes than ``env_id``'s (a two-cube task name or a gymnasium id)."""
+    from protocols.evaluation import make_env
+
+    space = getattr(getattr(policy, "policy", None), "observation_space", None)
+    if space is None:
+        return
+    env = make_env(env_id)
+    try:
+        want = {k: v.shape for k, v in env.observation_space.items()}  # type: ignore[attr-defined]
+    finally:
+        env.close()
+    have = {k: v.shape for k, v in space.items()}
+    if have != want:
+        raise ValueError(f"{source}: its policy was trained for other observations ({have}) than {env_id}'s ({want})")
+
+
 def _is_trial(folder: Path) -> bool:
     """Whether ``folder`` is a trial (or old run) folder holding a policy, not a saved training state."""
     return (folder / store.TRIAL_FILE).exists() or (folder / "policy.pt").exists()
@@ -889,11 +940,10 @@ def _is_trial(folder: Path) -> bool:
 def cmd_cubes(args: argparse.Namespace) -> int:
     import pandas as pd
 
-    if args.episodes < 1:
-        print("tatd probe cubes: --episodes must be >= 1", file=sys.stderr)
-        return 2
-    try:  # every policy loaded first: a bad source, protocol or arm runs nothing and writes nothing
+    try:  # every policy loaded and fitted first: a bad source, protocol or arm runs nothing and writes nothing
         policies = [(f, *source_policy(f, args)) for f in args.folders]
+        for folder, policy, _, _ in policies:
+            _fits(policy, "T", folder)
     except (FileNotFoundError, ValueError) as error:
         print(f"tatd probe cubes: {error}", file=sys.stderr)
         return 2
@@ -912,9 +962,6 @@ def cmd_cubes(args: argparse.Namespace) -> int:
 
 
 def cmd_goals(args: argparse.Namespace) -> int:
-    if args.episodes < 1:
-        print("tatd probe goals: --episodes must be >= 1", file=sys.stderr)
-        return 2
     try:
         table = goal_inputs(args.states, args.episodes, args.seed)
     except FileNotFoundError as error:
@@ -924,17 +971,11 @@ def cmd_goals(args: argparse.Namespace) -> int:
 
 
 def cmd_hold(args: argparse.Namespace) -> int:
-    if args.episodes < 1 or args.steps < 1:
-        print("tatd probe hold: --episodes and --steps must be >= 1", file=sys.stderr)
-        return 2
     table = hold(episodes=args.episodes, steps=args.steps)
     return _store_table(table, args.out, table)
 
 
 def cmd_rewards(args: argparse.Namespace) -> int:
-    if args.batches < 1:
-        print("tatd probe rewards: --batches must be >= 1", file=sys.stderr)
-        return 2
     try:
         table = rewarded(args.protocol, args.arm, args.states, batches=args.batches, task=args.task)
     except (FileNotFoundError, ValueError) as error:  # a ProtocolError is a ValueError
@@ -944,9 +985,6 @@ def cmd_rewards(args: argparse.Namespace) -> int:
 
 
 def cmd_carry(args: argparse.Namespace) -> int:
-    if args.episodes < 1:
-        print("tatd probe carry: --episodes must be >= 1", file=sys.stderr)
-        return 2
     try:
         table = carry(args.protocol, args.arm, args.states, n=args.episodes)
     except (FileNotFoundError, ValueError) as error:  # a ProtocolError is a ValueError
@@ -956,16 +994,14 @@ def cmd_carry(args: argparse.Namespace) -> int:
 
 
 def _trial_policy(args: argparse.Namespace, kind: str, check: Any = None) -> Any:
-    """The policy of the trial folder a ``tatd probe KIND FOLDER --episodes N`` command names, passed to ``check``
-    (which raises ``ValueError`` for a policy the probe cannot read); None after one line on stderr for bad
-    input (``--episodes`` below 1, no policy, a policy ``check`` refuses)."""
+    """The policy of the trial folder a ``tatd probe KIND FOLDER`` command names, passed to ``check`` (which
+    raises ``ValueError`` for a policy the probe cannot read); None after one line on stderr for bad input (no
+    policy, a policy ``check`` refuses)."""
     from methods.policy import SB3Policy
 
-    if args.episodes < 1:
-        print(f"tatd probe {kind}: --episodes must be >= 1", file=sys.stderr)
-        return None
     try:
         policy = SB3Policy.load(_policy_file(args.folder))
+        _fits(policy, "T", args.folder)
         if check is not None:
             check(policy)
     except (FileNotFoundError, ValueError) as error:

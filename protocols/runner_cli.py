@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from protocols.argtypes import count, natural, positive
 from protocols.cost import LOCAL_LIMIT_HOURS
 
 if TYPE_CHECKING:
@@ -58,8 +59,11 @@ def list_methods(args: argparse.Namespace) -> int:
 
 
 def bench_train(args: argparse.Namespace) -> int:
+    from protocols import store
     from protocols.bench import run
 
+    if args.json is not None:  # checked before the bench's minutes, not after
+        store.check_out_file(args.json, "--json")
     return run(args)
 
 
@@ -79,14 +83,14 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
     probes.add_parsers(sub)
 
     p = bench.add_parser("train", help="training speed of the DDPG+HER core vs SB3's stock path and the compute limit")
-    p.add_argument("--seconds", type=float, default=150.0, help="target wall time of the whole bench")
-    p.add_argument("--n-envs", type=int, default=8, help="W: envs (emulated HER workers); the batch is 256*W")
-    p.add_argument("--threads", type=int, default=1, help="torch threads of every in-process row")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-rounds", type=int, default=50, help="at most this many interleaved rounds")
+    p.add_argument("--seconds", type=positive, default=150.0, help="target wall time of the whole bench")
+    p.add_argument("--n-envs", type=count, default=8, help="W: envs (emulated HER workers); the batch is 256*W")
+    p.add_argument("--threads", type=count, default=1, help="torch threads of every in-process row")
+    p.add_argument("--seed", type=natural, default=0)
+    p.add_argument("--max-rounds", type=count, default=50, help="at most this many interleaved rounds")
     p.add_argument("--no-packing", action="store_true", help="skip the packing row (three subprocesses)")
     p.add_argument("--no-memory", action="store_true", help="skip the memory rows (two subprocesses)")
-    p.add_argument("--json", default=None, help="also write the numbers to this file")
+    p.add_argument("--json", type=Path, default=None, help="also write the numbers to this file")
     p.set_defaults(func=bench_train)
 
     run = sub.add_parser("run", help="run a protocol's trials (methods x seeds) into a results store")
@@ -196,11 +200,12 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
     ``address``, ``tensorboard``, ``reuse``, ``dry_run``, ``yes``): print the estimate (and ``ray``, the command that
     runs them on a cluster; empty: none), refuse a long local run without ``yes``, then run and print the summary.
     ``tatd run`` and ``tatd train`` (a one-trial protocol) both come here."""
-    from protocols import cost, runner
+    from protocols import cost, runner, store
 
     workers = _checked_workers(trials, args)
     cores = os.cpu_count() or 1
     out: Path = args.out or LOCAL_RESULTS / protocol.name
+    store.check_out_folder(out)
     todo, done = runner.pending(trials, out)
     reused(todo, out, args, write=False)  # every plan checked before anything is written
     from methods.core import native_bf16

@@ -104,6 +104,24 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
+def check_out_folder(out: Path, flag: str = "--out") -> None:
+    """Refuse an output folder that is not a folder and cannot be made one (a file in its place or among its
+    parents, or no write access), before anything is computed or made: one ``ValueError`` line."""
+    existing = next((p for p in (out, *out.parents) if p.exists()), None)
+    if existing is None or not existing.is_dir():
+        raise ValueError(f"{flag}: {existing if existing is not None else out} is not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag}: {existing} is not writable")
+
+
+def check_out_file(out: Path, flag: str = "--out") -> None:
+    """Refuse an output file that cannot be written (a folder in its place, a file among its parents, no write
+    access), before anything is computed: one ``ValueError`` line. Missing parent folders are made on writing."""
+    if out.is_dir():
+        raise ValueError(f"{flag}: {out} is a folder, not a file")
+    check_out_folder(out.parent, flag)
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Atomic :func:`atomic_write_bytes` of UTF-8 text."""
     atomic_write_bytes(path, text.encode("utf-8"))
@@ -129,11 +147,15 @@ def evals_csv(rows: Sequence[Mapping[str, Any]]) -> str:
 
 
 def read_json(path: Path) -> dict[str, Any] | None:
-    """The JSON in ``path``, or ``None`` when it is missing (atomic writes mean it is never partial)."""
+    """The JSON in ``path``, or ``None`` when it is missing (atomic writes mean it is never partial).
+
+    :raises ValueError: naming ``path``, when it is not JSON (a file edited or copied by hand)."""
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         return None
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON ({error})") from None
 
 
 def read_evals(path: Path) -> list[dict[str, str]]:

@@ -31,7 +31,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("method")
     p.add_argument("--steps", type=int, required=True, help="environment steps in all")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--task", default="T", help="two-cube task (A1, A2, T) the method is trained for")
+    p.add_argument("--task", default=None, help="two-cube task (A1, A2, T) the method is trained for (default T)")
     p.add_argument("--env", default=None, help="train and evaluate on this gymnasium id instead (e.g. FetchPush-v4)")
     p.add_argument("--eval-task", default=None, help="task evaluated at each checkpoint (default: --task)")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the run (default 1)")
@@ -73,7 +73,7 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 def train_protocol(args: argparse.Namespace) -> dict[str, Any]:
     """The protocol document (as a parsed TOML file would be) that ``tatd train``'s flags describe."""
-    task = args.env or args.task
+    task = args.env or args.task or "T"
     return {
         "name": TRAIN_PROTOCOL,
         "description": f"tatd train {args.method}",
@@ -83,7 +83,7 @@ def train_protocol(args: argparse.Namespace) -> dict[str, Any]:
         "eval": {
             "interval": min(args.eval_interval, args.steps),
             "episodes": args.eval_episodes,
-            "task": args.env or args.eval_task or args.task,
+            "task": args.env or args.eval_task or task,
             "delta": NOMINAL_DELTA,
         },
         "methods": {args.method: parse_overrides(args.set)},
@@ -134,6 +134,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _check_flags(args: argparse.Namespace) -> None:
     """Raise ``ValueError`` (one line) for a bad number; adds the ``--methods-module`` methods. The protocol
     parser checks the rest (seed, settings, task and env ids) after this."""
+    if args.env and (args.task or args.eval_task):
+        flag = "--task" if args.task else "--eval-task"
+        raise ValueError(f"{flag}: a two-cube task, not used with --env (that env is trained and scored)")
     for flag, value, minimum in (
         ("--steps", args.steps, 1),
         ("--eval-interval", args.eval_interval, 1),

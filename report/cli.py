@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
+
+from protocols import store
+from protocols.argtypes import count
 
 
 def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
     """Add this package's subcommands (and ``tatd bench`` targets) to the parser."""
     report = sub.add_parser("report", help="build report.html and report.pdf from a results folder")
     report.add_argument("results", type=Path, help="results folder, e.g. results/quick")
-    report.add_argument("--reps", type=int, default=2000, help="bootstrap replicates (default 2000)")
+    report.add_argument("--reps", type=count, default=2000, help="bootstrap replicates (default 2000)")
     report.add_argument(
         "--no-filmstrip", action="store_true", help="leave out the TATD-HER filmstrip (tatd probe film stores it)"
     )
@@ -30,10 +32,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     """``tatd report RESULTS [--reference OTHER] [--out DIR]``: the report into ``DIR`` (default: RESULTS)."""
     from report.build import build, write
 
-    if args.reps <= 0:
-        raise ValueError(f"--reps: must be positive, got {args.reps}")
     if args.out is not None:
-        _check_out(args.out)
+        store.check_out_folder(args.out)
     report = build(args.results, reps=args.reps, with_filmstrip=not args.no_filmstrip, reference=args.reference)
     html_path, pdf_path = write(report, args.out)
     for banner in report.banners:
@@ -44,12 +44,3 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(note)
     print(f"wrote {html_path} and {pdf_path}")
     return 0
-
-
-def _check_out(out: Path) -> None:
-    """Refuse an ``--out`` that is not a folder and cannot be made one, before anything is computed or made."""
-    existing = next((p for p in (out, *out.parents) if p.exists()), None)
-    if existing is None or not existing.is_dir():
-        raise ValueError(f"--out: {existing if existing is not None else out} is not a folder")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise ValueError(f"--out: {existing} is not writable")

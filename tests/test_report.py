@@ -182,7 +182,7 @@ def test_report_from_a_fixture_store(tmp_path: Path, fixture_env: None) -> None:
 
 def test_report_without_policy_or_renderer_says_why(tmp_path: Path) -> None:
     root = make_store(tmp_path / "res", seeds=(0,), total_steps=10**9)
-    assert cli.main(["probe", "film", str(root)]) == 1  # nothing to render: it says so, and writes nothing
+    assert cli.main(["probe", "film", str(root)]) == 2  # nothing to render: one line, and nothing written
     assert not list(root.rglob("filmstrip.npz"))
     report = build(root, reps=REPS)
     assert report.notes == ["filmstrip skipped: no finished tatd_her trial recorded a policy file"]
