@@ -28,12 +28,15 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
 import torch.nn.functional as F
 from torch import nn
+
+from protocols import store
 
 ENV_ID = "TwoCube-T-v0"
 HIDDEN = (256, 256, 256)
@@ -640,22 +643,18 @@ def report(
             print(f"  (a trial was cut mid-cycle at {CUT}x its window: fewer gradient steps in its count, so its rate")
             print("  is an upper bound; two threads on cores shared with other work stall on every op)")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(
-                {
-                    "limit": {f"{v[0]} {_fmt_limit(v)}": t for v, t in limit.items()},
-                    "rows": best,
-                    "memory": memory,
-                    "packing": pack,
-                    "rounds": rounds,
-                    "n_envs": W,
-                    "threads": args.threads,
-                    "phases": phases,
-                    "core_bf16": core_bf16,
-                },
-                f,
-                indent=2,
-            )
+        numbers = {
+            "limit": {f"{v[0]} {_fmt_limit(v)}": t for v, t in limit.items()},
+            "rows": best,
+            "memory": memory,
+            "packing": pack,
+            "rounds": rounds,
+            "n_envs": W,
+            "threads": args.threads,
+            "phases": phases,
+            "core_bf16": core_bf16,
+        }
+        store.atomic_write_text(Path(args.json), json.dumps(numbers, indent=2))  # makes its folder, as checked
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -44,15 +44,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return stop.code if isinstance(stop.code, int) else 2
     try:
         return int(args.func(args) or 0)
-    except (ValueError, OSError, KeyError, store.FolderBusy) as exc:  # one clear line, exit code 2
+    except (ValueError, KeyError, store.FolderBusy, *MISPLACED) as exc:  # one clear line, exit code 2
         print(f"tatd {args.command}: error: {_line(exc)}", file=sys.stderr)
         return 2
 
 
+MISPLACED = (FileNotFoundError, NotADirectoryError, IsADirectoryError, FileExistsError, PermissionError)
+"""The OS errors of a path given wrong (missing, a file for a folder or the reverse, not ours to write): bad
+input. Any other OS error (a full disk, a lost connection) is not, and keeps its traceback and exit code 1."""
+
+
 def _line(exc: BaseException) -> str:
-    """The error as one line: an OS error as its file and what is wrong with it."""
+    """The error as one line: an OS error as its file (and the second file, as of a rename) and what is wrong."""
     if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
-        return f"{exc.filename}: {exc.strerror.lower()}"
+        second = f" -> {exc.filename2}" if exc.filename2 is not None else ""
+        return f"{exc.filename}{second}: {exc.strerror.lower()}"
     return " ".join(str(exc).split())
 
 

@@ -57,7 +57,7 @@ def _document(name: str, args: Any, arms: Mapping[str, Any], seeds: Sequence[int
 
 
 def _budget_key(args: Any) -> tuple[Any, ...]:
-    return (args.env or args.task, args.steps, args.eval_interval, args.eval_episodes, args.eval_task)
+    return (args.env or args.task or "T", args.steps, args.eval_interval, args.eval_episodes, args.eval_task)
 
 
 def convert(csv_path: Path, out: Path | None = None, protocols: Path = PROTOCOLS) -> list[Path]:

@@ -205,7 +205,7 @@ def launch(protocol: Protocol, trials: list[Trial], args: argparse.Namespace, mo
     workers = _checked_workers(trials, args)
     cores = os.cpu_count() or 1
     out: Path = args.out or LOCAL_RESULTS / protocol.name
-    store.check_out_folder(out)
+    store.check_out_folder(out, writable=not args.dry_run)  # a dry run only reads the store
     todo, done = runner.pending(trials, out)
     reused(todo, out, args, write=False)  # every plan checked before anything is written
     from methods.core import native_bf16

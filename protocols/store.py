@@ -104,13 +104,14 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
-def check_out_folder(out: Path, flag: str = "--out") -> None:
+def check_out_folder(out: Path, flag: str = "--out", writable: bool = True) -> None:
     """Refuse an output folder that is not a folder and cannot be made one (a file in its place or among its
-    parents, or no write access), before anything is computed or made: one ``ValueError`` line."""
+    parents, or, with ``writable``, no write access), before anything is computed or made: one ``ValueError``
+    line. ``writable=False`` is for a command that only reads it (``tatd run --dry-run``)."""
     existing = next((p for p in (out, *out.parents) if p.exists()), None)
     if existing is None or not existing.is_dir():
         raise ValueError(f"{flag}: {existing if existing is not None else out} is not a folder")
-    if not os.access(existing, os.W_OK | os.X_OK):
+    if writable and not os.access(existing, os.W_OK | os.X_OK):
         raise ValueError(f"{flag}: {existing} is not writable")
 
 

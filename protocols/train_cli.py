@@ -73,7 +73,7 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 def train_protocol(args: argparse.Namespace) -> dict[str, Any]:
     """The protocol document (as a parsed TOML file would be) that ``tatd train``'s flags describe."""
-    task = args.env or args.task or "T"
+    task = args.env or (args.task if args.task is not None else "T")
     return {
         "name": TRAIN_PROTOCOL,
         "description": f"tatd train {args.method}",
@@ -134,8 +134,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _check_flags(args: argparse.Namespace) -> None:
     """Raise ``ValueError`` (one line) for a bad number; adds the ``--methods-module`` methods. The protocol
     parser checks the rest (seed, settings, task and env ids) after this."""
-    if args.env and (args.task or args.eval_task):
-        flag = "--task" if args.task else "--eval-task"
+    if args.env and (args.task is not None or args.eval_task is not None):
+        flag = "--task" if args.task is not None else "--eval-task"
         raise ValueError(f"{flag}: a two-cube task, not used with --env (that env is trained and scored)")
     for flag, value, minimum in (
         ("--steps", args.steps, 1),
