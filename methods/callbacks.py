@@ -2,8 +2,8 @@
 
 - :class:`StopOnRequest`: a signal's stop, taken at a cycle boundary, where a saved state is whole;
 - :class:`CurriculumCallback`: TATD's task and delta (:class:`methods.curriculum.Curriculum`) at cycle ends;
-- :class:`ExplorationFollowsDelta`: levers, exploration noise, target smoothing and the critics' combination
-  following delta (``explore_delta``, ``smooth_delta``, ``twin_delta``);
+- :class:`ExplorationFollowsDelta`: levers, exploration noise, target smoothing, the critics' combination and the
+  action penalty following delta (``explore_delta``, ``smooth_delta``, ``twin_delta``, ``action_l2_final``);
 - :class:`AirRamp`: a lever, T's air targets capped by a schedule (``air_ramp``);
 - :class:`TrainingDiagnostics`: what the training episodes did (success, cube 2 moved, the last update's losses);
 - :class:`Checkpoints`: the policy handed to the runner every ``eval_interval`` steps, and the history;
@@ -142,8 +142,10 @@ class ExplorationFollowsDelta(BaseCallback):
     object SB3 acts with is changed in place (its ``learn`` hands it to every cycle's rollout, wrapped per
     sub-env once at the start), so the cycle about to be collected uses the new std, and the cycle's
     updates the new smoothing. With ``twin`` (``twin_delta``) the cycle's targets on T take the target
-    critics' minimum once delta is below D_k0, and their mean while it is D_k0 and on the other stages. Its
-    extras are the values in use (``twin_min``: 1 for the minimum)."""
+    critics' minimum once delta is below D_k0, and their mean while it is D_k0 and on the other stages. With
+    ``action_l2`` (``action_l2_final``: the usual penalty, the final one) the actor's action penalty is the final
+    one while the curriculum's last stage stands at its last delta. Its extras are the values in use
+    (``twin_min``: 1 for the minimum; the penalty has no column: ``stage`` and ``delta`` say which is in use)."""
 
     STATE: ClassVar[tuple[str, ...]] = ()  # a function of the curriculum's delta, which is saved
 
@@ -154,6 +156,7 @@ class ExplorationFollowsDelta(BaseCallback):
         random_eps: float | None,
         target_noise: float | None = None,
         twin: bool = False,
+        action_l2: tuple[float, float] | None = None,
     ) -> None:
         super().__init__()
         self.curriculum = curriculum
@@ -161,6 +164,7 @@ class ExplorationFollowsDelta(BaseCallback):
         self.random_eps = random_eps
         self.target_noise = target_noise
         self.twin = twin
+        self.action_l2 = action_l2
 
     def _noises(self) -> list[Any]:
         noise: Any = self.model.action_noise
@@ -182,6 +186,9 @@ class ExplorationFollowsDelta(BaseCallback):
         if self.twin:
             tight = self.curriculum.stage.task == "T" and scale < 1.0 - 1e-9
             model.twin_target = "min" if tight else "mean"
+        if self.action_l2 is not None:
+            usual, final = self.action_l2
+            model.action_l2 = final if self.curriculum.at_final_delta else usual
 
     def extras(self) -> dict[str, Any]:
         model: Any = self.model

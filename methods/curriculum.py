@@ -152,16 +152,24 @@ class Curriculum:
         """Whether the curriculum is in its last stage (the task trained to the budget's end)."""
         return self.k == len(self.stages) - 1
 
-    @property
-    def delta(self) -> float:
+    def _scheduled(self) -> float:
+        """Delta as the schedule (eq. 1 or the success rule) has it, before ``final_train``."""
         rule = self.success_rule
         if rule is not None:
-            value = self.dn if self.rung >= rule.rungs else self.d0 + (self.dn - self.d0) * self.rung / rule.rungs
-        else:
-            value = delta_schedule(self.cycle, self.stage.anneal_cycles, self.d0, self.dn)
-        if self.final_train is not None and self.on_last_stage and value <= self.dn * (1.0 + 1e-9):
+            return self.dn if self.rung >= rule.rungs else self.d0 + (self.dn - self.d0) * self.rung / rule.rungs
+        return delta_schedule(self.cycle, self.stage.anneal_cycles, self.d0, self.dn)
+
+    @property
+    def at_final_delta(self) -> bool:
+        """Whether the curriculum is on its last stage with delta's schedule down to ``dn`` (its last rung, or the
+        end of eq. (1)'s anneal): where ``final_train`` and the ``action_l2_final`` lever act."""
+        return self.on_last_stage and self._scheduled() <= self.dn * (1.0 + 1e-9)
+
+    @property
+    def delta(self) -> float:
+        if self.final_train is not None and self.at_final_delta:
             return self.final_train
-        return value
+        return self._scheduled()
 
     def observe(self, metrics: Mapping[str, float] | None) -> None:
         """Take the runner's evaluation of the current stage: it may end the stage early, and under an

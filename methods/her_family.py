@@ -277,10 +277,11 @@ class HerFamilyMethod(Method):
         return model, curriculum
 
     def exploration(self, curriculum: Curriculum | None) -> ExplorationFollowsDelta | None:
-        """The callback of the ``explore_delta``, ``smooth_delta`` and ``twin_delta`` levers, or None when all
-        are off."""
+        """The callback of the ``explore_delta``, ``smooth_delta``, ``twin_delta`` and ``action_l2_final`` levers,
+        or None when all are off."""
         cfg = self.config
         on = [name for name in ("explore_delta", "smooth_delta", "twin_delta") if getattr(cfg, name)]
+        on += ["action_l2_final"] if cfg.action_l2_final is not None else []
         if not on:
             return None
         if curriculum is None:
@@ -292,6 +293,7 @@ class HerFamilyMethod(Method):
             cfg.random_eps if explore else None,
             cfg.target_noise if cfg.smooth_delta else None,
             twin=cfg.twin_delta,
+            action_l2=None if cfg.action_l2_final is None else (cfg.action_l2, cfg.action_l2_final),
         )
 
     def stage_budgets(self, stages: tuple[str, ...], budget: Budget) -> list[int]:

@@ -316,6 +316,16 @@ class LeverSettings:
     Its noisy training episodes moved cube 2 in 95% (88-100% a checkpoint), its evaluations in 79%: exploration
     leaves that fixed point before the critic learns it. The training success the curriculum reads ("success"
     rule) counts these episodes too. 0: off."""
+    action_l2_final: float | None = None
+    """A lever (not the paper's): on the curriculum's last stage (T), once delta stands at ``delta_end`` (its last
+    rung, or the end of eq. (1)'s anneal), the actor's action penalty is this instead of ``action_l2`` (set at
+    each cycle start by ``methods.callbacks.ExplorationFollowsDelta``; the earlier stages and T's coarser deltas
+    keep ``action_l2``, and a step back up from the last rung restores it). After ``tatd probe handover`` on the
+    recipe's final T policies (results/README.md, "T's handover"): in the 29-79 of 200 episodes that never move
+    cube 2, the gripper rests above the placed cube 1 with its action near zero, and the critics value staying,
+    lifting and the policy's own action within 0.7 of each other on average; HER's penalty (``action_l2`` = 1 on
+    the mean squared action, up to 1) is of the size of those differences, so where the critic is flat it
+    likely holds the actor at rest. None: off."""
     air_ramp: int = 0
     """A lever (not the paper's): a schedule of T's air targets, as eq. (1) is one of its threshold. Over the
     first ``air_ramp`` steps of T, cube 2's training targets are drawn at most a cap above the table that rises
@@ -375,6 +385,8 @@ class LeverSettings:
         checks.within(self, "air_target", 0.0, 1.0)
         checks.within(self, "hold_air", 0.0, 1.0)
         checks.within(self, "greedy_share", 0.0, 1.0)
+        if self.action_l2_final is not None:
+            checks.non_negative(self, "action_l2_final")
         checks.integers(self, 0, "air_ramp")
         checks.within(self, "air_relabel", 0.0, 1.0)
         checks.within(self, "air_ramp_start", *AIR_HEIGHT)

@@ -341,6 +341,7 @@ SET_ONLY_DEFAULTS = {
     "reward_delta_final": False,
     "delta_hold_level": None,
     "delta_final_train": None,
+    "action_l2_final": None,
 }
 """A SET_ONLY field at its default is left out of a trial's settings and id: changing the default would
 silently change what every committed trial that left it unset means. Add new fields here; never edit one."""
@@ -841,6 +842,45 @@ def test_twin_delta_takes_the_critics_minimum_on_t_once_delta_tightens_and_the_m
     with pytest.raises(ValueError, match="twin_delta follows a curriculum"):
         her = {**TINY_HER, "twin_critics": True, "twin_target": "mean", "twin_delta": True}
         methods.make_method("her", her).train("FetchPush-v4", Budget(300, 150), 0)
+
+
+def test_action_l2_final_changes_the_actor_s_penalty_on_the_last_stage_at_its_last_delta_only(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Through the method, delta 1 -> 0.75 -> 0.5 m by the success rule in each of A1 and T: every update of T's
+    cycles at 0.5 m uses the final penalty, every other update (A1's at 0.5 m included) the usual one; a step
+    back up restores the usual one; without a curriculum it is refused, and a negative one too."""
+    from methods.core import HerDDPG
+    from methods.curriculum import Curriculum, Stage, SuccessRule
+
+    used: list = []
+    update = HerDDPG.update
+
+    def spy(self: Any, batch: Any) -> Any:
+        used.append(self.action_l2)
+        return update(self, batch)
+
+    monkeypatch.setattr(HerDDPG, "update", spy)
+    settings = {**TINY_HER, "n_envs": 2, "delta_start": 1.0, "delta_end": 0.5, "delta_rule": "success"}
+    settings |= {"delta_rungs": 2, "delta_window": 1, "delta_level": 1.0, "action_l2": 0.8, "action_l2_final": 0.05}
+    rows: list = []
+    method = methods.make_method("tatd_her", {**settings, "stages": ["A1", "T"]})
+    budget = Budget(2400, 300, {"A1": 1200, "T": 1200})
+    method.train("T", budget, 0, on_checkpoint=lambda s, p, e, out=rows: out.append(e))  # type: ignore[misc]
+    assert [(r["stage"], r["delta"]) for r in rows] == [(t, d) for t in ("A1", "T") for d in (1.0, 0.75, 0.5, 0.5)]
+    per_cycle = len(used) // 8
+    expected = [0.8] * 6 + [0.05] * 2  # A1's four cycles and T's first two, then T at its last delta
+    assert per_cycle > 0 and used == [e for e in expected for _ in range(per_cycle)]
+
+    cur = Curriculum([Stage("T", 10_000, 0)], 1.0, 0.5, None, SuccessRule(0.5, 1, 4, "evaluation", back_level=0.5))
+    cur.observe({"success_delta_stage": 1.0, "success_5cm_stage": 1.0})
+    assert cur.at_final_delta
+    cur.observe({"success_delta_stage": 1.0, "success_5cm_stage": 0.0})  # back up a rung
+    assert not cur.at_final_delta
+    with pytest.raises(ValueError, match="action_l2_final follows a curriculum"):
+        methods.make_method("her", {**TINY_HER, "action_l2_final": 0.1}).train("FetchPush-v4", Budget(300, 150), 0)
+    with pytest.raises(ValueError, match="action_l2_final must be >= 0"):
+        methods.HerConfig(action_l2_final=-0.1)
 
 
 def test_hold_probe_a_held_cube_stays_up_without_noise_and_falls_under_random_actions(tmp_path: Path) -> None:
