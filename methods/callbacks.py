@@ -78,6 +78,13 @@ class CurriculumCallback(BaseCallback):
         self.on_stage_end: Callable[[str], object] | None = None
         """Called with a finished stage's task at the start of the next cycle, once the last cycle's updates
         are done (where a saved state is whole), e.g. to keep a snapshot of the state at the switch."""
+        self.on_final_delta: Callable[[str], object] | None = None
+        """Called with the last stage's task at the start of a cycle where its delta has just come down to the
+        curriculum's last value (``Curriculum.at_final_delta``; not at a (re)start that finds it there, nor on a
+        stage that starts there: a fixed delta, or no anneal), at the
+        same whole-state point as ``on_stage_end``: e.g. to keep a state to start lever arms at that delta from."""
+        self._final = False
+        """Whether the curriculum stood at its final delta at the last cycle start."""
         self.cycle_successes: list[bool] = []
         """Successes (at the training delta) of the training episodes finished in the current cycle."""
         self._collected = False
@@ -95,6 +102,7 @@ class CurriculumCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         self._apply()
+        self._final = self.curriculum is not None and self.curriculum.at_final_delta
 
     def _on_step(self) -> bool:
         if self.curriculum is not None and self.locals["dones"].any():
@@ -120,6 +128,10 @@ class CurriculumCallback(BaseCallback):
                 model._last_obs = self.training_env.reset()
                 if hasattr(model, "episodes_restarted"):  # e.g. the core's per-episode hold_air draws
                     model.episodes_restarted()
+            final, self._final = self._final, self.curriculum.at_final_delta
+            came_down = self._final and not final and not switched  # within the stage: not a stage that starts there
+            if came_down and self.on_final_delta is not None:
+                self.on_final_delta(self.stage)
         self._collected = False
 
     def _on_rollout_end(self) -> None:

@@ -106,6 +106,19 @@ def start_wrappers(cfg: LeverSettings) -> Callable[[gym.Env], gym.Env] | None:
     return wrap
 
 
+def keep_snapshots(model: HerDDPG, callback: TrainingCallbacks, work: Path, elapsed: Callable[[], float]) -> None:
+    """``stage_snapshots``: keep the state at each stage's end, and at the last stage's first cycle at its final
+    delta (the first time only: after a step back up and down again, the first is kept)."""
+    callback.schedule.on_stage_end = lambda stage: state.snapshot(model, callback, work, stage, elapsed())
+
+    def at_final_delta(stage: str) -> None:
+        name = stage + state.AT_FINAL_DELTA
+        if state.saved_progress(work / state.SNAPSHOTS / name) is None:
+            state.snapshot(model, callback, work, name, elapsed())
+
+    callback.schedule.on_final_delta = at_final_delta
+
+
 AIR_GOAL_COLUMN = 5
 """The goal's column that ``air_relabel`` redraws: the height of cube 2's target, the one T puts in the air."""
 
@@ -364,7 +377,7 @@ class HerFamilyMethod(Method):
         before = state.load(model, callback, work) if resumed and work is not None else 0.0
         elapsed = state.clock(before + setup())
         if work is not None and self.config.stage_snapshots:
-            callback.schedule.on_stage_end = lambda stage: state.snapshot(model, callback, work, stage, elapsed())
+            keep_snapshots(model, callback, work, elapsed)
         if work is not None and self.save_every:
             callback.callbacks.append(SaveEvery(self.save_every, lambda: state.save(model, callback, work, elapsed())))
         if ramp is not None:

@@ -434,9 +434,11 @@ class RunSettings:
     past its budget under a new one does not re-climb the rungs it had taken. False: off."""
     stage_snapshots: bool = False
     """Keep a copy of the training state at the end of each stage (a curriculum switch, or the budget's
-    end for the last stage) in ``<workdir>/stages/<task>/``, to start later runs from (``init_from``).
-    Needs a workdir (the runner gives every trial one, ``METHOD/seed-S/work``); each copy holds the replay
-    buffer (up to ~1 GB)."""
+    end for the last stage) in ``<workdir>/stages/<task>/``, and on the last stage at the cycle where its delta
+    first comes down to ``delta_end`` in ``<workdir>/stages/<task>-final_delta/`` (where the last-rung levers,
+    ``delta_final_train`` and ``action_l2_final``, start to act), to start later runs from (``init_from``, with
+    ``init_keeps_delta`` for the second). Needs a workdir (the runner gives every trial one,
+    ``METHOD/seed-S/work``); each copy holds the replay buffer (up to ~1 GB)."""
 
     def check(self) -> None:
         """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""

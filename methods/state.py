@@ -135,6 +135,9 @@ def _one_callback(saved: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 SNAPSHOTS = "stages"
 """Folder, inside a run's work folder, of the states kept at the end of each stage (``stage_snapshots``)."""
+AT_FINAL_DELTA = "-final_delta"
+"""Suffix of the last stage's snapshot at the cycle its delta first reaches the last value (``stage_snapshots``):
+``<workdir>/stages/T-final_delta/state``."""
 
 
 def snapshot(model: Any, callback: Any, workdir: str | Path, stage: str, elapsed_s: float) -> Path:
@@ -281,7 +284,7 @@ def _lineage(path: Path, progress: dict[str, Any]) -> list[dict[str, Any]]:
     path = path.resolve()
     entry: dict[str, Any] = {"state": str(path), "step": int(progress["num_timesteps"])}
     workdir = path.parent  # beside the run's own state, <workdir>/state
-    if path.parent.parent.name == SNAPSHOTS:  # a stage's snapshot, <workdir>/stages/<task>/state
+    if path.parent.parent.name == SNAPSHOTS:  # a stage's snapshot, <workdir>/stages/<name>/state
         workdir = path.parents[2]
     for name, where in RECORDS:
         record = workdir / where / name

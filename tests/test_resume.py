@@ -563,6 +563,43 @@ def test_tatd_run_refuses_a_negative_save_every_and_hands_its_value_to_the_trial
     assert not (tmp_path / "x").exists()
 
 
+def test_stage_snapshots_keep_the_last_stage_s_state_where_delta_first_reaches_its_last_value(tmp_path: Path) -> None:
+    """T alone, delta 5 -> 2.75 -> 0.5 cm, one rung at each passed checkpoint: the state of the cycle that first
+    trains at 0.5 cm is kept beside T's end (a run that stops and resumes past it keeps that one), and a warm
+    start from it that keeps delta goes on at 0.5 cm; a T at a fixed delta keeps none."""
+    rule = {**TINY, "stages": ("T",), "delta_rule": "evaluated", "delta_level": 0.5, "delta_rungs": 2}
+    passed: Callable[[int, Any, Any], dict[str, float]] = lambda s, p, e: {"success_delta_stage": 1.0}  # noqa: E731
+    work, calls = tmp_path / "t", list[int]()
+    stop = sigterm_at(3, calls)  # stopped at 900, past the final delta, then resumed to the end
+
+    def passed_then_stop(step: int, policy: Any, extras: Any) -> dict[str, float]:
+        stop(step, policy, extras)
+        return passed(step, policy, extras)
+
+    with pytest.raises(TrainingInterrupted):
+        make_her("tatd_her", {**rule, "stage_snapshots": True}).train(
+            "T", Budget(1500, 300), 0, on_checkpoint=passed_then_stop, workdir=work
+        )
+    make_her("tatd_her", {**rule, "stage_snapshots": True}).train(
+        "T", Budget(1500, 300), 0, on_checkpoint=passed, workdir=work
+    )
+    snapshots = work / state.SNAPSHOTS
+    assert sorted(p.name for p in snapshots.iterdir()) == ["T", "T" + state.AT_FINAL_DELTA]
+    kept = state.saved_progress(snapshots / ("T" + state.AT_FINAL_DELTA)) or {}
+    assert kept.get("step") == 600  # two checkpoints passed, two rungs: the cycle from step 600 trains at 0.5 cm
+
+    seen: list[Any] = []
+    snap = snapshots / ("T" + state.AT_FINAL_DELTA)
+    on = make_her("tatd_her", {**rule, "init_from": str(snap), "init_keeps_delta": True})
+    on.train("T", Budget(300, 300), 1, on_checkpoint=lambda s, p, e: seen.append(e["delta"]), workdir=tmp_path / "on")
+    assert seen == pytest.approx([0.005])
+
+    fixed = tmp_path / "fixed"
+    fixed_delta = {**TINY, "stages": ("T",), "stage_snapshots": True, "delta_start": 0.005}
+    make_her("tatd_her", fixed_delta).train("T", Budget(600, 300), 0, workdir=fixed)
+    assert sorted(p.name for p in (fixed / state.SNAPSHOTS).iterdir()) == ["T"]
+
+
 def test_a_warm_start_that_keeps_delta_goes_on_from_the_source_s_rung_in_the_same_stage(tmp_path: Path) -> None:
     rule = {**TINY, "stages": ("A2",), "delta_rule": "evaluated", "delta_level": 0.5, "delta_rungs": 4}
     work = tmp_path / "a2"
