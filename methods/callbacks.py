@@ -69,7 +69,7 @@ class CurriculumCallback(BaseCallback):
     pattern) at cycle ends, after the cycle's gradient steps, so every update runs under the task and delta
     its data was collected with; ``curriculum=None`` trains ``task`` throughout."""
 
-    STATE: ClassVar[tuple[str, ...]] = ()  # the curriculum's own state is saved beside (methods.state)
+    STATE: ClassVar[tuple[str, ...]] = ("final_kept",)  # the curriculum's own state is saved beside (methods.state)
 
     def __init__(self, curriculum: Curriculum | None, task: str) -> None:
         super().__init__()
@@ -80,11 +80,14 @@ class CurriculumCallback(BaseCallback):
         are done (where a saved state is whole), e.g. to keep a snapshot of the state at the switch."""
         self.on_final_delta: Callable[[str], object] | None = None
         """Called with the last stage's task at the start of a cycle where its delta has just come down to the
-        curriculum's last value (``Curriculum.at_final_delta``; not at a (re)start that finds it there, nor on a
-        stage that starts there: a fixed delta, or no anneal), at the
+        curriculum's last value (``Curriculum.at_final_delta``; once a run, at its first descent: not again after a
+        step back up, not at a (re)start that finds it there, nor on a stage that starts there: a fixed delta, or
+        no anneal), at the
         same whole-state point as ``on_stage_end``: e.g. to keep a state to start lever arms at that delta from."""
         self._final = False
         """Whether the curriculum stood at its final delta at the last cycle start."""
+        self.final_kept = False
+        """Whether ``on_final_delta`` was called in this run (saved: once a run, its first descent only)."""
         self.cycle_successes: list[bool] = []
         """Successes (at the training delta) of the training episodes finished in the current cycle."""
         self._collected = False
@@ -130,7 +133,8 @@ class CurriculumCallback(BaseCallback):
                     model.episodes_restarted()
             final, self._final = self._final, self.curriculum.at_final_delta
             came_down = self._final and not final and not switched  # within the stage: not a stage that starts there
-            if came_down and self.on_final_delta is not None:
+            if came_down and not self.final_kept and self.on_final_delta is not None:
+                self.final_kept = True  # before the call, so a state it saves says so
                 self.on_final_delta(self.stage)
         self._collected = False
 

@@ -108,15 +108,12 @@ def start_wrappers(cfg: LeverSettings) -> Callable[[gym.Env], gym.Env] | None:
 
 def keep_snapshots(model: HerDDPG, callback: TrainingCallbacks, work: Path, elapsed: Callable[[], float]) -> None:
     """``stage_snapshots``: keep the state at each stage's end, and at the last stage's first cycle at its final
-    delta (the first time only: after a step back up and down again, the first is kept)."""
-    callback.schedule.on_stage_end = lambda stage: state.snapshot(model, callback, work, stage, elapsed())
-
-    def at_final_delta(stage: str) -> None:
-        name = stage + state.AT_FINAL_DELTA
-        if state.saved_progress(work / state.SNAPSHOTS / name) is None:
-            state.snapshot(model, callback, work, name, elapsed())
-
-    callback.schedule.on_final_delta = at_final_delta
+    delta (``CurriculumCallback.on_final_delta``: once a run; a snapshot another run left there is replaced)."""
+    schedule = callback.schedule
+    schedule.on_stage_end = lambda stage: state.snapshot(model, callback, work, stage, elapsed())
+    schedule.on_final_delta = lambda stage: state.snapshot(
+        model, callback, work, stage + state.AT_FINAL_DELTA, elapsed()
+    )
 
 
 AIR_GOAL_COLUMN = 5

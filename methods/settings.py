@@ -325,7 +325,8 @@ class LeverSettings:
     cube 2, the gripper rests above the placed cube 1 with its action near zero, and the critics value staying,
     lifting and the policy's own action within 0.7 of each other on average; HER's penalty (``action_l2`` = 1 on
     the mean squared action, up to 1) is of the size of those differences, so where the critic is flat it
-    likely holds the actor at rest. None: off."""
+    likely holds the actor at rest. Where the last stage's delta never moves (a method without a curriculum, or
+    ``tatd_her_no_td``'s fixed 0.5 cm), it acts from that stage's start. None: off."""
     air_ramp: int = 0
     """A lever (not the paper's): a schedule of T's air targets, as eq. (1) is one of its threshold. Over the
     first ``air_ramp`` steps of T, cube 2's training targets are drawn at most a cap above the table that rises

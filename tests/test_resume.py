@@ -594,10 +594,36 @@ def test_stage_snapshots_keep_the_last_stage_s_state_where_delta_first_reaches_i
     on.train("T", Budget(300, 300), 1, on_checkpoint=lambda s, p, e: seen.append(e["delta"]), workdir=tmp_path / "on")
     assert seen == pytest.approx([0.005])
 
-    fixed = tmp_path / "fixed"
-    fixed_delta = {**TINY, "stages": ("T",), "stage_snapshots": True, "delta_start": 0.005}
-    make_her("tatd_her", fixed_delta).train("T", Budget(600, 300), 0, workdir=fixed)
-    assert sorted(p.name for p in (fixed / state.SNAPSHOTS).iterdir()) == ["T"]
+    fixed = tmp_path / "fixed"  # A1 then T at a fixed delta (tatd_her_no_td's shape): T starts at its final delta
+    fixed_delta = {**TINY, "stages": ("A1", "T"), "stage_snapshots": True, "delta_start": 0.005}
+    make_her("tatd_her", fixed_delta).train("T", Budget(600, 300, {"A1": 300, "T": 300}), 0, workdir=fixed)
+    assert sorted(p.name for p in (fixed / state.SNAPSHOTS).iterdir()) == ["A1", "T"]
+
+
+def test_the_final_delta_snapshot_is_the_first_descent_s_and_replaces_one_another_run_left(tmp_path: Path) -> None:
+    """Delta down to 0.5 cm (step 600), one rung back up at a failed 5 cm check (900), down again (1200): the
+    snapshot stays the first descent's; a fresh run in the same folder replaces a snapshot left there."""
+    rule = {**TINY, "stages": ("T",), "delta_rule": "evaluated", "delta_level": 0.5, "delta_rungs": 2}
+    rule |= {"delta_back_level": 0.5, "stage_snapshots": True}
+
+    def scores(step: int, policy: Any, extras: Any) -> dict[str, float]:
+        return {"success_delta_stage": 1.0, "success_5cm_stage": float(step != 900)}
+
+    other = tmp_path / "other"  # another run's state, saved at step 300, left as the snapshot
+    with pytest.raises(TrainingInterrupted):
+        make_her("tatd_her", TINY).train("T", Budget(600, 300), 1, on_checkpoint=sigterm_at(1, []), workdir=other)
+    work, seen = tmp_path / "t", list[float]()
+    kept = work / state.SNAPSHOTS / ("T" + state.AT_FINAL_DELTA)
+    shutil.copytree(state.state_dir(other), kept / state.STATE)
+    assert (state.saved_progress(kept) or {}).get("step") == 300
+
+    def scored(step: int, policy: Any, extras: Any) -> dict[str, float]:
+        seen.append(extras["delta"])
+        return scores(step, policy, extras)
+
+    make_her("tatd_her", rule).train("T", Budget(1500, 300), 0, on_checkpoint=scored, workdir=work)
+    assert seen == pytest.approx([0.05, 0.0275, 0.005, 0.0275, 0.005])
+    assert (state.saved_progress(kept) or {}).get("step") == 600
 
 
 def test_a_warm_start_that_keeps_delta_goes_on_from_the_source_s_rung_in_the_same_stage(tmp_path: Path) -> None:
