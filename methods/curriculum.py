@@ -75,6 +75,8 @@ class SuccessRule:
     hold_level: float | None = None
     """``"evaluation"`` only: on the last stage, the success at the first rung (D_k0) that moves delta off it,
     in place of ``level`` (None: ``level``)."""
+    hold_cycles: int = 0
+    """With ``hold_level``: it applies in the last stage's first this many cycles only (0: throughout)."""
 
 
 @dataclass(frozen=True)
@@ -133,6 +135,7 @@ class Curriculum:
                 signal,
                 settings.delta_back_level,
                 settings.delta_hold_level,
+                -(-settings.delta_hold_steps // cycle_steps),  # whole cycles, rounded up
             )
         return cls(
             [Stage(t, s, int(settings.anneal_fraction * s / cycle_steps)) for t, s in stage_steps.items()],
@@ -175,7 +178,7 @@ class Curriculum:
         """Take the runner's evaluation of the current stage: it may end the stage early, and under an
         ``"evaluation"`` success rule, its success at the current delta moves delta one rung down (or, with
         ``back_level``, its success at 5 cm below that level one rung back up; with ``hold_level``, the last
-        stage's first rung needs that level instead)."""
+        stage's first rung needs that level instead, in its first ``hold_cycles`` cycles where given)."""
         thr = self.converge_threshold
         if thr is not None and metrics and metrics.get("success_stage", 0.0) >= thr:
             self.converged = True
@@ -190,7 +193,8 @@ class Curriculum:
 
     def _level(self, rule: SuccessRule) -> float:
         """The evaluated success that moves delta one rung down from where it is now."""
-        if rule.hold_level is not None and self.rung == 0 and self.on_last_stage:
+        holding = not rule.hold_cycles or self.cycle < rule.hold_cycles
+        if rule.hold_level is not None and self.rung == 0 and self.on_last_stage and holding:
             return rule.hold_level
         return rule.level
 

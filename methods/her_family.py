@@ -50,6 +50,7 @@ class HerConfig(RunSettings, LeverSettings, DemoSettings, CurriculumSettings, Co
         "delta_window",
         "delta_back_level",
         "delta_hold_level",
+        "delta_hold_steps",
         "delta_final_train",
     )
     """Fields added after committed results (the run and lever settings, and the success rule): part of a

@@ -129,6 +129,12 @@ class CurriculumSettings:
     success of 0.5 (6.35M) and never passed 0.84 there, while seed 1 reached 0.96: a higher level holds T at
     the coarse reward until its gross skill is there. A step back (``delta_back_level``) to the first rung
     needs this level again to leave it."""
+    delta_hold_steps: int = 0
+    """With ``delta_hold_level``: the hold applies for the first this many env steps of the last stage only; after
+    them ``delta_level`` moves delta off its first rung (0: no limit). A T whose 5 cm success never reaches the
+    hold level would otherwise never train at a tighter delta: recipe v3's seed 0 never passed 0.84 at 5 cm,
+    and from a T held at 0.92-0.98 at 5 cm, ``t_precision``'s best arm took ~1.3M steps to 0.84-0.92 at 0.5 cm,
+    so within issue #18's 10M the hold must end by ~8.5M."""
     delta_final_train: float | None = None
     """A lever (not the paper's): on the curriculum's last stage (T), once delta stands at ``delta_end`` (its
     last rung, or the end of eq. (1)'s anneal), the training envs, reward and exploration use this tighter
@@ -158,6 +164,9 @@ class CurriculumSettings:
                 raise ValueError(
                     f"delta_final_train must lie below delta_end ({self.delta_end}), got {self.delta_final_train}"
                 )
+        checks.integers(self, 0, "delta_hold_steps")
+        if self.delta_hold_steps and self.delta_hold_level is None:
+            raise ValueError("delta_hold_steps limits delta_hold_level's hold: set delta_hold_level")
         for name in ("delta_back_level", "delta_hold_level"):  # the "evaluated" rule's optional levels
             if getattr(self, name) is not None:
                 checks.within(self, name, 0.0, 1.0, open_low=True)

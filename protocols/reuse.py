@@ -37,14 +37,16 @@ STAGE_BOUND: dict[str, Callable[[Mapping[str, Any], str], tuple[str, ...]]] = {
     "reward_delta": lambda config, task: ("T",),
     "reward_delta_final": lambda config, task: ("T",),
     "delta_hold_level": lambda config, task: run_stages(config.get("stages") or (), task)[-1:],
+    "delta_hold_steps": lambda config, task: run_stages(config.get("stages") or (), task)[-1:],
     "delta_final_train": lambda config, task: run_stages(config.get("stages") or (), task)[-1:],
     "action_l2_final": lambda config, task: run_stages(config.get("stages") or (), task)[-1:],
 }
 """Settings that act on some tasks only, each with the tasks it acts on under a trial's config and task (the
 reset levers draw only on their own tasks' resets; ``twin_delta``, ``reward_delta`` and ``reward_delta_final``
-change T's critic targets and rewards only; ``delta_hold_level``, ``delta_final_train`` and ``action_l2_final``
-act on the last stage the trial trains, its task; ``hold_air`` acts where a target is in the air: T, and A2 with
-``air_target``). Every other setting counts as acting on every stage."""
+change T's critic targets and rewards only; ``delta_hold_level`` (with ``delta_hold_steps``),
+``delta_final_train`` and ``action_l2_final`` act on the last stage the trial trains, its task; ``hold_air`` acts
+where a target is in the air: T, and A2 with ``air_target``). Every other setting counts as acting on every
+stage."""
 
 
 def differing(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:

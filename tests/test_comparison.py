@@ -61,7 +61,7 @@ def test_no_two_methods_of_a_shipped_protocol_are_the_same_experiment(path: Path
         assert trials[a].config != trials[b].config, f"{a} and {b} resolve to the same config"
     if "tatd_her" in trials and "tatd_her_no_tatd" in trials:  # w/o TATD = TATD-HER's settings, no curriculum
         curriculum = {"stages", "delta_start", "delta_end", "delta_rule", "delta_level", "delta_rungs"}
-        curriculum |= {"delta_window", "delta_back_level", "delta_hold_level", "delta_final_train"}
+        curriculum |= {"delta_window", "delta_back_level", "delta_hold_level", "delta_hold_steps", "delta_final_train"}
         curriculum |= {"explore_delta", "smooth_delta", "twin_delta", "action_l2_final"}  # what follows delta
         curriculum |= {"reward_delta", "reward_delta_final"}
         curriculum |= {"stage_snapshots"}  # what a run keeps of its stages, not how it learns

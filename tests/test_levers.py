@@ -342,6 +342,7 @@ SET_ONLY_DEFAULTS = {
     "delta_hold_level": None,
     "delta_final_train": None,
     "action_l2_final": None,
+    "delta_hold_steps": 0,
 }
 """A SET_ONLY field at its default is left out of a trial's settings and id: changing the default would
 silently change what every committed trial that left it unset means. Add new fields here; never edit one."""
@@ -534,6 +535,20 @@ def test_delta_hold_level_reaches_the_curriculum_through_the_method() -> None:
         lambda step: {"success_stage": 0.0, "success_delta_stage": 1.0 if step >= 450 else 0.6},
     )
     assert calls == pytest.approx([1.0, 1.0, 1.0, 0.75, 0.5])
+
+
+@pytest.mark.parametrize(
+    ("steps", "expected"), [(0, [1.0] * 5), (300, [1.0, 1.0, 1.0, 0.75, 0.5]), (150, [1.0, 1.0, 0.75, 0.5, 0.5])]
+)
+def test_delta_hold_steps_ends_the_hold_after_that_many_steps_of_the_last_stage(steps: int, expected: list) -> None:
+    """Through the method, 150-step cycles, the stage scoring 0.6 at every checkpoint: under a hold level of 0.9
+    delta never leaves its first rung; with the hold limited to 300 (150) steps, the checkpoints in the first two
+    cycles (one) hold, the later ones move delta at ``delta_level``; the limit is refused without a hold level."""
+    scores = {"success_stage": 0.0, "success_delta_stage": 0.6}
+    calls = checkpoint_deltas({"delta_hold_level": 0.9, "delta_hold_steps": steps}, lambda step: scores)
+    assert calls == pytest.approx(expected)
+    with pytest.raises(ValueError, match="delta_hold_steps limits delta_hold_level's hold"):
+        methods.HerConfig(delta_rule="evaluated", delta_hold_steps=300)
 
 
 def test_delta_final_train_reaches_the_curriculum_through_the_method() -> None:

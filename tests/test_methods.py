@@ -274,6 +274,7 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "delta_window": [0, -4],
         "delta_back_level": [0.0, 1.5, 0.5],  # 0.5: under the default "linear" rule
         "delta_hold_level": [0.0, 1.5, 0.9],  # 0.9: under the default "linear" rule
+        "delta_hold_steps": [-1, 0.5, 300],  # 300: without delta_hold_level
         "delta_final_train": [0.0, -0.001, 0.005],  # 0.005: not below delta_end's default
         "stage_shares": [[1.0, 2.0], [0.0], [-1.0]],  # [1.0, 2.0]: two shares for one stage
         "converge_threshold": [0.0, 1.5],

@@ -107,6 +107,8 @@ def test_shared_stages_end_where_a_differing_setting_first_acts() -> None:
     assert shared_stages({**on_a2, "config": {**on_a2["config"], "delta_hold_level": None}}, on_a2)[0] == ["A1"]
     margin = {**base, "config": {**base["config"], "delta_final_train": 0.003}}  # the last stage only, as the hold
     assert shared_stages(base, margin) == (["A1", "A2"], ["delta_final_train"])
+    capped = {**hold, "config": {**hold["config"], "delta_hold_steps": 2_000_000}}  # the hold's limit, as the hold
+    assert shared_stages(hold, capped) == (["A1", "A2"], ["delta_hold_steps"])
     quiet = {**base, "config": {**base["config"], "action_l2_final": 0.1}}  # the actor's penalty on the last stage
     assert shared_stages(base, quiet) == (["A1", "A2"], ["action_l2_final"])
     held_a2 = {**base, "config": {**base["config"], "air_target": 0.5, "hold_air": 0.5}}
