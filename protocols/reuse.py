@@ -49,9 +49,17 @@ where a target is in the air: T, and A2 with ``air_target``). Every other settin
 stage."""
 
 
+def _by_registry_name(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """``settings`` with the method named as the registry names it: an arm's label (``Trial.base``) trains nothing."""
+    out = {k: v for k, v in settings.items() if k != "base"}
+    out["method"] = settings.get("base") or settings.get("method")
+    return out
+
+
 def differing(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     """The names in which two trials' ``settings`` differ: a config field by its name, anything else (seed,
-    budget, evaluation, method) by its key."""
+    budget, evaluation, the registry's method; not an arm's label) by its key."""
+    old, new = _by_registry_name(old), _by_registry_name(new)
     names = [k for k in sorted(set(old) | set(new)) if k != "config" and old.get(k) != new.get(k)]
     old_config, new_config = old.get("config", {}), new.get("config", {})
     names += [k for k in sorted(set(old_config) | set(new_config)) if old_config.get(k) != new_config.get(k)]
@@ -136,9 +144,12 @@ def _link_or_copy(src: str, dst: str) -> None:
         shutil.copy2(src, dst)
 
 
-def plans(trials: Sequence[Trial], out: Path, reuse: Path) -> tuple[list[Trial], list[tuple[Trial, dict[str, Any]]]]:
+def plans(
+    trials: Sequence[Trial], out: Path, reuse: Path, method: str | None = None
+) -> tuple[list[Trial], list[tuple[Trial, dict[str, Any]]]]:
     """The trials of ``trials`` that have begun in ``out`` and saved a state (they go on from it), and
-    :func:`plan` from ``reuse/METHOD/seed-S`` for each of the others, all checked before any is applied.
+    :func:`plan` from ``reuse/METHOD/seed-S`` for each of the others (``METHOD``: ``method``, else the trial's own
+    label; arms of one protocol can go on from one trial), all checked before any is applied.
 
     :raises ValueError: when ``reuse`` is no folder, a trial's folder holds another trial, or a plan fails.
     """
@@ -154,7 +165,8 @@ def plans(trials: Sequence[Trial], out: Path, reuse: Path) -> tuple[list[Trial],
             if state.saved_progress(folder / WORK) is not None:
                 begun.append(trial)
                 continue
-        planned.append((trial, plan(trial, reuse / trial.relpath)))
+        source = reuse / method / f"seed-{trial.seed}" if method else reuse / trial.relpath
+        planned.append((trial, plan(trial, source)))
     return begun, planned
 
 
@@ -164,13 +176,14 @@ def reuse_all(
     reuse: Path,
     identity: Callable[[Trial], Mapping[str, Any]],
     write: bool,
+    method: str | None = None,
 ) -> list[str]:
-    """:func:`plans` for ``trials`` (those to run); with ``write``, :func:`apply` each plan. Returns one line per
-    trial.
+    """:func:`plans` for ``trials`` (those to run; ``method``: the source trials' label, as there); with ``write``,
+    :func:`apply` each plan. Returns one line per trial.
 
     :raises ValueError: when ``reuse`` is no folder, a trial's folder holds another trial, or a plan fails.
     """
-    begun, planned = plans(trials, out, reuse)
+    begun, planned = plans(trials, out, reuse, method)
     lines = [f"reuse: {t.method} seed {t.seed} has begun here and goes on from its own state" for t in begun]
     for trial, reused in planned:
         if write:

@@ -123,6 +123,12 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
         help="start each curriculum trial from STORE's trial of the same method and seed, at its last stage "
         "snapshot before the stages where their settings differ (protocols.reuse; local backend)",
     )
+    run.add_argument(
+        "--reuse-method",
+        metavar="METHOD",
+        help="with --reuse: every trial goes on from STORE's METHOD trial of its seed, not its own method's "
+        "(arms of one protocol from one trial's snapshots)",
+    )
     run.add_argument("--dry-run", action="store_true", help="validate, list trials and cost, run nothing")
     run.add_argument(
         "--yes",
@@ -275,12 +281,14 @@ def reused(todo: Sequence[Trial], out: Path, args: argparse.Namespace, write: bo
     """``--reuse STORE`` (``protocols.reuse``): the trials' plans, applied with ``write``; one line each."""
     source: Path | None = getattr(args, "reuse", None)  # `tatd train` has no --reuse
     if source is None:
+        if getattr(args, "reuse_method", None):
+            raise ValueError("--reuse-method: names the trial of --reuse STORE to go on from: give --reuse")
         return []
     if args.backend != "local":
         raise ValueError("--reuse: local backend only (a Ray trial starts in a scratch folder on its node)")
     from protocols import reuse, runner
 
-    return reuse.reuse_all(todo, out, source, runner.identity, write=write)
+    return reuse.reuse_all(todo, out, source, runner.identity, write=write, method=args.reuse_method)
 
 
 def begun_at(todo: Sequence[Trial], out: Path, args: argparse.Namespace) -> dict[str, int]:
@@ -301,7 +309,8 @@ def begun_at(todo: Sequence[Trial], out: Path, args: argparse.Namespace) -> dict
             steps[trial.id] = saved["step"]
     source: Path | None = getattr(args, "reuse", None)  # `tatd train` has no --reuse
     if source is not None and args.backend == "local":
-        steps.update((trial.id, int(plan["step"])) for trial, plan in reuse.plans(todo, out, source)[1])
+        planned = reuse.plans(todo, out, source, args.reuse_method)[1]
+        steps.update((trial.id, int(plan["step"])) for trial, plan in planned)
     return steps
 
 

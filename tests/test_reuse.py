@@ -71,6 +71,32 @@ def test_a_trial_that_differs_in_t_levers_goes_on_from_the_a2_snapshot_it_would_
     assert {name: (trial / name).read_bytes() for name in kept} == kept
 
 
+def test_arms_of_one_protocol_go_on_from_one_trial_s_snapshot_with_reuse_method(tmp_path: Path) -> None:
+    """Two arms (labels of tatd_her) that differ from the source only on T go on from its A2 snapshot with
+    ``--reuse-method tatd_her``; without it each looks for a trial of its own label and none is there (exit 2,
+    nothing written), and ``--reuse-method`` without ``--reuse`` is refused."""
+    old, new = tmp_path / "old", tmp_path / "new"
+    assert cli.main(["run", str(protocol(tmp_path, "p")), "--out", str(old), "--workers", "1", "--yes"]) == 0
+    tiny = "\n".join(f"{k} = {v}" for k, v in TINY.items())
+    common = f'method = "tatd_her"\n{tiny}\nstages = ["A1", "A2", "T"]\nstage_snapshots = true\n'
+    arms = tmp_path / "arms.toml"
+    arms.write_text(
+        'name = "arms"\ntask = "T"\nseeds = [0]\n[budget]\ntotal_steps = 1200\n'
+        "stage_steps = { A1 = 600, A2 = 300, T = 300 }\n[eval]\ninterval = 300\nepisodes = 1\n"
+        f"[methods.grasped]\n{common}grasped_start = 0.5\n[methods.ramp]\n{common}air_ramp = 600\n"
+    )
+    run = ["run", str(arms), "--out", str(new), "--workers", "1", "--yes", "--reuse", str(old)]
+    assert cli.main(run) == 2 and not new.exists()  # no old/grasped, no old/ramp
+    assert cli.main([*run[:-2], "--reuse-method", "tatd_her"]) == 2 and not new.exists()
+    assert cli.main([*run, "--reuse-method", "tatd_her"]) == 0
+    source = rows(old / "tatd_her/seed-0")[:3]
+    for arm, lever in (("grasped", "grasped_start"), ("ramp", "air_ramp")):
+        record = store.read_json(new / arm / "seed-0" / store.TRIAL_FILE) or {}
+        reused = record["reused"]
+        assert record["status"] == "done" and (reused["stage"], reused["differs_in"]) == ("A2", [lever])
+        assert rows(new / arm / "seed-0")[:3] == source
+
+
 def test_reuse_is_refused_in_one_line_with_nothing_written_where_a_difference_acts_early(tmp_path: Path) -> None:
     old = tmp_path / "old"
     assert cli.main(["run", str(protocol(tmp_path, "p")), "--out", str(old), "--workers", "1", "--yes"]) == 0
@@ -88,6 +114,9 @@ def test_shared_stages_end_where_a_differing_setting_first_acts() -> None:
     base: dict[str, Any] = {"seed": 0, "config": {"stages": ["A1", "A2", "T"], "air_target": 0.0}}
     grasped = {**base, "config": {**base["config"], "grasped_start": 0.5}}
     assert shared_stages(base, grasped) == (["A1", "A2"], ["grasped_start"])
+    arm = {**grasped, "method": "grasped", "base": "tatd_her"}  # an arm's label trains nothing; its method does
+    assert shared_stages({**base, "method": "tatd_her"}, arm) == (["A1", "A2"], ["grasped_start"])
+    assert shared_stages({**base, "method": "her"}, arm)[0] == []
     ramp = {**base, "config": {**base["config"], "air_ramp": 1000, "air_ramp_start": 0.2}}
     assert shared_stages(base, ramp) == (["A1", "A2"], ["air_ramp", "air_ramp_start"])
     twin = {**base, "config": {**base["config"], "twin_delta": True}}  # T's critic targets only
