@@ -134,7 +134,8 @@ class CurriculumSettings:
     them ``delta_level`` moves delta off its first rung (0: no limit). A T whose 5 cm success never reaches the
     hold level would otherwise never train at a tighter delta: recipe v3's seed 0 never passed 0.84 at 5 cm,
     and from a T held at 0.92-0.98 at 5 cm, ``t_precision``'s best arm took ~1.3M steps to 0.84-0.92 at 0.5 cm,
-    so within issue #18's 10M the hold must end by ~8.5M."""
+    so within issue #18's 10M the hold must end by ~8.5M. The steps count from the stage's start in this run: a
+    warm start (``init_from``, even with ``init_keeps_delta``) begins its stage's count afresh."""
     delta_final_train: float | None = None
     """A lever (not the paper's): on the curriculum's last stage (T), once delta stands at ``delta_end`` (its
     last rung, or the end of eq. (1)'s anneal), the training envs, reward and exploration use this tighter
