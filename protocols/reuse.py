@@ -8,6 +8,9 @@ where they cannot act. So the new trial can go on from the old one's snapshot of
 as from a saved state of its own: the snapshot is linked into its ``work/state``, its evaluation rows up to
 the snapshot's step are copied, and its ``trial.json`` says where they came from (``reused``). The runner
 then resumes it like any stopped trial (fresh episodes from the saved random state, as every resume).
+Levers that act on the last stage only once its delta is down to ``delta_end`` (:data:`FINAL_DELTA_BOUND`) leave
+that stage alike up to there too, so a trial differing only in them goes on from the last stage's final-delta
+snapshot (``stages/T-final_delta``) where the source kept one, and its curve is the source's up to that step.
 Written by hand: no library keys a training state by the settings that act up to a stage.
 """
 
@@ -49,6 +52,11 @@ where a target is in the air: T, and A2 with ``air_target``). Every other settin
 stage."""
 
 
+FINAL_DELTA_BOUND = ("delta_final_train", "action_l2_final")
+"""Of :data:`STAGE_BOUND`'s settings, those that act on the last stage only from the cycle its delta first comes
+down to ``delta_end`` (``Curriculum.at_final_delta``), where ``stage_snapshots`` keeps a state."""
+
+
 def _by_registry_name(settings: Mapping[str, Any]) -> dict[str, Any]:
     """``settings`` with the method named as the registry names it: an arm's label (``Trial.base``) trains nothing."""
     out = {k: v for k, v in settings.items() if k != "base"}
@@ -68,8 +76,9 @@ def differing(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
 
 def shared_stages(old: Mapping[str, Any], new: Mapping[str, Any]) -> tuple[list[str], list[str]]:
     """The stages (in order) that two trials' ``settings`` train alike, and the names they differ in: the
-    stages before the first one that a differing setting acts on, under either trial's config. Empty when
-    any difference acts on every stage, or the stages themselves differ."""
+    stages before the first one that a differing setting acts on, under either trial's config, and where every
+    difference is :data:`FINAL_DELTA_BOUND`, the last stage up to its final delta (its snapshot's name,
+    ``T-final_delta``). Empty when any difference acts on every stage, or the stages themselves differ."""
     names = differing(old, new)
     configs = (old.get("config", {}), new.get("config", {}))
     if any(name not in STAGE_BOUND for name in names):
@@ -78,6 +87,8 @@ def shared_stages(old: Mapping[str, Any], new: Mapping[str, Any]) -> tuple[list[
     acting = {t for name in names for config, task in trained for t in STAGE_BOUND[name](config, task)}
     stages = list(configs[1].get("stages") or ())
     first = next((i for i, stage in enumerate(stages) if stage in acting), len(stages))
+    if names and first == len(stages) - 1 and all(name in FINAL_DELTA_BOUND for name in names):
+        return [*stages[:first], stages[first] + state.AT_FINAL_DELTA], names  # alike up to its final delta
     return stages[:first], names
 
 

@@ -97,6 +97,35 @@ def test_arms_of_one_protocol_go_on_from_one_trial_s_snapshot_with_reuse_method(
         assert rows(new / arm / "seed-0")[:3] == source
 
 
+def test_a_trial_that_differs_only_at_t_s_final_delta_goes_on_from_that_snapshot(tmp_path: Path) -> None:
+    """T's delta 1 m -> 0.5 m in two rungs that the runner's evaluation passes at once (every cube lies within
+    0.75 m of its target): the source keeps T's state where it first trains at 0.5 m (step 1200), and a trial
+    that differs in ``action_l2_final`` alone goes on from there, its rows to 1200 the source's."""
+    tiny = "\n".join(f"{k} = {v}" for k, v in TINY.items())
+
+    def arms(extra: str) -> Path:
+        path = tmp_path / "final.toml"
+        path.write_text(
+            'name = "final"\ntask = "T"\nseeds = [0]\n[budget]\ntotal_steps = 1500\n'
+            "stage_steps = { A1 = 300, A2 = 300, T = 900 }\n[eval]\ninterval = 300\nepisodes = 1\n"
+            f'[methods.tatd_her]\n{tiny}\nstages = ["A1", "A2", "T"]\nstage_snapshots = true\n'
+            'delta_rule = "evaluated"\ndelta_start = 1.0\ndelta_end = 0.5\ndelta_rungs = 2\ndelta_level = 0.5\n'
+            f"{extra}"
+        )
+        return path
+
+    old, new = tmp_path / "old", tmp_path / "new"
+    assert cli.main(["run", str(arms("")), "--out", str(old), "--workers", "1", "--yes"]) == 0
+    source = rows(old / "tatd_her/seed-0")
+    assert [(r["stage"], float(r["delta"])) for r in source][-3:] == [("T", 1.0), ("T", 0.75), ("T", 0.5)]
+    assert sorted(p.name for p in (old / "tatd_her/seed-0/work/stages").iterdir()) == ["A1", "A2", "T", "T-final_delta"]
+    quiet = arms("action_l2_final = 0.1\n")
+    assert cli.main(["run", str(quiet), "--out", str(new), "--workers", "1", "--yes", "--reuse", str(old)]) == 0
+    record = store.read_json(new / "tatd_her/seed-0" / store.TRIAL_FILE) or {}
+    assert (record["reused"]["stage"], record["reused"]["step"]) == ("T-final_delta", 1200)
+    assert record["status"] == "done" and rows(new / "tatd_her/seed-0")[:4] == source[:4]
+
+
 def test_reuse_is_refused_in_one_line_with_nothing_written_where_a_difference_acts_early(tmp_path: Path) -> None:
     old = tmp_path / "old"
     assert cli.main(["run", str(protocol(tmp_path, "p")), "--out", str(old), "--workers", "1", "--yes"]) == 0
@@ -135,11 +164,17 @@ def test_shared_stages_end_where_a_differing_setting_first_acts() -> None:
     on_a2 = {**hold, "task": "A2"}  # a trial on A2 trains A1, A2: its last stage, where the hold acts, is A2
     assert shared_stages({**on_a2, "config": {**on_a2["config"], "delta_hold_level": None}}, on_a2)[0] == ["A1"]
     margin = {**base, "config": {**base["config"], "delta_final_train": 0.003}}  # the last stage only, as the hold
-    assert shared_stages(base, margin) == (["A1", "A2"], ["delta_final_train"])
+    assert shared_stages(base, margin) == (["A1", "A2", "T-final_delta"], ["delta_final_train"])  # up to T's last delta
     capped = {**hold, "config": {**hold["config"], "delta_hold_steps": 2_000_000}}  # the hold's limit, as the hold
     assert shared_stages(hold, capped) == (["A1", "A2"], ["delta_hold_steps"])
     quiet = {**base, "config": {**base["config"], "action_l2_final": 0.1}}  # the actor's penalty on the last stage
-    assert shared_stages(base, quiet) == (["A1", "A2"], ["action_l2_final"])
+    assert shared_stages(base, quiet) == (["A1", "A2", "T-final_delta"], ["action_l2_final"])
+    assert (
+        shared_stages(margin, {**margin, "config": {**margin["config"], "action_l2_final": 0.1}})[0][-1]
+        == "T-final_delta"
+    )
+    mixed = {**margin, "config": {**margin["config"], "grasped_start": 0.5}}  # with one that acts from T's start
+    assert shared_stages(base, mixed)[0] == ["A1", "A2"]
     held_a2 = {**base, "config": {**base["config"], "air_target": 0.5, "hold_air": 0.5}}
     assert shared_stages(grasped, held_a2)[0] == ["A1"]  # air_target acts on A2, and hold_air with it
     assert shared_stages(base, {**base, "config": {**base["config"], "relabel": "per_cube"}})[0] == []
