@@ -82,8 +82,8 @@ class CurriculumCallback(BaseCallback):
         """Called with the last stage's task at the start of a cycle where its delta has just come down to the
         curriculum's last value (``Curriculum.at_final_delta``; once a run, at its first descent: not again after a
         step back up, not at a (re)start that finds it there, nor on a stage that starts there: a fixed delta, or
-        no anneal), at the
-        same whole-state point as ``on_stage_end``: e.g. to keep a state to start lever arms at that delta from."""
+        no anneal), at the same whole-state point as ``on_stage_end``: e.g. to keep a state to start lever arms at
+        that delta from."""
         self._final = False
         """Whether the curriculum stood at its final delta at the last cycle start."""
         self.final_kept = False
