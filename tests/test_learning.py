@@ -1,5 +1,6 @@
 """Learning tests (SB3's third test kind): a method passes a success threshold. Marked ``expensive``:
-deselected by ``make test``, run with ``make test-expensive`` (minutes on 2 cores)."""
+deselected by ``make test``, run with ``make test-expensive`` (FetchReach ~2 min, TATD-HER on A1 ~26 min
+on idle cores)."""
 
 from __future__ import annotations
 
