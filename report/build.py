@@ -256,7 +256,7 @@ def build(root: Path, reps: int = REPS, with_filmstrip: bool = True, reference: 
     methods = [str(m) for m in trials["method"].cat.categories]
     table, aggs, _improvement, scores = summary_table(trials, evals, methods, reps)
     configs = {str(m): dict(trials[trials["method"] == m]["config"].iloc[0] or {}) for m in methods}
-    claims = check_claims(aggs, _improvement, configs, REFERENCE)
+    claims = check_claims(aggs, _improvement, configs, REFERENCE, compared=methods)
     report = Report(root, methods, table, claims, banners(trials), provenance_table(trials))
     outside_notes, outside_banners = outside_methods(trials)
     report.notes += outside_notes

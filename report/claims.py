@@ -3,7 +3,7 @@ checkable (a method it needs has no finished trial)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,25 +36,33 @@ def check_claims(
     improvement: Mapping[str, Estimate],
     configs: Mapping[str, Mapping[str, Any]],
     reference: str = "tatd_her",
+    compared: Sequence[str] = (),
 ) -> list[Claim]:
     """Check the three claims of the paper's Fig. 1(d) paragraph.
 
     :param aggregates: per method, mean and IQM of final success (finished trials).
     :param improvement: P(reference > method) per other method.
     :param configs: resolved config of each method (to check that the reference uses no demonstrations).
+    :param compared: every method of the store, finished or not: "the best among the compared methods" is not
+        checkable while one of them has no finished trial (default: the methods of ``aggregates``).
     """
     return [
-        _best(aggregates, improvement, reference),
+        _best(aggregates, improvement, reference, compared),
         _ablations(aggregates, reference),
         _no_demos(aggregates, configs, reference),
     ]
 
 
-def _best(aggregates: Mapping[str, Aggregate], improvement: Mapping[str, Estimate], ref: str) -> Claim:
+def _best(
+    aggregates: Mapping[str, Aggregate], improvement: Mapping[str, Estimate], ref: str, compared: Sequence[str]
+) -> Claim:
     text = "TATD-HER shows the best performance among the compared methods"
     others = [m for m in aggregates if m != ref]
     if ref not in aggregates or not others:
         return Claim(text, "not checkable", f"needs finished trials of {ref} and at least one other method")
+    unfinished = [m for m in compared if m not in aggregates]
+    if unfinished:
+        return Claim(text, "not checkable", f"no finished trial of {', '.join(unfinished)} yet")
     mine = aggregates[ref].iqm.value
     best_other = max(others, key=lambda m: aggregates[m].iqm.value)
     weakest = min(others, key=lambda m: improvement[m].value if m in improvement else 0.0)

@@ -108,6 +108,9 @@ def test_claims() -> None:
     demos = check_claims(good, p, {"tatd_her": {"demos": 10}, "overcoming": {"demos": 100}})[2]
     assert demos.status == "not reproduced" and "10 demonstrations" in demos.evidence
     assert [c.status for c in check_claims({"tatd_her": agg(0.9)}, {}, {})] == ["not checkable"] * 3
+    unfinished = check_claims(good, p, configs, compared=[*good, "her"])  # a compared method still running
+    assert [c.status for c in unfinished] == ["not checkable", "reproduced", "reproduced"]
+    assert "her" in unfinished[0].evidence
 
 
 # --- the report -------------------------------------------------------------------------------------
