@@ -4,7 +4,6 @@ on idle cores)."""
 
 from __future__ import annotations
 
-import json
 import tomllib
 from pathlib import Path
 
@@ -13,8 +12,10 @@ import pytest
 
 import methods
 from methods.base import Budget
-from protocols.cli import main
 from protocols.evaluation import evaluate
+from protocols.runner import RunOptions, run
+from protocols.spec import parse_protocol, registry_checker
+from protocols.trials import expand
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,30 +38,20 @@ def test_tatd_her_with_the_recipe_learns_a1(tmp_path: Path) -> None:
     """TATD-HER at ``paper_recipe``'s settings, run by the protocol runner on A1 alone, places cube 1 within 5 cm
     in a quarter of the runner's A1 episodes by 800k steps: the curriculum, the sampler's levers, the two-cube
     env and the evaluation learn together (the recipe's three seeds scored 0.44 or more there)."""
-    recipe = tomllib.loads((ROOT / "protocols" / "paper_recipe.toml").read_text())
-    settings = {**recipe["shared"], **recipe["methods"]["tatd_her"], "stages": ["A1"], "stage_snapshots": False}
-    protocol = tmp_path / "a1.toml"
-    protocol.write_text(
-        "\n".join(
-            [
-                'name = "a1_learning"',
-                'task = "A1"',
-                "seeds = [0]",
-                "[budget]",
-                f"total_steps = {A1_STEPS}",
-                "[eval]",
-                "interval = 100_000",
-                "episodes = 50",
-                'task = "A1"',
-                "delta = 0.005",
-                "seed = 10000",
-                "[methods.tatd_her]",
-                *(f"{key} = {json.dumps(value)}" for key, value in settings.items()),
-            ]
-        )
-    )
+    path = ROOT / "protocols" / "paper_recipe.toml"
+    recipe = tomllib.loads(path.read_text())  # its own [shared] table, merged by the protocol parser as in a run
+    tatd_her = {**recipe["methods"]["tatd_her"], "stages": ["A1"], "stage_snapshots": False}
+    raw = {
+        **recipe,
+        "task": "A1",
+        "seeds": [0],
+        "budget": {"total_steps": A1_STEPS},
+        "eval": {**recipe["eval"], "interval": 100_000, "task": "A1"},
+        "methods": {"tatd_her": tatd_her},
+    }
     out = tmp_path / "store"
-    assert main(["run", str(protocol), "--out", str(out), "--workers", "1", "--yes"]) == 0
+    summary = run(expand(parse_protocol(raw, path, registry_checker())), RunOptions(out=out))
+    assert len(summary.done) == 1 and not summary.failed
     last = pd.read_csv(out / "tatd_her" / "seed-0" / "evals.csv").iloc[-1]
     assert last["step"] >= A1_STEPS
     assert last["success_5cm"] >= 0.25, last.to_dict()
