@@ -92,12 +92,14 @@ def shared_stages(old: Mapping[str, Any], new: Mapping[str, Any]) -> tuple[list[
     return stages[:first], names
 
 
-def plan(trial: Trial, source: Path) -> dict[str, Any]:
+def plan(trial: Trial, source: Path, at: str | None = None) -> dict[str, Any]:
     """What :func:`apply` would reuse for ``trial`` from the trial folder ``source`` (``STORE/METHOD/seed-S``):
-    its ``reused`` record (the source's folder, id, commit, stage, step, and the settings they differ in).
+    its ``reused`` record (the source's folder, id, commit, stage, step, and the settings they differ in). The
+    snapshot is the last one the source kept of the stages the two train alike, or with ``at`` that stage's.
 
     :raises ValueError: (one line) when ``source`` holds no trial, or one whose snapshots this trial cannot
-        go on from.
+        go on from, or ``at`` names a stage they do not train alike or whose snapshot the source has not kept
+        (yet: a source still training reaches it later).
     """
     record = store.read_json(source / store.TRIAL_FILE)
     if not record or "settings" not in record:
@@ -111,6 +113,18 @@ def plan(trial: Trial, source: Path) -> dict[str, Any]:
         )
     snapshots = source / WORK / state.SNAPSHOTS
     kept = [s for s in stages if state.saved_progress(snapshots / s) is not None]
+    if at is not None:
+        if at not in stages:
+            raise ValueError(
+                f"--reuse-at: {trial.method} seed {trial.seed}: {at} is not a stage it trains as {source} "
+                f"(those: {', '.join(stages)})"
+            )
+        if at not in kept:
+            raise ValueError(
+                f"--reuse-at: {trial.method} seed {trial.seed}: {source} has no {at} snapshot (yet; it kept "
+                f"{', '.join(kept) or 'none'})"
+            )
+        kept = kept[: kept.index(at) + 1]
     if not kept:
         raise ValueError(
             f"--reuse: {trial.method} seed {trial.seed}: {source} kept no snapshot of {', '.join(stages)} "
@@ -156,11 +170,12 @@ def _link_or_copy(src: str, dst: str) -> None:
 
 
 def plans(
-    trials: Sequence[Trial], out: Path, reuse: Path, method: str | None = None
+    trials: Sequence[Trial], out: Path, reuse: Path, method: str | None = None, at: str | None = None
 ) -> tuple[list[Trial], list[tuple[Trial, dict[str, Any]]]]:
     """The trials of ``trials`` that have begun in ``out`` and saved a state (they go on from it), and
-    :func:`plan` from ``reuse/METHOD/seed-S`` for each of the others (``METHOD``: ``method``, else the trial's own
-    label; arms of one protocol can go on from one trial), all checked before any is applied.
+    :func:`plan` from ``reuse/METHOD/seed-S`` (at stage ``at``, where given) for each of the others (``METHOD``:
+    ``method``, else the trial's own label; arms of one protocol can go on from one trial), all checked before
+    any is applied.
 
     :raises ValueError: when ``reuse`` is no folder, a trial's folder holds another trial, or a plan fails.
     """
@@ -177,7 +192,7 @@ def plans(
                 begun.append(trial)
                 continue
         source = reuse / method / f"seed-{trial.seed}" if method else reuse / trial.relpath
-        planned.append((trial, plan(trial, source)))
+        planned.append((trial, plan(trial, source, at)))
     return begun, planned
 
 
@@ -188,13 +203,14 @@ def reuse_all(
     identity: Callable[[Trial], Mapping[str, Any]],
     write: bool,
     method: str | None = None,
+    at: str | None = None,
 ) -> list[str]:
-    """:func:`plans` for ``trials`` (those to run; ``method``: the source trials' label, as there); with ``write``,
+    """:func:`plans` for ``trials`` (those to run; ``method``, ``at``: as there); with ``write``,
     :func:`apply` each plan. Returns one line per trial.
 
     :raises ValueError: when ``reuse`` is no folder, a trial's folder holds another trial, or a plan fails.
     """
-    begun, planned = plans(trials, out, reuse, method)
+    begun, planned = plans(trials, out, reuse, method, at)
     lines = [f"reuse: {t.method} seed {t.seed} has begun here and goes on from its own state" for t in begun]
     for trial, reused in planned:
         if write:

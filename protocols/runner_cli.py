@@ -129,6 +129,13 @@ def add_parsers(sub: argparse._SubParsersAction, bench: argparse._SubParsersActi
         help="with --reuse: every trial goes on from STORE's METHOD trial of its seed, not its own method's "
         "(arms of one protocol from one trial's snapshots)",
     )
+    run.add_argument(
+        "--reuse-at",
+        metavar="STAGE",
+        help="with --reuse: go on from STORE's snapshot of STAGE (e.g. A2, T-final_delta) and refuse where it has "
+        "none yet, instead of from its last snapshot of the stages the trials share (which, while the source "
+        "still trains, may be an earlier one)",
+    )
     run.add_argument("--dry-run", action="store_true", help="validate, list trials and cost, run nothing")
     run.add_argument(
         "--yes",
@@ -281,14 +288,15 @@ def reused(todo: Sequence[Trial], out: Path, args: argparse.Namespace, write: bo
     """``--reuse STORE`` (``protocols.reuse``): the trials' plans, applied with ``write``; one line each."""
     source: Path | None = getattr(args, "reuse", None)  # `tatd train` has no --reuse
     if source is None:
-        if getattr(args, "reuse_method", None):
-            raise ValueError("--reuse-method: names the trial of --reuse STORE to go on from: give --reuse")
+        for flag in ("reuse_method", "reuse_at"):
+            if getattr(args, flag, None):
+                raise ValueError(f"--{flag.replace('_', '-')}: says how to go on from --reuse STORE: give --reuse")
         return []
     if args.backend != "local":
         raise ValueError("--reuse: local backend only (a Ray trial starts in a scratch folder on its node)")
     from protocols import reuse, runner
 
-    return reuse.reuse_all(todo, out, source, runner.identity, write=write, method=args.reuse_method)
+    return reuse.reuse_all(todo, out, source, runner.identity, write=write, method=args.reuse_method, at=args.reuse_at)
 
 
 def begun_at(todo: Sequence[Trial], out: Path, args: argparse.Namespace) -> dict[str, int]:
@@ -309,7 +317,7 @@ def begun_at(todo: Sequence[Trial], out: Path, args: argparse.Namespace) -> dict
             steps[trial.id] = saved["step"]
     source: Path | None = getattr(args, "reuse", None)  # `tatd train` has no --reuse
     if source is not None and args.backend == "local":
-        planned = reuse.plans(todo, out, source, args.reuse_method)[1]
+        planned = reuse.plans(todo, out, source, args.reuse_method, args.reuse_at)[1]
         steps.update((trial.id, int(plan["step"])) for trial, plan in planned)
     return steps
 

@@ -3,6 +3,7 @@ settings cannot differ (``protocols.reuse``), and only there."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +96,42 @@ def test_arms_of_one_protocol_go_on_from_one_trial_s_snapshot_with_reuse_method(
         reused = record["reused"]
         assert record["status"] == "done" and (reused["stage"], reused["differs_in"]) == ("A2", [lever])
         assert rows(new / arm / "seed-0")[:3] == source
+
+
+def test_reuse_at_names_the_snapshot_and_refuses_one_the_source_has_not_kept_yet(tmp_path: Path) -> None:
+    """A source still training (its A2 and T snapshots not yet written): plain ``--reuse`` silently goes on
+    from A1, ``--reuse-at A2`` refuses in one line with nothing written, as does a stage the two do not train
+    alike (T); on the full source ``--reuse-at A1`` takes A1's snapshot although A2's is there."""
+    old = tmp_path / "old"
+    assert cli.main(["run", str(protocol(tmp_path, "p")), "--out", str(old), "--workers", "1", "--yes"]) == 0
+    levers = protocol(tmp_path, "p", T_ONLY)
+    young = tmp_path / "young"
+    shutil.copytree(old, young)
+    for stage in ("A2", "T"):
+        shutil.rmtree(young / "tatd_her/seed-0/work/stages" / stage)
+    run = ["run", str(levers), "--workers", "1", "--yes", "--dry-run"]
+    for source, at in ((young, "A2"), (old, "T")):
+        out = tmp_path / f"{source.name}-{at}"
+        assert cli.main([*run, "--out", str(out), "--reuse", str(source), "--reuse-at", at]) == 2
+        assert not out.exists()
+    assert cli.main([*run[:-1], "--out", str(tmp_path / "x"), "--reuse-at", "A2"]) == 2  # needs --reuse
+    assert not (tmp_path / "x").exists()
+    cases: list[tuple[Path, str | None, list[str], int]] = [
+        (young, None, ["A1"], 600),
+        (old, "A1", ["A1"], 600),
+        (old, "A2", ["A1", "A2"], 900),
+    ]
+    for source, where, stages, step in cases:
+        out = tmp_path / f"{source.name}-{where}-run"
+        extra = ["--reuse-at", where] if where else []
+        assert cli.main([*run[:-1], "--out", str(out), "--reuse", str(source), *extra]) == 0
+        record = store.read_json(out / "tatd_her/seed-0" / store.TRIAL_FILE) or {}
+        reused = record["reused"]
+        assert record["status"] == "done" and (reused["stages"], reused["stage"], reused["step"]) == (
+            stages,
+            stages[-1],
+            step,
+        )
 
 
 def test_a_trial_that_differs_only_at_t_s_final_delta_goes_on_from_that_snapshot(tmp_path: Path) -> None:
