@@ -8,7 +8,15 @@ from typing import Any
 
 import gymnasium as gym
 
-from envs.two_cube import AIR_HEIGHT, AIR_TARGET_TASKS, GRASPED_START_TASKS, PLACED_START_TASKS, TwoCubeEnv
+from envs.two_cube import (
+    AIR_HEIGHT,
+    AIR_TARGET_TASKS,
+    GRASPED_START_TASKS,
+    HANDOVER_TASKS,
+    HOVER_HEIGHT,
+    PLACED_START_TASKS,
+    TwoCubeEnv,
+)
 
 PLACED_CUBES = ("cube1", "either")
 """Which cube a placed start places (:class:`PlacedStart`'s ``cube``)."""
@@ -78,6 +86,25 @@ class GraspedStart(StartLever):
 
     def apply(self, base: TwoCubeEnv) -> bool:
         base.grasp(1)
+        return True
+
+
+class HandoverStart(StartLever):
+    """With ``probability``, a ``T`` episode starts at the handover: cube 1 resting on its target and the open
+    gripper at rest above it (``TwoCubeEnv.hover``, at a height drawn from :data:`HOVER_HEIGHT`), cube 2 where
+    the layout put it. That is where the recipe's greedy T policies stop in 15-40% of their evaluation
+    episodes, their critics valuing staying, lifting and their own action alike and lower than any return
+    (``tatd probe handover``): noisy training episodes pass through it without resting there, so the
+    critic has not learnt it. A placed start (``PlacedStart``) leaves the gripper at its start instead. Where
+    cube 2 stands too near cube 1's target to place it (``place_on_target``) the reset is the plain one. Other
+    tasks reset as they do; inside it, a placed start and an air target draw first."""
+
+    setting, tasks = "handover_start", HANDOVER_TASKS
+
+    def apply(self, base: TwoCubeEnv) -> bool:
+        if not base.place_on_target(0):
+            return False
+        base.hover(0, float(base.np_random.uniform(*HOVER_HEIGHT)))
         return True
 
 

@@ -113,6 +113,15 @@ GRASPED_START_TASKS = ("T",)
 """Tasks where a grasped start (``envs.levers.GraspedStart``) applies: those with a target in the air."""
 AIR_TARGET_TASKS = ("A2",)
 """Tasks where an air target (``envs.levers.AirTarget``) applies: those with cube 2's target on the table."""
+HANDOVER_TASKS = ("T",)
+"""Tasks where a handover start (``envs.levers.HandoverStart``) applies: cube 1 placed, cube 2 bound for the air."""
+HOVER_HEIGHT = (0.01, 0.04)
+"""Heights (m) of the grip point above cube 1's centre that a handover start draws from (uniform): where the
+recipe's final T policies came to rest after placing cube 1, about 2 cm above it (results/README.md, "T's
+handover")."""
+HOVER_SUBSTEPS = 200
+"""Simulator substeps a handover start moves the gripper over (10 control steps, as Fetch's own setup moves it;
+measured: the grip point within 0.3 mm of its target and the arm's joint speeds below 0.1 by then)."""
 
 MOVED = 0.01
 """A cube counts as moved (``info["moved_cube*"]``, metres from its start) beyond this: 1 cm."""
@@ -420,6 +429,33 @@ class TwoCubeEnv(MujocoFetchEnv, EzPickle):
             mujoco.mj_step(m, d)
         d.qpos[adr : adr + 7] = pinned
         d.qvel[dof : dof + 6] = 0.0
+        mujoco.mj_forward(m, d)
+        self._cube_start = self.data.site_xpos[self._cube_sites].copy()
+
+    def hover(self, cube: int, height: float) -> None:
+        """Move the open gripper, after a reset, to rest ``height`` metres above cube ``cube``'s centre, the
+        cubes pinned where they are while it moves (:data:`HOVER_SUBSTEPS`) and at rest at the end;
+        call :meth:`_get_obs` for the new observation. (``envs.levers.HandoverStart``'s reset: the state a
+        policy leaves itself in when it has released the cube it placed.)"""
+        if cube not in (0, 1):
+            raise ValueError(f"cube must be 0 or 1, got {cube!r}")
+        d, m = self.data, self.model
+        pins = [
+            (adr, dof, d.qpos[adr : adr + 7].copy()) for adr, dof in zip(self._cube_qpos, self._cube_dof, strict=True)
+        ]
+        target = d.site_xpos[self._cube_sites[cube]] + np.array([0.0, 0.0, height])
+        d.mocap_pos[0] = target + d.xpos[self._grip_body] - d.site_xpos[self._grip_site]  # the weld holds the body
+        d.mocap_quat[0] = _ROT_CTRL
+        d.qpos[self._finger_qpos] = OPEN_FINGER
+        for _ in range(HOVER_SUBSTEPS):
+            d.ctrl[:] = OPEN_FINGER
+            for adr, dof, pose in pins:
+                d.qpos[adr : adr + 7] = pose
+                d.qvel[dof : dof + 6] = 0.0
+            mujoco.mj_step(m, d)
+        for adr, dof, pose in pins:
+            d.qpos[adr : adr + 7] = pose
+            d.qvel[dof : dof + 6] = 0.0
         mujoco.mj_forward(m, d)
         self._cube_start = self.data.site_xpos[self._cube_sites].copy()
 

@@ -20,7 +20,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import envs
 from envs import seeds
-from envs.levers import AirTarget, GraspedStart, PlacedStart
+from envs.levers import AirTarget, GraspedStart, HandoverStart, PlacedStart
 from envs.two_cube import AIR_HEIGHT, air_goals, held_for_air
 from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted, without_temp_logs
@@ -78,6 +78,7 @@ TWO_CUBE_LEVERS = (
     "placed_start",
     "placed_cube",
     "grasped_start",
+    "handover_start",
     "air_target",
     "hold_air",
     "air_ramp",
@@ -90,9 +91,9 @@ TWO_CUBE_LEVERS = (
 
 
 def start_wrappers(cfg: LeverSettings) -> Callable[[gym.Env], gym.Env] | None:
-    """The training envs' reset levers, innermost first: a placed start, an air target, then a grasped start
-    (none when all are off, so the envs are as the paper's)."""
-    if cfg.placed_start <= 0.0 and cfg.grasped_start <= 0.0 and cfg.air_target <= 0.0:
+    """The training envs' reset levers, innermost first: a placed start, an air target, a handover start, then
+    a grasped start (none when all are off, so the envs are as the paper's)."""
+    if max(cfg.placed_start, cfg.grasped_start, cfg.air_target, cfg.handover_start) <= 0.0:
         return None
 
     def wrap(env: gym.Env) -> gym.Env:
@@ -100,6 +101,8 @@ def start_wrappers(cfg: LeverSettings) -> Callable[[gym.Env], gym.Env] | None:
             env = PlacedStart(env, probability=cfg.placed_start, cube=cfg.placed_cube)
         if cfg.air_target > 0.0:
             env = AirTarget(env, probability=cfg.air_target)
+        if cfg.handover_start > 0.0:
+            env = HandoverStart(env, probability=cfg.handover_start)
         if cfg.grasped_start > 0.0:
             env = GraspedStart(env, probability=cfg.grasped_start)
         return env

@@ -236,6 +236,12 @@ class LeverSettings:
     closed gripper (after HER's pick-and-place, whose training episodes started half from a grasped state;
     the wrapper ``envs.levers.GraspedStart``), so lifting to the air target is seen from the first step.
     Evaluation always uses the standard reset. 0: off."""
+    handover_start: float = 0.0
+    """A lever (not the paper's): probability that a training episode of T starts at the handover, cube 1 on
+    its target and the open gripper at rest 1-4 cm above it (the wrapper ``envs.levers.HandoverStart``): where
+    the recipe's greedy T policies stop in 15-40% of their evaluation episodes, their critics valuing every
+    action there alike and below any return (``tatd probe handover``; results/README.md, "T's handover").
+    Evaluation always uses the standard reset. Not with ``grasped_start`` (both move the gripper). 0: off."""
     air_target: float = 0.0
     """A lever (not the paper's): probability that a training episode of A2 has cube 2's target lifted into
     the air as T draws one, over the same layout (the wrapper ``envs.levers.AirTarget``; FetchPickAndPlace
@@ -393,6 +399,9 @@ class LeverSettings:
         """Raise ``ValueError`` (one line naming the setting) for any of these fields out of its range."""
         checks.within(self, "placed_start", 0.0, 1.0)
         checks.within(self, "grasped_start", 0.0, 1.0)
+        checks.within(self, "handover_start", 0.0, 1.0)
+        if self.handover_start > 0.0 and self.grasped_start > 0.0:
+            raise ValueError("handover_start and grasped_start both move T's gripper at a reset: set one of them")
         checks.within(self, "air_target", 0.0, 1.0)
         checks.within(self, "hold_air", 0.0, 1.0)
         checks.within(self, "greedy_share", 0.0, 1.0)

@@ -22,7 +22,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from envs.two_cube import AIR_TARGET_TASKS, GRASPED_START_TASKS
+from envs.two_cube import AIR_TARGET_TASKS, GRASPED_START_TASKS, HANDOVER_TASKS
 from methods import state
 from methods.curriculum import run_stages
 from protocols import store
@@ -31,6 +31,7 @@ from protocols.worker import WORK
 
 STAGE_BOUND: dict[str, Callable[[Mapping[str, Any], str], tuple[str, ...]]] = {
     "grasped_start": lambda config, task: GRASPED_START_TASKS,
+    "handover_start": lambda config, task: HANDOVER_TASKS,
     "air_target": lambda config, task: AIR_TARGET_TASKS,
     "hold_air": lambda config, task: ("T", *(AIR_TARGET_TASKS if config.get("air_target") else ())),
     "air_ramp": lambda config, task: ("T",),

@@ -14,10 +14,12 @@ from tiny import TINY_HER, Still
 
 import envs
 import methods
-from envs.levers import AirTarget, GraspedStart, PlacedStart, StartLever
+from envs.levers import AirTarget, GraspedStart, HandoverStart, PlacedStart, StartLever
 from envs.two_cube import (
     AIR_HEIGHT,
+    HOVER_HEIGHT,
     MIN_SEPARATION,
+    OBS_CUBE1_REL_POS,
     OBS_CUBE2_REL_POS,
     OBS_GRIPPER_STATE,
     Layout,
@@ -254,6 +256,41 @@ def test_grasped_start_holds_cube_2_in_the_gripper_on_t_only_and_keeps_the_layou
         methods.make_method("her", {"grasped_start": 0.5}).train("FetchPush-v4", Budget(300, 150), 0)
 
 
+def test_handover_start_rests_the_open_gripper_above_cube_1_placed_on_t_only() -> None:
+    """`handover_start`: on T cube 1 lies on its target and the open gripper rests 1-4 cm above it, cube 2 and
+    the targets as the plain reset drew them; where cube 2 stands too near cube 1's target (Fetch's layout) the
+    reset is the plain one; A1 and A2 reset as they do; the training envs get it, and not with a grasped start."""
+    for layout in ("separated", "fetch"):
+        handover, plain = HandoverStart(TwoCubeEnv(task="T", layout=layout), 1.0), TwoCubeEnv(task="T", layout=layout)
+        heights, kept_plain = [], 0
+        for seed in range(40):
+            obs, _ = handover.reset(seed=seed)
+            ref, _ = plain.reset(seed=seed)
+            np.testing.assert_array_equal(obs["desired_goal"], ref["desired_goal"])  # the same layout draw
+            np.testing.assert_allclose(obs["achieved_goal"][3:], ref["achieved_goal"][3:], atol=1e-9)  # cube 2 stays
+            if np.array_equal(obs["observation"], ref["observation"]):
+                kept_plain += 1
+                continue
+            np.testing.assert_allclose(obs["achieved_goal"][:3], obs["desired_goal"][:3], atol=1e-6)  # cube 1 placed
+            rel = obs["observation"][OBS_CUBE1_REL_POS]  # cube 1 minus the grip point
+            assert np.linalg.norm(rel[:2]) < 1e-3 and HOVER_HEIGHT[0] - 1e-3 < -rel[2] < HOVER_HEIGHT[1] + 1e-3
+            assert obs["observation"][OBS_GRIPPER_STATE].sum() > 0.09  # open
+            heights.append(-rel[2])
+            env = handover.unwrapped
+            for _ in range(5):  # at rest: no action moves nothing
+                after, *_ = env.step(np.array([0.0, 0.0, 0.0, 1.0]))
+            np.testing.assert_allclose(after["achieved_goal"], obs["achieved_goal"], atol=1e-4)
+            np.testing.assert_allclose(after["observation"][OBS_CUBE1_REL_POS], rel, atol=2e-3)
+        assert (kept_plain == 0) == (layout == "separated") and len(heights) > 10 and np.ptp(heights) > 0.015
+    for task in ("A1", "A2"):
+        obs, _ = HandoverStart(TwoCubeEnv(task=task), 1.0).reset(seed=0)
+        ref, _ = TwoCubeEnv(task=task).reset(seed=0)
+        np.testing.assert_array_equal(obs["observation"], ref["observation"])
+    assert start_levers("T", {"handover_start": 0.5, "placed_start": 0.5}) == (HandoverStart, PlacedStart)
+    with pytest.raises(ValueError, match="set one of them"):
+        methods.make_method("tatd_her", {"handover_start": 0.5, "grasped_start": 0.5})
+
+
 def test_air_target_lifts_a_share_of_a2_s_cube_2_targets_over_the_same_layouts() -> None:
     """`air_target`: on A2 cube 2's target rises by a height T draws, cubes and cube 1's target as without it,
     and the env scores the lifted target; A1 and T reset as they do; the training envs get it when set."""
@@ -343,6 +380,7 @@ SET_ONLY_DEFAULTS = {
     "delta_final_train": None,
     "action_l2_final": None,
     "delta_hold_steps": 0,
+    "handover_start": 0.0,
 }
 """A SET_ONLY field at its default is left out of a trial's settings and id: changing the default would
 silently change what every committed trial that left it unset means. Add new fields here; never edit one."""

@@ -285,6 +285,7 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "q_filter": ["no"],
         "placed_start": [-0.1, 1.5],
         "grasped_start": [-0.1, 1.5],
+        "handover_start": [-0.1, 1.5],
         "air_target": [-0.1, 1.5],
         "placed_cube": ["cube2"],
         "reward": ["dense"],

@@ -180,6 +180,8 @@ def test_shared_stages_end_where_a_differing_setting_first_acts() -> None:
     base: dict[str, Any] = {"seed": 0, "config": {"stages": ["A1", "A2", "T"], "air_target": 0.0}}
     grasped = {**base, "config": {**base["config"], "grasped_start": 0.5}}
     assert shared_stages(base, grasped) == (["A1", "A2"], ["grasped_start"])
+    handover = {**base, "config": {**base["config"], "handover_start": 0.5}}  # T's resets only
+    assert shared_stages(base, handover) == (["A1", "A2"], ["handover_start"])
     arm = {**grasped, "method": "grasped", "base": "tatd_her"}  # an arm's label trains nothing; its method does
     assert shared_stages({**base, "method": "tatd_her"}, arm) == (["A1", "A2"], ["grasped_start"])
     assert shared_stages({**base, "method": "her"}, arm)[0] == []
