@@ -7,11 +7,13 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 
 from envs.two_cube import (
     AIR_HEIGHT,
     AIR_TARGET_TASKS,
     GRASPED_START_TASKS,
+    HANDOVER_CLEARANCE,
     HANDOVER_TASKS,
     HOVER_HEIGHT,
     PLACED_START_TASKS,
@@ -96,13 +98,13 @@ class HandoverStart(StartLever):
     episodes, their critics valuing staying, lifting and their own action alike and lower than any return
     (``tatd probe handover``): noisy training episodes pass through it without resting there, so the
     critic has not learnt it. A placed start (``PlacedStart``) leaves the gripper at its start instead. Where
-    cube 2 stands too near cube 1's target to place it (``place_on_target``) the reset is the plain one. Other
-    tasks reset as they do; inside it, a placed start and an air target draw first."""
+    cube 2 stands within :data:`HANDOVER_CLEARANCE` of cube 1's target (an open finger would start inside it) the
+    reset is the plain one. Other tasks reset as they do; inside it, a placed start and an air target draw first."""
 
     setting, tasks = "handover_start", HANDOVER_TASKS
 
     def apply(self, base: TwoCubeEnv) -> bool:
-        if not base.place_on_target(0):
+        if np.linalg.norm(base._cube_start[1, :2] - base.goal[:2]) < HANDOVER_CLEARANCE or not base.place_on_target(0):
             return False
         base.hover(0, float(base.np_random.uniform(*HOVER_HEIGHT)))
         return True

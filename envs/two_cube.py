@@ -119,6 +119,10 @@ HOVER_HEIGHT = (0.01, 0.04)
 """Heights (m) of the grip point above cube 1's centre that a handover start draws from (uniform): where the
 recipe's final T policies came to rest after placing cube 1, about 2 cm above it (results/README.md, "T's
 handover")."""
+HANDOVER_CLEARANCE = 0.11
+"""A handover start keeps the plain reset where cube 2 stands within this (m, on the table) of cube 1's target:
+the open fingers reach ~7.3 cm from the grip point, cube 2's half-width adds 2.5 cm, so nearer than that a finger
+would start inside cube 2 (measured: 4 of 200 Fetch-layout T resets at 8-11 cm)."""
 HOVER_SUBSTEPS = 200
 """Simulator substeps a handover start moves the gripper over (10 control steps, as Fetch's own setup moves it;
 measured: the grip point within 0.3 mm of its target and the arm's joint speeds below 0.1 by then)."""

@@ -176,7 +176,7 @@ def plans(
     """The trials of ``trials`` that have begun in ``out`` and saved a state (they go on from it), and
     :func:`plan` from ``reuse/METHOD/seed-S`` (at stage ``at``, where given) for each of the others (``METHOD``:
     ``method``, else the trial's own label; arms of one protocol can go on from one trial), all checked before
-    any is applied.
+    any is applied. With ``at``, a begun trial must have begun from that stage's snapshot.
 
     :raises ValueError: when ``reuse`` is no folder, a trial's folder holds another trial, or a plan fails.
     """
@@ -190,6 +190,12 @@ def plans(
             if trial.id not in (record.get("id"), store.last_attempt(record).get("id")):
                 raise ValueError(f"--reuse: {folder} holds another trial: reuse starts empty folders")
             if state.saved_progress(folder / WORK) is not None:
+                began = (store.last_attempt(record).get("reused") or record.get("reused") or {}).get("stage")
+                if at is not None and began != at:
+                    raise ValueError(
+                        f"--reuse-at: {folder} has begun from {began or 'its own start'}, not from {at}'s snapshot: "
+                        f"remove that folder to go on from {at}"
+                    )
                 begun.append(trial)
                 continue
         source = reuse / method / f"seed-{trial.seed}" if method else reuse / trial.relpath

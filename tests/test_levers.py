@@ -17,6 +17,7 @@ import methods
 from envs.levers import AirTarget, GraspedStart, HandoverStart, PlacedStart, StartLever
 from envs.two_cube import (
     AIR_HEIGHT,
+    HANDOVER_CLEARANCE,
     HOVER_HEIGHT,
     MIN_SEPARATION,
     OBS_CUBE1_REL_POS,
@@ -258,18 +259,22 @@ def test_grasped_start_holds_cube_2_in_the_gripper_on_t_only_and_keeps_the_layou
 
 def test_handover_start_rests_the_open_gripper_above_cube_1_placed_on_t_only() -> None:
     """`handover_start`: on T cube 1 lies on its target and the open gripper rests 1-4 cm above it, cube 2 and
-    the targets as the plain reset drew them; where cube 2 stands too near cube 1's target (Fetch's layout) the
-    reset is the plain one; A1 and A2 reset as they do; the training envs get it, and not with a grasped start."""
+    the targets as the plain reset drew them, nothing moving on no-op steps; where cube 2 stands within the
+    clearance of cube 1's target (a finger would start inside it: Fetch-layout seeds 108, 124, 132, 175 before the
+    clearance) the reset is the plain one; A1 and A2 draw and reset as they do; the training envs get it, and not
+    with a grasped start."""
     for layout in ("separated", "fetch"):
         handover, plain = HandoverStart(TwoCubeEnv(task="T", layout=layout), 1.0), TwoCubeEnv(task="T", layout=layout)
-        heights, kept_plain = [], 0
-        for seed in range(40):
+        heights, kept_plain = [], []
+        for seed in [*range(40), 108, 124, 132, 175]:
             obs, _ = handover.reset(seed=seed)
             ref, _ = plain.reset(seed=seed)
             np.testing.assert_array_equal(obs["desired_goal"], ref["desired_goal"])  # the same layout draw
             np.testing.assert_allclose(obs["achieved_goal"][3:], ref["achieved_goal"][3:], atol=1e-9)  # cube 2 stays
-            if np.array_equal(obs["observation"], ref["observation"]):
-                kept_plain += 1
+            near = np.linalg.norm(ref["achieved_goal"][3:5] - ref["desired_goal"][:2]) < HANDOVER_CLEARANCE
+            if near:
+                np.testing.assert_array_equal(obs["observation"], ref["observation"])
+                kept_plain.append(seed)
                 continue
             np.testing.assert_allclose(obs["achieved_goal"][:3], obs["desired_goal"][:3], atol=1e-6)  # cube 1 placed
             rel = obs["observation"][OBS_CUBE1_REL_POS]  # cube 1 minus the grip point
@@ -281,11 +286,14 @@ def test_handover_start_rests_the_open_gripper_above_cube_1_placed_on_t_only() -
                 after, *_ = env.step(np.array([0.0, 0.0, 0.0, 1.0]))
             np.testing.assert_allclose(after["achieved_goal"], obs["achieved_goal"], atol=1e-4)
             np.testing.assert_allclose(after["observation"][OBS_CUBE1_REL_POS], rel, atol=2e-3)
-        assert (kept_plain == 0) == (layout == "separated") and len(heights) > 10 and np.ptp(heights) > 0.015
-    for task in ("A1", "A2"):
-        obs, _ = HandoverStart(TwoCubeEnv(task=task), 1.0).reset(seed=0)
-        ref, _ = TwoCubeEnv(task=task).reset(seed=0)
-        np.testing.assert_array_equal(obs["observation"], ref["observation"])
+        assert len(heights) > 10 and np.ptp(heights) > 0.015
+        assert {108, 124, 132, 175} <= set(kept_plain) or layout == "separated"
+    for task in ("A1", "A2"):  # the seeded reset and the next: no draw of the lever's on them
+        lever, ref_env = HandoverStart(TwoCubeEnv(task=task), 1.0), TwoCubeEnv(task=task)
+        for seed in (0, None):
+            np.testing.assert_array_equal(
+                lever.reset(seed=seed)[0]["observation"], ref_env.reset(seed=seed)[0]["observation"]
+            )
     assert start_levers("T", {"handover_start": 0.5, "placed_start": 0.5}) == (HandoverStart, PlacedStart)
     with pytest.raises(ValueError, match="set one of them"):
         methods.make_method("tatd_her", {"handover_start": 0.5, "grasped_start": 0.5})

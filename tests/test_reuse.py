@@ -98,10 +98,13 @@ def test_arms_of_one_protocol_go_on_from_one_trial_s_snapshot_with_reuse_method(
         assert rows(new / arm / "seed-0")[:3] == source
 
 
-def test_reuse_at_names_the_snapshot_and_refuses_one_the_source_has_not_kept_yet(tmp_path: Path) -> None:
+def test_reuse_at_names_the_snapshot_and_refuses_one_the_source_has_not_kept_yet(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """A source still training (its A2 and T snapshots not yet written): plain ``--reuse`` silently goes on
     from A1, ``--reuse-at A2`` refuses in one line with nothing written, as does a stage the two do not train
-    alike (T); on the full source ``--reuse-at A1`` takes A1's snapshot although A2's is there."""
+    alike (T), and a trial begun here from another snapshot; on the full source ``--reuse-at A1`` takes A1's
+    snapshot although A2's is there, its rows to A1's end the source's."""
     old = tmp_path / "old"
     assert cli.main(["run", str(protocol(tmp_path, "p")), "--out", str(old), "--workers", "1", "--yes"]) == 0
     levers = protocol(tmp_path, "p", T_ONLY)
@@ -109,12 +112,13 @@ def test_reuse_at_names_the_snapshot_and_refuses_one_the_source_has_not_kept_yet
     shutil.copytree(old, young)
     for stage in ("A2", "T"):
         shutil.rmtree(young / "tatd_her/seed-0/work/stages" / stage)
-    run = ["run", str(levers), "--workers", "1", "--yes", "--dry-run"]
-    for source, at in ((young, "A2"), (old, "T")):
+    run = ["run", str(levers), "--workers", "1", "--yes"]
+    capsys.readouterr()
+    for source, at, why in ((young, "A2", "has no A2 snapshot"), (old, "T", "T is not a stage it trains as")):
         out = tmp_path / f"{source.name}-{at}"
         assert cli.main([*run, "--out", str(out), "--reuse", str(source), "--reuse-at", at]) == 2
-        assert not out.exists()
-    assert cli.main([*run[:-1], "--out", str(tmp_path / "x"), "--reuse-at", "A2"]) == 2  # needs --reuse
+        assert why in capsys.readouterr().err and not out.exists()
+    assert cli.main([*run, "--out", str(tmp_path / "x"), "--reuse-at", "A2"]) == 2  # needs --reuse
     assert not (tmp_path / "x").exists()
     cases: list[tuple[Path, str | None, list[str], int]] = [
         (young, None, ["A1"], 600),
@@ -124,7 +128,7 @@ def test_reuse_at_names_the_snapshot_and_refuses_one_the_source_has_not_kept_yet
     for source, where, stages, step in cases:
         out = tmp_path / f"{source.name}-{where}-run"
         extra = ["--reuse-at", where] if where else []
-        assert cli.main([*run[:-1], "--out", str(out), "--reuse", str(source), *extra]) == 0
+        assert cli.main([*run, "--out", str(out), "--reuse", str(source), *extra]) == 0
         record = store.read_json(out / "tatd_her/seed-0" / store.TRIAL_FILE) or {}
         reused = record["reused"]
         assert record["status"] == "done" and (reused["stages"], reused["stage"], reused["step"]) == (
@@ -132,6 +136,17 @@ def test_reuse_at_names_the_snapshot_and_refuses_one_the_source_has_not_kept_yet
             stages[-1],
             step,
         )
+        got, source_rows = rows(out / "tatd_her/seed-0"), rows(source / "tatd_her/seed-0")
+        upto = [r for r in source_rows if int(r["step"]) <= step]
+        assert len(upto) == step // 300 and got[: len(upto)] == upto  # copied, not retrained
+    # a trial begun here from A1's snapshot, then stopped: --reuse-at A2 will not quietly go on with it
+    begun = tmp_path / "young-None-run/tatd_her/seed-0"
+    record = store.read_json(begun / store.TRIAL_FILE) or {}
+    store.atomic_write_json(begun / store.TRIAL_FILE, {**record, "status": "interrupted"})
+    shutil.copytree(begun / "work/stages/A1/state", begun / "work/state")  # its saved state, as a stop leaves one
+    capsys.readouterr()
+    assert cli.main([*run, "--out", str(begun.parent.parent), "--reuse", str(old), "--reuse-at", "A2"]) == 2
+    assert "has begun from A1" in capsys.readouterr().err
 
 
 def test_a_trial_that_differs_only_at_t_s_final_delta_goes_on_from_that_snapshot(tmp_path: Path) -> None:
