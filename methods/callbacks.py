@@ -7,7 +7,8 @@
 - :class:`AirRamp`: a lever, T's air targets capped by a schedule (``air_ramp``);
 - :class:`TrainingDiagnostics`: what the training episodes did (success, cube 2 moved, the last update's losses);
 - :class:`Checkpoints`: the policy handed to the runner every ``eval_interval`` steps, and the history;
-- :class:`SaveEvery`: the training state saved every N steps (``Method.save_every``), at a cycle start.
+- :class:`SaveEvery`: the training state saved at a signal's stop and every N steps (``Method.save_every``), at a
+  cycle start.
 
 :func:`training_callbacks` builds the list every method trains with. Each callback names the attributes
 that make up its part of a saved training state (``STATE``; :mod:`methods.state` saves and loads them).
@@ -36,10 +37,11 @@ class ExtrasSource(Protocol):
 
 
 class StopOnRequest(BaseCallback):
-    """Stops training at the first step of a cycle once ``request`` is truthy (a :class:`methods.state.
-    StopRequest`): that step's transitions are not stored yet, so the buffer holds whole episodes and the
-    last cycle's updates are done. The step is taken back from the model's count. First in the list, so that
-    the other callbacks see the count taken back."""
+    """Stops training at the first step of a cycle whose start found ``request`` truthy (a :class:`methods.
+    state.StopRequest`; :attr:`stopping`, decided again by :class:`SaveEvery`, last, which saves the state there):
+    that step's transitions are not stored yet, so the buffer holds whole episodes and the last cycle's updates
+    are done. The step is taken back from the model's count. First in the list, so that the other callbacks see
+    the count taken back."""
 
     STATE: ClassVar[tuple[str, ...]] = ()
 
@@ -49,19 +51,19 @@ class StopOnRequest(BaseCallback):
         """Truthy when training should stop at the next cycle start."""
         self.stopped = False
         """Whether training stopped on :attr:`request`, before the budget ended."""
-        self._cycle_start = True
+        self.stopping = False
+        """Whether the current cycle's start found :attr:`request` truthy: training stops at its first step."""
+
+    def _on_rollout_start(self) -> None:
+        self.stopping = bool(self.request)
 
     def _on_step(self) -> bool:
-        if self._cycle_start and self.request:
+        if self.stopping:
             self.model.num_timesteps -= self.training_env.num_envs
             self.num_timesteps = self.model.num_timesteps
             self.stopped = True
             return False
-        self._cycle_start = False
         return True
-
-    def _on_rollout_end(self) -> None:
-        self._cycle_start = True
 
 
 class CurriculumCallback(BaseCallback):
@@ -77,7 +79,8 @@ class CurriculumCallback(BaseCallback):
         self.task = task
         self.on_stage_end: Callable[[str], object] | None = None
         """Called with a finished stage's task at the start of the next cycle, once the last cycle's updates
-        are done (where a saved state is whole), e.g. to keep a snapshot of the state at the switch."""
+        are done and the new stage's first episodes drawn (where a saved state is whole), e.g. to keep a
+        snapshot of the state at the switch."""
         self.on_final_delta: Callable[[str], object] | None = None
         """Called with the last stage's task at the start of a cycle where its delta has just come down to the
         curriculum's last value (``Curriculum.at_final_delta``; once a run, at its first descent: not again after a
@@ -121,8 +124,6 @@ class CurriculumCallback(BaseCallback):
             task = self.stage
             switched = self.curriculum.end_cycle(self.num_timesteps, self.cycle_successes)
             self.cycle_successes = []
-            if switched and self.on_stage_end is not None:
-                self.on_stage_end(task)
             self._apply()
             if switched:
                 # the vec env auto-reset its envs inside the cycle's last step, under the old task: draw
@@ -131,6 +132,8 @@ class CurriculumCallback(BaseCallback):
                 model._last_obs = self.training_env.reset()
                 if hasattr(model, "episodes_restarted"):  # e.g. the core's per-episode hold_air draws
                     model.episodes_restarted()
+                if self.on_stage_end is not None:  # after the new stage's first draw: a run resumed from here
+                    self.on_stage_end(task)  # draws the same episodes again
             final, self._final = self._final, self.curriculum.at_final_delta
             came_down = self._final and not final and not switched  # within the stage: not a stage that starts there
             if came_down and not self.final_kept and self.on_final_delta is not None:
@@ -244,7 +247,8 @@ class AirRamp(BaseCallback):
     def apply(self, model: Any) -> None:
         """Set the cap for ``model``'s step on its training envs: also before T (the start's, so that T's first
         episodes, drawn at the switch, are capped; earlier tasks take the same random numbers whatever the
-        cap), and by ``train`` before SB3's first reset of a run, start or resume."""
+        cap), and by ``train`` before SB3's first reset of a run (a resume's replays the episodes under way
+        with the cap they were drawn with, :class:`methods.state.ReplayableReset`)."""
         cur = self.curriculum
         task = cur.stage.task if cur is not None else self.task
         into = model.num_timesteps - (cur.stage_start if cur is not None else 0)
@@ -341,26 +345,30 @@ class Checkpoints(BaseCallback):
 
 
 class SaveEvery(BaseCallback):
-    """Calls ``save`` at the first cycle start at or past each multiple of ``every`` steps: after the last
-    cycle's updates, before the next cycle's first step, where a saved state is whole (as a signal's stop).
-    Its schedule follows the step count, so a resumed run keeps it without a saved part."""
+    """Calls ``save`` at the cycle start where ``stop`` is stopping, and (with ``every``) at the first cycle
+    start at or past each multiple of ``every`` steps: after the last cycle's updates and every other callback's
+    cycle start, before the next cycle's first step, where a saved state is whole and a resumed run goes on as
+    the run itself would. Last in the list. Its schedule follows the step count, so a resumed run keeps it
+    without a saved part."""
 
     STATE: ClassVar[tuple[str, ...]] = ()
 
-    def __init__(self, every: int, save: Callable[[], Any]) -> None:
+    def __init__(self, every: int | None, save: Callable[[], Any], stop: StopOnRequest | None = None) -> None:
         super().__init__()
-        if every <= 0:
+        if every is not None and every <= 0:
             raise ValueError(f"save_every must be a positive number of steps, got {every!r}")
-        self.every, self.save = every, save
+        self.every, self.save, self.stop = every, save, stop
         self._next: int | None = None
 
     def _on_rollout_start(self) -> None:
         step = self.model.num_timesteps
-        if self._next is None:  # the first cycle, or the first after a resume: the next multiple from here
-            self._next = (step // self.every + 1) * self.every
-        elif step >= self._next:
+        if self.stop is not None:  # a signal during the other callbacks' cycle start stops this cycle too
+            self.stop.stopping = bool(self.stop.request)
+        due = self.every is not None and self._next is not None and step >= self._next
+        if due or (self.stop is not None and self.stop.stopping):
             self.save()
-            self._next = (step // self.every + 1) * self.every
+        if self.every is not None and (self._next is None or due):  # the first cycle (or the first after a
+            self._next = (step // self.every + 1) * self.every  # resume), or a save: the next multiple from here
 
     def _on_step(self) -> bool:
         return True

@@ -110,6 +110,12 @@ def start_wrappers(cfg: LeverSettings) -> Callable[[gym.Env], gym.Env] | None:
     return wrap
 
 
+def replayable(wrap: Callable[[gym.Env], gym.Env] | None) -> Callable[[gym.Env], gym.Env]:
+    """``wrap`` (the reset levers), then :class:`methods.state.ReplayableReset` outermost, whose record of each
+    reset covers every draw of it, the levers' too."""
+    return lambda env: state.ReplayableReset(wrap(env) if wrap is not None else env)
+
+
 def keep_snapshots(model: HerDDPG, callback: TrainingCallbacks, work: Path, elapsed: Callable[[], float]) -> None:
     """``stage_snapshots``: keep the state at each stage's end, and at the last stage's first cycle at its final
     delta (``CurriculumCallback.on_final_delta``: once a run; a snapshot another run left there is replaced)."""
@@ -226,7 +232,7 @@ class HerFamilyMethod(Method):
             seed=seed,
             vec_env_cls=DummyVecEnv,
             env_kwargs=env_kwargs,
-            wrapper_class=start_wrappers(cfg),
+            wrapper_class=replayable(start_wrappers(cfg)),
         )
         H = horizon(vec_env)
         gamma = cfg.gamma or 1.0 - 1.0 / H
@@ -379,8 +385,9 @@ class HerFamilyMethod(Method):
         elapsed = state.clock(before + setup())
         if work is not None and self.config.stage_snapshots:
             keep_snapshots(model, callback, work, elapsed)
-        if work is not None and self.save_every:
-            callback.callbacks.append(SaveEvery(self.save_every, lambda: state.save(model, callback, work, elapsed())))
+        if work is not None:  # last, at each cycle start: a signal's stop, and every save_every steps
+            save = lambda: state.save(model, callback, work, elapsed())  # noqa: E731
+            callback.callbacks.append(SaveEvery(self.save_every or None, save, callback.stop))
         if ramp is not None:
             ramp.apply(model)  # before SB3's first reset of this run draws its first episodes
         remaining = budget.total_steps - model.num_timesteps
@@ -390,9 +397,8 @@ class HerFamilyMethod(Method):
                 model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=not resumed)
         self.model, self.history = model, callback.history
         if work is not None:
-            if callback.stopped:
-                path = state.save(model, callback, work, elapsed())
-                raise TrainingInterrupted(model.num_timesteps, path)
+            if callback.stopped:  # saved at the cycle start where it stopped (SaveEvery)
+                raise TrainingInterrupted(model.num_timesteps, state.state_dir(work))
             if self.config.stage_snapshots:
                 state.snapshot(model, callback, work, callback.stage, elapsed())
             state.remove(work)

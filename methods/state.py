@@ -6,8 +6,10 @@ filled rows (``numpy.savez``), and the small rest in one pickle: counters, HER's
 curriculum's stage and iteration, the checkpoint schedule, SB3's episode statistics and the NumPy and torch
 random states. SB3's own ``save``/``load`` is not used: it would pickle the buffer's reward function with
 a stale copy of the env (the curriculum would then stop reaching the rewards) and rebuild the normaliser
-empty. The envs restart with fresh episodes, seeded from the run's seed and step, so a resumed run is
-not bitwise the run that was never cut, but the same saved state always resumes the same way.
+empty. A resumed run is the run that was never cut, bit for bit (on the same CPU): each sub-env's last
+reset is replayed (:class:`ReplayableReset`, the episodes under way at the cycle start where a state is
+saved) and the core's per-episode draws are kept. States saved before that was kept resume with fresh
+episodes seeded from the saved random state.
 
 Layout of ``STATE`` (written to a sibling folder first, then renamed, so a kill while saving keeps the
 previous state): ``params.pt``, ``buffer.npz``, ``progress.pkl``.
@@ -23,10 +25,11 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 
@@ -37,6 +40,47 @@ STATE = "state"
 
 BUFFER_ARRAYS = ("actions", "rewards", "dones", "timeouts", "ep_start", "ep_length")
 """The HER buffer's per-row arrays besides its observation dicts (SB3 ``HerReplayBuffer``)."""
+
+
+ResetRecord = tuple[int | None, Mapping[str, Any], Mapping[str, Any]]
+"""What a reset drew from: its seed, the env's random state before it, and :attr:`ReplayableReset.SETTINGS`."""
+
+
+class ReplayableReset(gym.Wrapper):
+    """The outermost wrapper of a training env: keeps what its last reset drew from (``reset_record``: the seed
+    it was given, the env's random state before it and the settings of :attr:`SETTINGS`), so that a resumed run
+    draws the episodes under way again (:meth:`replay`: the next reset takes them instead of what it is given).
+    Every random draw of a reset, the layout's and the reset levers', comes from the env's own ``np_random``,
+    and the two-cube env resets MuJoCo's data whole (``mj_resetData``), so the same record gives the same
+    episode start. That makes a resume exact where every sub-env starts an episode at each cycle start, where
+    states are saved: the two-cube tasks and Fetch's own, whose episodes never end before their time limit.
+    Written by hand: gymnasium pickles an env as its constructor's arguments, not its state."""
+
+    SETTINGS = ("air_cap",)
+    """The env's settings that a reset reads and that change between a reset and the next cycle start, where a
+    resumed run sets them anew (``AirRamp``'s cap): recorded, and set again for the replayed reset."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.reset_record: ResetRecord | None = None
+        """The last reset's :data:`ResetRecord` (``None`` before the first reset)."""
+        self._replay: ResetRecord | None = None
+
+    def replay(self, record: ResetRecord) -> None:
+        """Make the next reset the one ``record`` describes (a saved state's ``reset_record``)."""
+        self._replay = record
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+        base = self.env.unwrapped
+        if self._replay is not None:
+            seed, before, settings = self._replay
+            self._replay = None
+            base.np_random.bit_generator.state = before
+            for name, value in settings.items():
+                setattr(base, name, value)
+        settings = {name: getattr(base, name) for name in self.SETTINGS if hasattr(base, name)}
+        self.reset_record = (seed, base.np_random.bit_generator.state, settings)
+        return self.env.reset(seed=seed, options=options)
 
 
 def state_dir(workdir: str | Path) -> Path:
@@ -109,6 +153,8 @@ def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Pa
         if cur is None
         else {k: getattr(cur, k) for k in ("k", "cycle", "stage_start", "converged", "rung", "recent")},
         "callbacks": callback.state(),
+        "episodes": _episodes(model),
+        "episode_draws": {"hold": model._hold_episodes, "greedy": model._greedy_episodes},
         "numpy_rng": np.random.get_state(),
         "torch_rng": th.get_rng_state(),
         "lineage": model.lineage,
@@ -183,8 +229,22 @@ def load(model: Any, callback: Any, workdir: str | Path) -> float:
     callback.load_state(progress["callbacks"] if "callbacks" in progress else _one_callback(progress["callback"]))
     np.random.set_state(progress["numpy_rng"])
     th.set_rng_state(progress["torch_rng"])
-    model.env.seed(int(np.random.randint(0, 2**31 - 1)))  # fresh episodes, the same for the same state
+    episodes = progress.get("episodes")
+    if episodes is not None and len(episodes) == model.env.num_envs:
+        for i, record in enumerate(episodes):  # SB3's first reset of the run (its learn) draws them again
+            model.env.env_method("replay", record, indices=[i])
+        draws = progress["episode_draws"]  # only where this run makes them, as the saved run did
+        model._hold_episodes = draws["hold"] if model.keep_hold is not None else None
+        model._greedy_episodes = draws["greedy"] if model.greedy_share > 0 else None
+    else:  # a state saved before the episodes were kept: fresh ones, the same for the same state
+        model.env.seed(int(np.random.randint(0, 2**31 - 1)))
     return float(progress["elapsed_s"])
+
+
+def _episodes(model: Any) -> list[Any] | None:
+    """Each training sub-env's last reset (:class:`ReplayableReset`), or ``None`` where an env has no record."""
+    records = model.env.get_attr("reset_record") if model.env.has_attr("reset_record") else None
+    return None if records is None or any(r is None for r in records) else list(records)
 
 
 def warm_start(model: Any, source: str | Path) -> None:

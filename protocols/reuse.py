@@ -7,7 +7,7 @@ stage before those: the same networks, buffer and random stream, since those lev
 where they cannot act. So the new trial can go on from the old one's snapshot of that stage (``stage_snapshots``)
 as from a saved state of its own: the snapshot is linked into its ``work/state``, its evaluation rows up to
 the snapshot's step are copied, and its ``trial.json`` says where they came from (``reused``). The runner
-then resumes it like any stopped trial (fresh episodes from the saved random state, as every resume).
+then resumes it like any stopped trial (the snapshot's episodes drawn again, under the new trial's levers).
 Levers that act on the last stage only once its delta is down to ``delta_end`` (:data:`FINAL_DELTA_BOUND`) leave
 that stage alike up to there too, so a trial differing only in them goes on from the last stage's final-delta
 snapshot (``stages/T-final_delta``) where the source kept one, and its curve is the source's up to that step.

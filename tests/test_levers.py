@@ -27,6 +27,7 @@ from envs.two_cube import (
     TwoCubeEnv,
     held_for_air,
 )
+from methods import state
 from methods.base import Budget, Policy
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel
 from methods.callbacks import TrainingCallbacks
@@ -202,7 +203,9 @@ def test_placed_start_wraps_the_training_envs_only_and_only_when_set() -> None:
     for placed, wrapped in ((0.0, False), (0.5, True)):
         method = methods.make_method("tatd_her", {**TINY_HER, "stages": ["A2"], "placed_start": placed})
         model, _ = method.build("A2", Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
-        env = model.get_env().envs[0]
+        outer = model.get_env().envs[0]
+        assert isinstance(outer, state.ReplayableReset)  # outermost, so its record covers the levers' draws
+        env: Any = outer.env
         assert isinstance(env, PlacedStart) == wrapped
         if wrapped:
             assert (env.probability, env.cube) == (0.5, "cube1")
@@ -214,7 +217,7 @@ def start_levers(task: str, settings: dict[str, Any]) -> tuple[type, ...]:
     """The reset-lever wrappers of a TATD-HER training env on ``task`` under ``settings``, outermost first."""
     method = methods.make_method("tatd_her", {**TINY_HER, "stages": [task], **settings})
     model, _ = method.build(task, Budget(300, 150), seed=0, workdir=None)  # type: ignore[attr-defined]
-    env, found = model.get_env().envs[0], []
+    env, found = model.get_env().envs[0].env, []  # inside methods.state.ReplayableReset
     while isinstance(env, StartLever):
         found.append(type(env))
         env = env.env

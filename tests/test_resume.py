@@ -653,3 +653,55 @@ def test_a_warm_start_that_keeps_delta_goes_on_from_the_source_s_rung_in_the_sam
         make_her("tatd_her", linear).train("A2", Budget(300, 300), 1, workdir=tmp_path / "l")
     with pytest.raises(ValueError, match="init_keeps_delta takes delta from a warm start's state: set init_from"):
         make_her("tatd_her", {**rule, "init_keeps_delta": True})
+
+
+RESEEDING = {
+    **TINY,
+    "placed_start": 0.5,
+    "placed_cube": "either",
+    "swap_cubes": 0.5,
+    "greedy_share": 0.5,
+    "air_ramp": 600,
+}
+"""TINY with levers that draw at each reset (a placed start of either cube), per episode (greedy episodes), and
+a reset setting that changes at each cycle start (T's air targets capped by a ramp)."""
+LONG_T = Budget(1500, 300, {"A1": 600, "A2": 300, "T": 600})
+"""BUDGET with two cycles of T, so that a state is saved inside T, where the ramp's cap has moved."""
+
+
+def test_a_resumed_run_is_the_run_that_never_stopped(tmp_path: Path) -> None:
+    """A run stopped by SIGTERM (here at the A1 -> A2 switch, where the curriculum redraws the episodes) or
+    killed after any of its ``save_every`` states, then resumed, ends with the networks, buffer and counters of
+    the same run never stopped: the saved state holds the episodes under way (each sub-env's reset, replayed
+    with the air cap it was drawn under) and the per-episode draws, so the resumed run collects the same
+    transitions bit for bit."""
+    plain = make_her("tatd_her", RESEEDING)
+    plain.train("T", LONG_T, 0, workdir=tmp_path / "plain")
+
+    work, kept = tmp_path / "work", tmp_path / "kept"
+    saving, calls = make_her("tatd_her", RESEEDING), cast(list[int], [])
+    saving.save_every = 300
+
+    def keep(step: int, policy: Any, extras: Any) -> None:
+        saved = state.saved_progress(work)
+        if saved is not None and not (kept / str(saved["step"])).exists():
+            shutil.copytree(work, kept / str(saved["step"]))  # what a kill without a signal leaves
+
+    saving.train("T", LONG_T, 0, on_checkpoint=keep, workdir=work)
+    assert sorted(int(p.name) for p in kept.iterdir()) == [300, 600, 900, 1200]  # 1200: inside T, the cap moved
+    stopped = make_her("tatd_her", RESEEDING)
+    with pytest.raises(TrainingInterrupted):
+        stopped.train("T", LONG_T, 0, on_checkpoint=sigterm_at(2, calls), workdir=tmp_path / "stopped")
+    at_stop = state.saved_progress(tmp_path / "stopped")
+    assert at_stop is not None and at_stop["step"] == 600
+    for folder in [tmp_path / "stopped", *sorted(kept.iterdir())]:
+        resumed = make_her("tatd_her", RESEEDING)
+        resumed.train("T", LONG_T, 0, workdir=folder)
+        mine, theirs = params(resumed.model), params(plain.model)
+        assert mine.keys() == theirs.keys() and all(np.array_equal(mine[k], theirs[k]) for k in theirs), folder
+        buf, ref = resumed.model.replay_buffer, plain.model.replay_buffer
+        for key in ref.observations:
+            np.testing.assert_array_equal(buf.observations[key][: ref.pos], ref.observations[key][: ref.pos])
+        np.testing.assert_array_equal(buf.actions[: ref.pos], ref.actions[: ref.pos])
+        counts = (resumed.model._n_updates, resumed.model._episode_num, resumed.model.num_timesteps)
+        assert counts == (plain.model._n_updates, plain.model._episode_num, plain.model.num_timesteps)
