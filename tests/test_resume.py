@@ -67,6 +67,7 @@ def test_a_stopped_run_saves_everything_and_resumes_where_it_stopped(tmp_path: P
     model, curriculum = fresh.build("T", BUDGET, 0, work)
     callback = TrainingCallbacks(BUDGET.eval_interval, None, curriculum, task="T")
     state.load(model, callback, work)
+    assert model.env is not None and None not in model.env.get_attr("_replay")  # its episodes, to draw again
     old = first.model
     assert all(np.array_equal(v, params(old)[k]) for k, v in params(model).items())
     adam, old_adam = model.actor.optimizer.state_dict()["state"], old.actor.optimizer.state_dict()["state"]
@@ -88,11 +89,13 @@ def test_a_stopped_run_saves_everything_and_resumes_where_it_stopped(tmp_path: P
     progress = pickle.loads(pkl.read_bytes())
     parts = progress.pop("callbacks")
     progress["callback"] = {**parts["checkpoints"], **parts["diagnostics"]}
+    del progress["episodes"], progress["episode_draws"]  # kept since 2026-12-25: before, fresh episodes
     pkl.write_bytes(pickle.dumps(progress))
     model_b, curriculum_b = make_her("tatd_her", TINY).build("T", BUDGET, 0, old_format)
     callback_b = TrainingCallbacks(BUDGET.eval_interval, None, curriculum_b, task="T")
     state.load(model_b, callback_b, old_format)
     assert callback_b.state() == callback.state() and callback_b.stage == "A2"
+    assert model_b.env is not None and model_b.env.get_attr("_replay") == [None, None]  # nothing to replay
 
     # resuming twice from the same state gives the same run; it goes on with A2, then T, and cleans up
     copy = tmp_path / "copy"
