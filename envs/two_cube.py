@@ -166,6 +166,30 @@ def held_for_air(obs: Mapping[str, np.ndarray], table: float) -> np.ndarray:
     return np.asarray((held_cubes(obs["observation"]) & in_air(obs["desired_goal"], table)).any(axis=1))
 
 
+RELAY_PLACED = 0.02
+"""Cube 1 counts as placed for a relay (:func:`relay_goals`) within this of its target, and cube 2 as under its air
+target within this of it on the table (m): the recipe's final T policies stall with cube 1 within 1 cm
+(results/README.md, "T's handover")."""
+
+
+def relay_goals(obs: Mapping[str, np.ndarray], table: float) -> tuple[np.ndarray, np.ndarray]:
+    """The handover states of a batch of observations and the goals a relay acts for there (the core's
+    ``relay_share``): the rows whose cube 2 target is in the air (:func:`in_air`), whose cube 1 lies within
+    :data:`RELAY_PLACED` of its target and whose cube 2 still rests on the table, not held (:func:`held_cubes`),
+    not lifted above :data:`AIR` and not yet under its target (farther than :data:`RELAY_PLACED` from it on the
+    table); their goals with cube 2's target brought down to the table under it, the kind of goal A2 trained,
+    and the other rows' goals unchanged. Returns ``(rows, goals)``."""
+    o, g = np.asarray(obs["observation"]), np.asarray(obs["desired_goal"])
+    cube2 = o[:, OBS_CUBE2_POS]
+    placed = np.linalg.norm(o[:, OBS_CUBE1_POS] - g[:, :3], axis=1) < RELAY_PLACED
+    resting = (cube2[:, 2] < table + AIR) & ~held_cubes(o)[:, 1]
+    away = np.linalg.norm(cube2[:, :2] - g[:, 3:5], axis=1) > RELAY_PLACED  # under it, the relay's goal is met
+    rows = in_air(g, table)[:, 1] & placed & resting & away
+    goals = g.copy()
+    goals[rows, 5] = table
+    return rows, goals
+
+
 _ROT_CTRL = np.array([1.0, 0.0, 1.0, 0.0])
 _INITIAL_QPOS = {
     "robot0:slide0": 0.405,

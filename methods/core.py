@@ -67,9 +67,9 @@ GRIP = 3
 
 
 def draw_episodes(before: np.ndarray | None, starting: np.ndarray, share: float) -> np.ndarray:
-    """Per sub-env flags for a per-episode lever (``hold_share``, ``greedy_share``): drawn afresh with probability
-    ``share`` for the sub-envs ``starting`` an episode (one uniform draw per sub-env, taken only if any starts),
-    kept from ``before`` (False where None) for the others."""
+    """Per sub-env flags for a per-episode lever (``hold_share``, ``greedy_share``, ``relay_share``): drawn afresh
+    with probability ``share`` for the sub-envs ``starting`` an episode (one uniform draw per sub-env, taken only
+    if any starts), kept from ``before`` (False where None) for the others."""
     if not starting.any():
         return before if before is not None else np.zeros(len(starting), dtype=bool)
     draw = np.random.uniform(size=len(starting)) < share
@@ -111,6 +111,16 @@ class HerDDPG(DDPG):
         like ``hold_share``): its actions are the policy's own, without the Gaussian noise, the random actions
         and ``keep_hold``, so the buffer holds the states the deterministic policy reaches (Ape-X's actors
         explore at several levels, some near-greedy). 0: off, and no random numbers drawn for it.
+    :param relay: a function of a batch of observations returning the rows where a relay acts and their
+        goals for it (e.g. ``envs.two_cube.relay_goals``: at T's handover, cube 2's target brought down to the
+        table); None: off.
+    :param relay_share: with ``relay``, the probability that a sub-env's episode is a relayed one (drawn at
+        each episode start that ``relay_needed`` picks, like ``hold_share``): in the rows ``relay`` picks, the
+        exploration action (noise and random actions as usual) is the policy's for the relay's goal instead of
+        the episode's, after RHER's self-guided exploration (Luo et al. 2022: a learnt simpler subtask's
+        policy leads the agent to the states the harder one needs); the transition keeps the episode's goal.
+    :param relay_needed: with ``relay``, a function of a batch of observations picking the episodes where it
+        can act; only those draw ``relay_share``.
     :param polyak_per_cycle: update the targets once after all gradient steps of a cycle (HER) instead of
         after every gradient step (SB3).
     :param norm_eps: floor of the normaliser's std; ``norm_clip``: clip of normalised inputs.
@@ -144,6 +154,9 @@ class HerDDPG(DDPG):
         hold_share: float = 1.0,
         hold_needed: Callable[[Any], np.ndarray] | None = None,
         greedy_share: float = 0.0,
+        relay: Callable[[Any], tuple[np.ndarray, np.ndarray]] | None = None,
+        relay_share: float = 0.0,
+        relay_needed: Callable[[Any], np.ndarray] | None = None,
         polyak_per_cycle: bool = True,
         norm_eps: float = 0.01,
         demo_buffer: CurriculumHerBuffer | None = None,
@@ -170,6 +183,10 @@ class HerDDPG(DDPG):
         self._hold_episodes: np.ndarray | None = None  # per sub-env: does keep_hold act in its episode
         self.greedy_share = greedy_share
         self._greedy_episodes: np.ndarray | None = None  # per sub-env: is its episode a greedy one
+        self.relay = relay if relay_share > 0 else None
+        self.relay_share = relay_share
+        self.relay_needed = relay_needed
+        self._relay_episodes: np.ndarray | None = None  # per sub-env: is its episode a relayed one
         self.polyak_per_cycle = polyak_per_cycle
         self.norm_eps = norm_eps
         self.demo_buffer = demo_buffer
@@ -207,8 +224,14 @@ class HerDDPG(DDPG):
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:
         """SB3's action (policy + Gaussian noise), replaced by a uniform random action w.p. ``random_eps``;
         then, with ``keep_hold``, the fingers closed in every row whose observation it picks; then, with
-        ``greedy_share``, the policy's own action in the sub-envs whose episode is a greedy one."""
-        action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
+        ``greedy_share``, the policy's own action in the sub-envs whose episode is a greedy one. With ``relay``,
+        SB3's action is the policy's for the relay's goals in the rows of relayed episodes it picks."""
+        real = self._last_obs
+        self._last_obs = self._relayed(real, n_envs)
+        try:
+            action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
+        finally:
+            self._last_obs = real  # what the transition stores, and what the levers below read
         if self.random_eps > 0:
             buffer_action = random_actions(buffer_action, self.random_eps, self.random_keeps_grip)
         if self.keep_hold is not None:
@@ -228,6 +251,20 @@ class HerDDPG(DDPG):
             action = self.policy.unscale_action(buffer_action)
         return action, buffer_action
 
+    def _relayed(self, obs: Any, n_envs: int) -> Any:
+        """``obs`` with the relay's goals in the rows of relayed episodes that ``relay`` picks (``obs`` itself
+        where none, or without ``relay``)."""
+        if self.relay is None:
+            return obs
+        if self._relay_episodes is None:
+            self._relay_episodes = np.zeros(n_envs, dtype=bool)
+            self._draw_relays(obs, np.ones(n_envs, dtype=bool))
+        rows, goals = self.relay(obs)
+        rows = rows & self._relay_episodes
+        if not rows.any():
+            return obs
+        return {**obs, "desired_goal": np.where(rows[:, None], goals, obs["desired_goal"])}
+
     def _store_transition(
         self,
         replay_buffer: Any,
@@ -237,19 +274,29 @@ class HerDDPG(DDPG):
         dones: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
-        """SB3's, then fresh draws of ``hold_share`` and ``greedy_share`` for each sub-env whose episode ended."""
+        """SB3's, then fresh draws of ``hold_share``, ``greedy_share`` and ``relay_share`` for each sub-env whose
+        episode ended."""
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         ended = np.asarray(dones, dtype=bool)
         if self._hold_episodes is not None:
             self._draw_holds(new_obs, ended)  # new_obs: the new episodes' first
         if self._greedy_episodes is not None:
             self._greedy_episodes = draw_episodes(self._greedy_episodes, ended, self.greedy_share)
+        if self._relay_episodes is not None:
+            self._draw_relays(new_obs, ended)
 
     def episodes_restarted(self) -> None:
         """The envs were reset outside SB3's loop (a curriculum's switch): every sub-env begins an episode,
-        and the next action draws ``hold_share`` and ``greedy_share`` for them."""
+        and the next action draws ``hold_share``, ``greedy_share`` and ``relay_share`` for them."""
         self._hold_episodes = None
         self._greedy_episodes = None
+        self._relay_episodes = None
+
+    def _draw_relays(self, obs: Any, starting: np.ndarray) -> None:
+        """Draw ``relay_share`` for the sub-envs ``starting`` an episode at ``obs`` that ``relay_needed`` picks
+        (one draw per sub-env, taken only if any is picked); the others starting one are not relayed."""
+        needed = starting & self.relay_needed(obs) if self.relay_needed is not None else starting
+        self._relay_episodes = draw_episodes(self._relay_episodes, needed, self.relay_share) & ~(starting & ~needed)
 
     def _draw_holds(self, obs: Any, starting: np.ndarray) -> None:
         """Draw ``hold_share`` for the sub-envs ``starting`` an episode at ``obs`` that ``hold_needed`` picks

@@ -21,7 +21,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 import envs
 from envs import seeds
 from envs.levers import AirTarget, GraspedStart, HandoverStart, PlacedStart
-from envs.two_cube import AIR_HEIGHT, air_goals, held_for_air
+from envs.two_cube import AIR_HEIGHT, air_goals, held_for_air, relay_goals
 from methods import state
 from methods.base import RETIRED_THREADS, Budget, CheckpointFn, Method, Policy, TrainingInterrupted, without_temp_logs
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel, RedrawColumn, ShapingFn, SwapSlots
@@ -81,6 +81,7 @@ TWO_CUBE_LEVERS = (
     "handover_start",
     "air_target",
     "hold_air",
+    "relay_share",
     "air_ramp",
     "air_relabel",
     "goal_norm",
@@ -270,6 +271,9 @@ class HerFamilyMethod(Method):
             hold_share=cfg.hold_air,
             hold_needed=functools.partial(air_goals, table=reward_env.height_offset) if cfg.hold_air else None,
             greedy_share=cfg.greedy_share,
+            relay=functools.partial(relay_goals, table=reward_env.height_offset) if cfg.relay_share else None,
+            relay_share=cfg.relay_share,
+            relay_needed=functools.partial(air_goals, table=reward_env.height_offset) if cfg.relay_share else None,
             polyak_per_cycle=cfg.polyak_per_cycle,
             norm_eps=cfg.norm_eps,
             demo_buffer=demo_buffer,

@@ -332,6 +332,19 @@ class LeverSettings:
     Its noisy training episodes moved cube 2 in 95% (88-100% a checkpoint), its evaluations in 79%: exploration
     leaves that fixed point before the critic learns it. The training success the curriculum reads ("success"
     rule) counts these episodes too. 0: off."""
+    relay_share: float = 0.0
+    """A lever (not the paper's), after RHER's self-guided exploration (Luo et al. 2022, "Relay Hindsight
+    Experience Replay": a learnt simpler subtask's policy leads exploration to the states the harder subtask
+    needs): in a share P of the training episodes whose cube 2 target is in the air (drawn per sub-env at each
+    such episode start), while cube 1 lies within 2 cm of its target and cube 2 rests on the table, not held
+    and not yet under its target (``envs.two_cube.relay_goals``), the exploration action (its noise and random
+    actions as usual) is the policy's for cube 2's target brought down to the table under it, the kind of goal A2
+    trained, instead of the episode's; the transitions keep the episode's goal, and the policy's own action on it
+    takes over once cube 2 is held, lifted or under its target, or cube 1 leaves its own (in a placed start, the
+    relay acts from the first step). A greedy episode (``greedy_share``) acts on its own goal. For T's handover:
+    the recipe's final T policies stop over the cube 1 they placed in 15-40% of their evaluation episodes
+    (``tatd probe handover``; ``greedy_share``'s docstring), while their A2 skill carries cube 2 across the
+    table. Evaluation is left alone. 0: off."""
     action_l2_final: float | None = None
     """A lever (not the paper's): on the curriculum's last stage (T), once delta stands at ``delta_end`` (its last
     rung, or the end of eq. (1)'s anneal), the actor's action penalty is this instead of ``action_l2`` (set at
@@ -405,6 +418,7 @@ class LeverSettings:
         checks.within(self, "air_target", 0.0, 1.0)
         checks.within(self, "hold_air", 0.0, 1.0)
         checks.within(self, "greedy_share", 0.0, 1.0)
+        checks.within(self, "relay_share", 0.0, 1.0)
         if self.action_l2_final is not None:
             checks.non_negative(self, "action_l2_final")
         checks.integers(self, 0, "air_ramp")

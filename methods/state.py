@@ -154,7 +154,11 @@ def save(model: Any, callback: Any, workdir: str | Path, elapsed_s: float) -> Pa
         else {k: getattr(cur, k) for k in ("k", "cycle", "stage_start", "converged", "rung", "recent")},
         "callbacks": callback.state(),
         "episodes": _episodes(model),
-        "episode_draws": {"hold": model._hold_episodes, "greedy": model._greedy_episodes},
+        "episode_draws": {
+            "hold": model._hold_episodes,
+            "greedy": model._greedy_episodes,
+            "relay": model._relay_episodes,
+        },
         "numpy_rng": np.random.get_state(),
         "torch_rng": th.get_rng_state(),
         "lineage": model.lineage,
@@ -236,6 +240,7 @@ def load(model: Any, callback: Any, workdir: str | Path) -> float:
         draws = progress["episode_draws"]  # only where this run makes them, as the saved run did
         model._hold_episodes = draws["hold"] if model.keep_hold is not None else None
         model._greedy_episodes = draws["greedy"] if model.greedy_share > 0 else None
+        model._relay_episodes = draws.get("relay") if model.relay is not None else None
     else:  # a state saved before the episodes were kept: fresh ones, the same for the same state
         model.env.seed(int(np.random.randint(0, 2**31 - 1)))
     return float(progress["elapsed_s"])

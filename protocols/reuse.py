@@ -34,6 +34,7 @@ STAGE_BOUND: dict[str, Callable[[Mapping[str, Any], str], tuple[str, ...]]] = {
     "handover_start": lambda config, task: HANDOVER_TASKS,
     "air_target": lambda config, task: AIR_TARGET_TASKS,
     "hold_air": lambda config, task: ("T", *(AIR_TARGET_TASKS if config.get("air_target") else ())),
+    "relay_share": lambda config, task: ("T", *(AIR_TARGET_TASKS if config.get("air_target") else ())),
     "air_ramp": lambda config, task: ("T",),
     "air_ramp_start": lambda config, task: ("T",),
     "air_relabel": lambda config, task: ("T",),
@@ -48,9 +49,9 @@ STAGE_BOUND: dict[str, Callable[[Mapping[str, Any], str], tuple[str, ...]]] = {
 """Settings that act on some tasks only, each with the tasks it acts on under a trial's config and task (the
 reset levers draw only on their own tasks' resets; ``twin_delta``, ``reward_delta`` and ``reward_delta_final``
 change T's critic targets and rewards only; ``delta_hold_level`` (with ``delta_hold_steps``),
-``delta_final_train`` and ``action_l2_final`` act on the last stage the trial trains, its task; ``hold_air`` acts
-where a target is in the air: T, and A2 with ``air_target``). Every other setting counts as acting on every
-stage."""
+``delta_final_train`` and ``action_l2_final`` act on the last stage the trial trains, its task; ``hold_air`` and
+``relay_share`` act where a target is in the air: T, and A2 with ``air_target``). Every other setting counts as
+acting on every stage."""
 
 
 FINAL_DELTA_BOUND = ("delta_final_train", "action_l2_final")

@@ -21,11 +21,13 @@ from envs.two_cube import (
     HOVER_HEIGHT,
     MIN_SEPARATION,
     OBS_CUBE1_REL_POS,
+    OBS_CUBE2_POS,
     OBS_CUBE2_REL_POS,
     OBS_GRIPPER_STATE,
     Layout,
     TwoCubeEnv,
     held_for_air,
+    relay_goals,
 )
 from methods import state
 from methods.base import Budget, Policy
@@ -375,6 +377,7 @@ SET_ONLY_DEFAULTS = {
     "random_keeps_grip": False,
     "hold_air": 0.0,
     "greedy_share": 0.0,
+    "relay_share": 0.0,
     "air_ramp": 0,
     "air_ramp_start": 0.10,
     "air_relabel": 0.0,
@@ -1244,3 +1247,75 @@ def test_air_relabel_redraws_before_the_swap_and_on_relabelled_samples_too() -> 
     redrawn = goal[:, 2] > table + 1e-6
     assert 0.45 < redrawn[:1600].mean() < 0.55 and 0.4 < redrawn[1600:].mean() < 0.6  # relabelled / real rows
     assert np.all(batch.rewards.numpy()[redrawn] == -1) and np.all(batch.rewards.numpy()[~redrawn] == 0)
+
+
+def _one(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {k: np.asarray(v)[None].copy() for k, v in obs.items()}
+
+
+def test_relay_goals_bring_cube_2_s_target_down_to_the_table_at_t_s_handover_only() -> None:
+    """A relay acts where cube 1 lies on its target and cube 2 rests on the table for an air target: its goal
+    puts cube 2's target on the table under the real one (A2's kind of goal), the rest of the goal kept. Not
+    before cube 1 is placed, nor once cube 2 is lifted, held or under its target, nor for a target on the table."""
+    env = TwoCubeEnv(task="T", layout="fetch")
+    table = env.height_offset
+    for seed in range(20):  # a layout where cube 1's target lies clear of cube 2
+        start = _one(env.reset(seed=seed)[0])
+        if env.place_on_target(0):
+            break
+    placed = _one(env._get_obs())
+    rows, goals = relay_goals(placed, table)
+    assert rows.tolist() == [True] and goals[0, 5] == table
+    assert np.array_equal(goals[0, :5], placed["desired_goal"][0, :5]) and placed["desired_goal"][0, 5] > table
+    assert relay_goals(start, table)[0].tolist() == [False]  # cube 1 not placed yet
+    lifted = {**placed, "observation": placed["observation"].copy()}
+    lifted["observation"][0, OBS_CUBE2_POS.start + 2] += 0.03
+    held = {**placed, "observation": placed["observation"].copy()}
+    held["observation"][0, OBS_CUBE2_REL_POS] = 0.0
+    held["observation"][0, OBS_GRIPPER_STATE] = 0.025  # fingers closed on a 5 cm cube
+    on_table = {**placed, "desired_goal": placed["desired_goal"].copy()}
+    on_table["desired_goal"][0, 5] = table
+    under = {**placed, "observation": placed["observation"].copy()}  # pushed under its target: the relay is done
+    under["observation"][0, OBS_CUBE2_POS.start : OBS_CUBE2_POS.start + 2] = placed["desired_goal"][0, 3:5] + 0.01
+    for obs in (lifted, held, on_table, under):
+        rows, goals = relay_goals(obs, table)
+        assert rows.tolist() == [False] and np.array_equal(goals, obs["desired_goal"])
+
+
+@pytest.mark.parametrize("relay_share", [0.0, 1.0])
+def test_relay_share_explores_with_the_policy_for_the_relayed_goal_and_stores_the_real_one(relay_share: float) -> None:
+    """On T with no noise and no random actions: in a sub-env at the handover the exploration action is the
+    policy's for the relayed goal (and without the lever its own), elsewhere its own; the observation the
+    transition stores keeps the real goal."""
+    settings = {**TINY_HER, "n_envs": 2, "stages": ["T"], "random_eps": 0.0, "relay_share": relay_share}
+    model: Any = methods.make_method("tatd_her", settings).build("T", Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
+    table = model.env.envs[0].unwrapped.height_offset
+    real = model.env.reset()
+    real["observation"][0, 3:6] = real["desired_goal"][0, :3]  # sub-env 0: cube 1 on its target
+    model._last_obs = real
+    relayed = {**real, "desired_goal": real["desired_goal"].copy()}
+    relayed["desired_goal"][0, 5] = table
+    own = model.policy.scale_action(model.predict(real, deterministic=True)[0])
+    for_relay = model.policy.scale_action(model.predict(relayed, deterministic=True)[0])
+    assert not np.allclose(own[0], for_relay[0])
+    _, buffer_action = model._sample_action(0, None, model.n_envs)
+    np.testing.assert_allclose(buffer_action[0], for_relay[0] if relay_share else own[0], atol=1e-6)
+    np.testing.assert_allclose(buffer_action[1:], own[1:], atol=1e-6)
+    assert model._last_obs is real and real["desired_goal"][0, 5] > table
+
+
+def test_relay_share_draws_nothing_where_no_target_is_in_the_air() -> None:
+    """On A2 (table targets) ``relay_share`` never acts and takes no random numbers: a curriculum's stages
+    before T explore as without it. On T it draws, so the stream moves on."""
+
+    def explore(task: str, relay_share: float) -> tuple[np.ndarray, Any]:
+        settings = {**TINY_HER, "random_eps": 0.5, "relay_share": relay_share}
+        model: Any = methods.make_method("her", settings).build(task, Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
+        np.random.seed(0)
+        _, grips, _ = _explore(model, 2 * envs.episode_steps(task))
+        _, keys, position, *_ = cast("tuple[str, np.ndarray, int, int, float]", np.random.get_state())
+        return grips, (keys.tolist(), position)
+
+    (grips_on, rng_on), (grips_off, rng_off) = explore("A2", 0.5), explore("A2", 0.0)
+    assert np.array_equal(grips_on, grips_off) and rng_on == rng_off
+    assert explore("T", 0.5)[1] != explore("T", 0.0)[1]

@@ -665,9 +665,10 @@ RESEEDING = {
     "swap_cubes": 0.5,
     "greedy_share": 0.5,
     "air_ramp": 600,
+    "relay_share": 0.5,
 }
-"""TINY with levers that draw at each reset (a placed start of either cube), per episode (greedy episodes), and
-a reset setting that changes at each cycle start (T's air targets capped by a ramp)."""
+"""TINY with levers that draw at each reset (a placed start of either cube), per episode (greedy and relayed
+episodes), and a reset setting that changes at each cycle start (T's air targets capped by a ramp)."""
 LONG_T = Budget(1500, 300, {"A1": 600, "A2": 300, "T": 600})
 """BUDGET with two cycles of T, so that a state is saved inside T, where the ramp's cap has moved."""
 
