@@ -1130,13 +1130,14 @@ def test_a_protocol_run_with_explore_delta_stores_the_exploration_in_its_evals(t
     assert {r["noise_eps"] for r in store.read_evals(out / "off/seed-0/evals.csv")} == {""}
 
 
-def test_hold_air_draws_nothing_where_no_target_is_in_the_air() -> None:
-    """On A1 and A2 (table targets) ``hold_air`` never acts, and it takes no random numbers either: a seed's
-    exploration there is the same with it as without it, so a curriculum's stages before T are unchanged.
-    On T (air targets) it draws, so the stream moves on."""
+@pytest.mark.parametrize("lever", ["hold_air", "relay_share"])
+def test_a_lever_for_air_targets_draws_nothing_where_no_target_is_in_the_air(lever: str) -> None:
+    """On A1 and A2 (table targets) ``hold_air`` and ``relay_share`` never act, and take no random numbers
+    either: a seed's exploration there is the same with the lever as without it, so a curriculum's stages before
+    T are unchanged. On T (air targets) it draws, so the stream moves on."""
 
-    def explore(task: str, hold_air: float) -> tuple[np.ndarray, Any]:
-        settings = {**TINY_HER, "random_eps": 0.5, "hold_air": hold_air}
+    def explore(task: str, share: float) -> tuple[np.ndarray, Any]:
+        settings = {**TINY_HER, "random_eps": 0.5, lever: share}
         model: Any = methods.make_method("her", settings).build(task, Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
         np.random.seed(0)
         _, grips, _ = _explore(model, 2 * envs.episode_steps(task))
@@ -1302,20 +1303,3 @@ def test_relay_share_explores_with_the_policy_for_the_relayed_goal_and_stores_th
     np.testing.assert_allclose(buffer_action[0], for_relay[0] if relay_share else own[0], atol=1e-6)
     np.testing.assert_allclose(buffer_action[1:], own[1:], atol=1e-6)
     assert model._last_obs is real and real["desired_goal"][0, 5] > table
-
-
-def test_relay_share_draws_nothing_where_no_target_is_in_the_air() -> None:
-    """On A2 (table targets) ``relay_share`` never acts and takes no random numbers: a curriculum's stages
-    before T explore as without it. On T it draws, so the stream moves on."""
-
-    def explore(task: str, relay_share: float) -> tuple[np.ndarray, Any]:
-        settings = {**TINY_HER, "random_eps": 0.5, "relay_share": relay_share}
-        model: Any = methods.make_method("her", settings).build(task, Budget(300, 150), 0, None)[0]  # type: ignore[attr-defined]
-        np.random.seed(0)
-        _, grips, _ = _explore(model, 2 * envs.episode_steps(task))
-        _, keys, position, *_ = cast("tuple[str, np.ndarray, int, int, float]", np.random.get_state())
-        return grips, (keys.tolist(), position)
-
-    (grips_on, rng_on), (grips_off, rng_off) = explore("A2", 0.5), explore("A2", 0.0)
-    assert np.array_equal(grips_on, grips_off) and rng_on == rng_off
-    assert explore("T", 0.5)[1] != explore("T", 0.0)[1]
