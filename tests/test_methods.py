@@ -301,6 +301,7 @@ BAD_SETTINGS: dict[type, dict[str, list]] = {
         "random_keeps_grip": ["yes"],
         "hold_air": [-0.1, 1.5],
         "greedy_share": [-0.1, 1.5],
+        "relay_share": [-0.1, 1.5],
         "action_l2_final": [-0.1],
         "air_ramp": [-1, 0.5],
         "air_ramp_start": [0.01, 0.5],
