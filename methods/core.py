@@ -293,18 +293,23 @@ class HerDDPG(DDPG):
         self._relay_episodes = None
 
     def _draw_relays(self, obs: Any, starting: np.ndarray) -> None:
-        """Draw ``relay_share`` for the sub-envs ``starting`` an episode at ``obs`` that ``relay_needed`` picks
-        (one draw per sub-env, taken only if any is picked); the others starting one are not relayed."""
-        needed = starting & self.relay_needed(obs) if self.relay_needed is not None else starting
-        self._relay_episodes = draw_episodes(self._relay_episodes, needed, self.relay_share) & ~(starting & ~needed)
+        self._relay_episodes = self._draw(self._relay_episodes, self.relay_needed, self.relay_share, obs, starting)
 
     def _draw_holds(self, obs: Any, starting: np.ndarray) -> None:
-        """Draw ``hold_share`` for the sub-envs ``starting`` an episode at ``obs`` that ``hold_needed`` picks
-        (one draw per sub-env, taken only if any is picked)."""
-        if self.hold_needed is not None:
-            starting = starting & self.hold_needed(obs)
-        if starting.any():
-            self._hold_episodes = draw_episodes(self._hold_episodes, starting, self.hold_share)
+        self._hold_episodes = self._draw(self._hold_episodes, self.hold_needed, self.hold_share, obs, starting)
+
+    @staticmethod
+    def _draw(
+        flags: np.ndarray | None,
+        needed: Callable[[Any], np.ndarray] | None,
+        share: float,
+        obs: Any,
+        starting: np.ndarray,
+    ) -> np.ndarray:
+        """``flags`` with ``share`` drawn afresh (:func:`draw_episodes`) for the sub-envs ``starting`` an episode at
+        ``obs`` that ``needed`` picks (all of them without it), and False for the others starting one."""
+        picked = starting & needed(obs) if needed is not None else starting
+        return draw_episodes(flags, picked, share) & ~(starting & ~picked)
 
     # -- normaliser -----------------------------------------------------------------------------------
     def update_normalizer(self) -> None:

@@ -33,6 +33,7 @@ from methods import state
 from methods.base import Budget, Policy
 from methods.buffer import CurriculumHerBuffer, PerSliceRelabel
 from methods.callbacks import TrainingCallbacks
+from methods.core import HerDDPG
 from methods.policy import SB3Policy
 from protocols.evaluation import CheckpointEvaluator
 from protocols.trials import Trial, resolved_config
@@ -1024,6 +1025,17 @@ def test_hold_air_acts_in_a_share_of_the_episodes_drawn_at_each_episode_start() 
     assert (held.reshape(4, steps, -1)[:, 0] & ~kept).any()  # an episode held at its start whose grip is random
     assert not np.array_equal(kept[0], kept[1]) or not np.array_equal(kept[1], kept[2])  # redrawn
     assert starts == [0, steps, 2 * steps, 3 * steps]
+
+
+def test_a_per_episode_draw_clears_the_flag_of_an_episode_its_condition_does_not_pick() -> None:
+    """``hold_share`` and ``relay_share``'s draw at episode starts (share 1): a picked sub-env is flagged, a
+    starting one that is not picked is cleared whatever its last episode drew, one not starting keeps its flag."""
+    before = np.array([True, True, True, False])
+    starting = np.array([True, True, False, False])
+    needed = lambda obs: np.array([True, False, False, True])  # noqa: E731
+    flags = HerDDPG._draw(before, needed, 1.0, None, starting)
+    assert flags.tolist() == [True, False, True, False]
+    assert HerDDPG._draw(before, None, 1.0, None, starting).tolist() == [True, True, True, False]
 
 
 def _grasped_model(hold_air: float) -> Any:
